@@ -1,0 +1,1 @@
+//! (daemon author fills this)

@@ -1,0 +1,1 @@
+//! VIO delay estimation (link author fills this).

@@ -1,0 +1,1 @@
+//! Missions (daemon author fills this).

@@ -1,0 +1,1 @@
+//! Detection (vision author fills this).
