@@ -1,0 +1,182 @@
+"""Scenario files: TOML with the vehicle, the target pose, VIO delay and noise, faults, the mission
+kind and a seed, validated up front with errors that name the file and the key.
+
+Layout (every table optional except `mission`; unknown keys are errors):
+
+    name = "hover"            seed = 1            description = "..."
+    [mission]  kind = "hover" | "grasp", takeoff_alt_m, hover_s, timeout_s
+    [vehicle]  passed to World as is (the vehicle author's keys)
+    [controller]  PX4 controller parameters by name (MPC_XY_P = ...)
+    [params]   PX4 parameters at boot, like an airframe file (EKF2_EV_CTRL = 1, ...)
+    [target]   p_ned_m = [x, y, z], yaw_deg
+    [vio]      rate_hz, latency_ms, noise_m, drift_mps, reset_prob
+    [camera]   rate_hz
+    [faults]   vio_dropouts = [[start_s, duration_s], ...], kill_daemon_after_hover_s
+    [judge]    max_hover_std_cm, max_tilt_deg, min_realtime_factor
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .px4.params import DEFINITIONS
+
+MISSION_KINDS = ("hover", "grasp")
+PARAM_NAMES = {d.name for d in DEFINITIONS}
+
+# table → key → (type, default); None default = optional without value
+_SCHEMA = {
+    "mission": {"kind": (str, None), "takeoff_alt_m": (float, 1.5), "hover_s": (float, 20.0),
+                "timeout_s": (float, 120.0)},
+    "target": {"p_ned_m": (list, [2.0, 0.0, 0.0]), "yaw_deg": (float, 0.0)},
+    "vio": {"rate_hz": (float, 10.0), "latency_ms": (float, 140.0), "noise_m": (float, 0.01),
+            "drift_mps": (float, 0.002), "reset_prob": (float, 0.0)},
+    "camera": {"rate_hz": (float, 15.0)},
+    "faults": {"vio_dropouts": (list, []), "kill_daemon_after_hover_s": (float, None)},
+    "judge": {"max_hover_std_cm": (float, 5.0), "max_tilt_deg": (float, 35.0),
+              "min_realtime_factor": (float, 1.0)},
+}
+_TOP = {"name": str, "seed": int, "description": str}
+_FREE_TABLES = ("vehicle", "controller", "params")
+
+# PX4 parameters the stand-in boots with unless the scenario says otherwise: the aerial
+# manipulator's airframe file (VIO + range finder height, offboard loss → land).
+AIRFRAME_PARAMS = {
+    "EKF2_EV_CTRL": 1, "EKF2_HGT_REF": 2, "EKF2_EV_DELAY": 140.0, "COM_OBL_RC_ACT": 4,
+    "COM_RC_IN_MODE": 4, "MAV_TYPE": 13,
+}
+
+
+class ScenarioError(ValueError):
+    pass
+
+
+@dataclass
+class Scenario:
+    path: str
+    name: str
+    seed: int
+    description: str
+    mission: dict
+    vehicle: dict = field(default_factory=dict)
+    controller: dict = field(default_factory=dict)
+    params: dict = field(default_factory=dict)
+    target: dict = field(default_factory=dict)
+    vio: dict = field(default_factory=dict)
+    camera: dict = field(default_factory=dict)
+    faults: dict = field(default_factory=dict)
+    judge: dict = field(default_factory=dict)
+
+    @property
+    def camera_rate_hz(self) -> float:
+        return self.camera["rate_hz"]
+
+    def vio_blocked(self, t_s: float) -> bool:
+        return any(start <= t_s < start + dur for start, dur in self.faults["vio_dropouts"])
+
+
+def _check(where: str, key: str, value, typ):
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ScenarioError(f"{where}: key '{key}' must be a number, got {value!r}")
+        if not math.isfinite(float(value)):
+            raise ScenarioError(f"{where}: key '{key}' must be finite, got {value!r}")
+        return float(value)
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{where}: key '{key}' must be an integer, got {value!r}")
+        return value
+    if not isinstance(value, typ):
+        raise ScenarioError(f"{where}: key '{key}' must be a {typ.__name__}, got {value!r}")
+    return value
+
+
+def parse_scenario(data: dict, path: str = "<scenario>") -> Scenario:
+    known = set(_TOP) | set(_SCHEMA) | set(_FREE_TABLES)
+    for key in data:
+        if key not in known:
+            raise ScenarioError(f"{path}: unknown key '{key}' (known: {', '.join(sorted(known))})")
+    top = {}
+    for key, typ in _TOP.items():
+        if key in data:
+            top[key] = _check(path, key, data[key], typ)
+    if "mission" not in data:
+        raise ScenarioError(f"{path}: missing table [mission]")
+    tables = {}
+    for table, schema in _SCHEMA.items():
+        raw = data.get(table, {})
+        if not isinstance(raw, dict):
+            raise ScenarioError(f"{path}: '{table}' must be a table")
+        out = {}
+        for key in raw:
+            if key not in schema:
+                raise ScenarioError(f"{path}: unknown key '{table}.{key}' (known: {', '.join(schema)})")
+        for key, (typ, default) in schema.items():
+            if key in raw:
+                out[key] = _check(path, f"{table}.{key}", raw[key], typ)
+            else:
+                out[key] = default
+        tables[table] = out
+    m = tables["mission"]
+    if m["kind"] is None:
+        raise ScenarioError(f"{path}: missing key 'mission.kind' (one of {', '.join(MISSION_KINDS)})")
+    if m["kind"] not in MISSION_KINDS:
+        raise ScenarioError(f"{path}: key 'mission.kind' must be one of {', '.join(MISSION_KINDS)}, got {m['kind']!r}")
+    for key in ("takeoff_alt_m", "hover_s", "timeout_s"):
+        if m[key] <= 0:
+            raise ScenarioError(f"{path}: key 'mission.{key}' must be > 0, got {m[key]}")
+    tgt = tables["target"]["p_ned_m"]
+    if len(tgt) != 3 or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in tgt):
+        raise ScenarioError(f"{path}: key 'target.p_ned_m' must be 3 numbers, got {tgt!r}")
+    tables["target"]["p_ned_m"] = [float(x) for x in tgt]
+    v = tables["vio"]
+    if v["rate_hz"] <= 0:
+        raise ScenarioError(f"{path}: key 'vio.rate_hz' must be > 0, got {v['rate_hz']}")
+    if v["latency_ms"] < 0 or v["noise_m"] < 0 or v["drift_mps"] < 0:
+        raise ScenarioError(f"{path}: keys 'vio.latency_ms', 'vio.noise_m', 'vio.drift_mps' must be >= 0")
+    if not 0 <= v["reset_prob"] <= 1:
+        raise ScenarioError(f"{path}: key 'vio.reset_prob' must be in [0, 1], got {v['reset_prob']}")
+    drops = []
+    for i, d in enumerate(tables["faults"]["vio_dropouts"]):
+        if (not isinstance(d, list) or len(d) != 2
+                or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in d) or d[1] < 0):
+            raise ScenarioError(f"{path}: key 'faults.vio_dropouts[{i}]' must be [start_s, duration_s >= 0], got {d!r}")
+        drops.append((float(d[0]), float(d[1])))
+    tables["faults"]["vio_dropouts"] = drops
+    free = {}
+    for table in _FREE_TABLES:
+        raw = data.get(table, {})
+        if not isinstance(raw, dict):
+            raise ScenarioError(f"{path}: '{table}' must be a table")
+        free[table] = dict(raw)
+    params = dict(AIRFRAME_PARAMS)
+    for key, value in free["params"].items():
+        if key not in PARAM_NAMES:
+            raise ScenarioError(f"{path}: unknown PX4 parameter 'params.{key}'")
+        params[key] = _check(path, f"params.{key}", value, float)
+    for key, value in free["controller"].items():
+        _check(path, f"controller.{key}", value, float)
+    return Scenario(path=path, name=top.get("name", Path(path).stem), seed=top.get("seed", 0),
+                    description=top.get("description", ""), mission=m, vehicle=free["vehicle"],
+                    controller=free["controller"], params=params, target=tables["target"], vio=v,
+                    camera=tables["camera"], faults=tables["faults"], judge=tables["judge"])
+
+
+def load_scenario(path) -> Scenario:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise ScenarioError(f"{path}: cannot read: {e.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{path}: not valid TOML: {e}") from None
+    return parse_scenario(data, str(path))
+
+
+def default_scenario() -> Scenario:
+    return parse_scenario({"name": "hover", "seed": 1, "mission": {"kind": "hover"}}, "<built-in hover>")

@@ -1,0 +1,700 @@
+"""The simulated world: MuJoCo physics of the UAM, its motors, aerodynamics, sensors and camera.
+
+Why one class: Gymnasium's MujocoEnv pattern — one owner of the model, the data, stepping,
+rendering and ``close()``, so scenarios, the autopilot stand-in and the tests all drive the same
+physics the same way.
+
+Frames — this file is the ONE place that converts. MuJoCo's world is ENU (x east, y north, z up)
+and the vehicle body is FLU; the simulator's API is NED/FRD (PX4's), so every vector and quaternion
+that leaves ``World`` goes through ``enu_to_ned`` / ``flu_to_frd`` / ``q_flu_enu_to_frd_ned`` below,
+and every scenario position coming in (NED) goes through ``ned_to_enu``. VIO output (ENU/FLU) is
+made from NED truth with the same functions (sensors.py).
+
+Vehicle (numbers and sources in vehicle.md; the MJCF is ``assets/uam.xml``):
+
+* Mass 4.08 kg (the paper): airframe + avionics 3.096 kg, arm 0.459 kg, battery 0.525 kg.
+* Six rotors, PX4 hexa-X order (motor 1..6 = ``motor_cmd[0..5]``), r = 0.275 m.
+* Motor: the ESC commands rotor speed, ``w = u`` (normalised), first-order lag with tau = 0.05 s
+  (PX4 SIH's SIH_T_TAU default; no X3108S figure was found). Thrust is quadratic in speed,
+  ``T = T_MAX * w^2`` with T_MAX = 13.4 N (Sunnysky X3108S table, vehicle.md §4: T/W = 2.0):
+  momentum theory and every static thrust table are quadratic in rpm; SIH's linear model is the
+  floor. The airframe therefore sets PX4's THR_MDL_FAC = 1 (controller.py).
+* Yaw reaction torque KM * T, KM = 0.05 m (CA_ROTORn_KM default), PX4's spin directions.
+* Rotor drag: an H-force opposing the in-plane air velocity, ``0.3 1/s * m * w_mean / w_hover``
+  (rotor-drag coefficients of 0.3–0.5 1/s are typical for multirotors; assumed), plus parasitic
+  quadratic drag (CdA 0.08 m² sideways, 0.15 m² vertically; assumed) and a small angular damping.
+* Ground effect on each rotor and the downwash on the bottle and the cube: downwash.py.
+
+Sensors: ``imu()`` gyro 0.005 rad/s and accel 0.05 m/s² white noise (a filtered MEMS IMU; SIH's
+0.03–1.7 stds are far noisier than a real Pixhawk 4 after its filters), ``range_m()`` a ray cast
+down from the TFmini site through sensors.RangeFinder (100 Hz, 30 ms latency).
+
+Scenario keys (all optional): ``start_pos_ned_m`` [x, y] (on the ground), ``start_yaw_deg``,
+``target_pos_m`` [x, y] or [x, y, z] NED of the cube's bottom centre on the ground (default
+[2, 0]: 2 m ahead of the vehicle, which starts facing north), ``target_yaw_deg``,
+``bottle_tilt_deg`` (tilted about the cube's x axis and held by a tape weld), ``camera_pitch_deg``
+(down, default 20), ``camera_width``/``camera_height`` (424×240), ``camera_shadows`` (False:
+shadows double a software-rendered frame's cost), ``wind_ned_mps``,
+``motor_tau_s``, ``rotor_thrust_max_n``, ``downwash`` (bool), ``ground_effect`` (bool),
+``imu_gyro_noise_rad_s``, ``imu_accel_noise_mps2``, ``imu_gyro_bias_rad_s`` [3],
+``range_noise_m``, ``range_latency_s``, ``crash_tilt_deg`` (60), ``crash_impact_mps`` (2.5).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from . import downwash as dw  # noqa: E402
+
+ASSET_PATH = Path(__file__).resolve().parent / "assets" / "uam.xml"
+GRAVITY_MPS2 = 9.80665
+MASS_KG = 4.08
+ROTOR_THRUST_MAX_N = 13.4
+ROTOR_KM_M = 0.05
+MOTOR_TAU_S = 0.05
+# PX4 6001_hexa_x motor positions (FRD, m) and spin: +1 CCW (KM > 0), -1 CW.
+ROTOR_POS_FRD_M = np.array([
+    [0.0, 0.275, 0.0], [0.0, -0.275, 0.0], [0.23816, -0.1375, 0.0],
+    [-0.23816, 0.1375, 0.0], [0.23816, 0.1375, 0.0], [-0.23816, -0.1375, 0.0]])
+ROTOR_SPIN = np.array([-1.0, 1.0, -1.0, 1.0, 1.0, -1.0])
+# Arm geometry for the Rust side's kinematics (body FRD, m): shoulder axis position; link lengths.
+ARM_BASE_FRD_M = np.array([0.06, 0.0, 0.075])
+ARM_L1_M = 0.23
+ARM_L2_M = 0.20
+SLIDER_RANGE_M = (-0.14, 0.14)
+GRIPPER_MAX_HALF_GAP_M = 0.05
+# The stow pose: the arm folded under the hub (shoulder, elbow, wrist rad; gripper open 0..1;
+# slider m), which puts the CoG at the geometric centre (the paper's symmetric placement).
+STOW = (0.5, 2.55, 0.0, 1.0, 0.0)
+
+# ---------------------------------------------------------------------------------------------
+# Frame conversion: the one place.
+# NED <-> ENU swaps x/y and negates z (the map is its own inverse); FRD <-> FLU negates y and z.
+_S = math.sqrt(0.5)
+_Q_NED_ENU = np.array([0.0, _S, _S, 0.0])  # rotation taking NED axes to ENU axes (180° about x+y)
+_Q_FRD_FLU = np.array([0.0, 1.0, 0.0, 0.0])  # 180° about x
+
+
+def ned_to_enu(v) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    return np.array([v[1], v[0], -v[2]])
+
+
+enu_to_ned = ned_to_enu
+
+
+def frd_to_flu(v) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    return np.array([v[0], -v[1], -v[2]])
+
+
+flu_to_frd = frd_to_flu
+
+
+def quat_mul(a, b) -> np.ndarray:
+    """Hamilton product of (w, x, y, z) quaternions."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ])
+
+
+def _canonical(q: np.ndarray) -> np.ndarray:
+    return -q if q[0] < 0.0 else q
+
+
+def q_frd_ned_to_flu_enu(q_body_to_ned) -> np.ndarray:
+    """q_flu_to_enu = q_ned_enu ⊗ q_frd_to_ned ⊗ q_flu_frd (both fixed maps are 180° turns)."""
+    return _canonical(quat_mul(quat_mul(_Q_NED_ENU, q_body_to_ned), _Q_FRD_FLU))
+
+
+def q_flu_enu_to_frd_ned(q_flu_to_enu) -> np.ndarray:
+    """The inverse map; the 180° turns are their own inverses up to sign, so it is the same form."""
+    return _canonical(quat_mul(quat_mul(_Q_NED_ENU, q_flu_to_enu), _Q_FRD_FLU))
+
+
+def quat_from_yaw_ned(yaw_rad: float) -> np.ndarray:
+    return np.array([math.cos(yaw_rad / 2.0), 0.0, 0.0, math.sin(yaw_rad / 2.0)])
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth of the vehicle body origin (the frame's geometric centre), NED/FRD."""
+
+    time_s: float
+    p_ned: np.ndarray
+    v_ned: np.ndarray
+    q_body_to_ned: np.ndarray  # (w, x, y, z)
+    omega_frd: np.ndarray
+    specific_force_frd: np.ndarray
+    on_ground: bool
+    tilt_rad: float
+    crashed: bool
+
+
+class WorldError(ValueError):
+    """A scenario value the world cannot use."""
+
+
+def _vec(cfg: dict, key: str, n_min: int, n_max: int, default) -> np.ndarray:
+    raw = cfg.get(key, default)
+    try:
+        arr = np.asarray(raw, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise WorldError(f"world: scenario '{key}' must be a list of numbers, got {raw!r}") from exc
+    if not n_min <= arr.size <= n_max or not np.all(np.isfinite(arr)):
+        raise WorldError(f"world: scenario '{key}' needs {n_min}..{n_max} finite numbers, got {raw!r}")
+    return arr
+
+
+def _num(cfg: dict, key: str, default: float, lo: float = -math.inf, hi: float = math.inf) -> float:
+    raw = cfg.get(key, default)
+    try:
+        val = float(raw)
+    except (TypeError, ValueError) as exc:
+        raise WorldError(f"world: scenario '{key}' must be a number, got {raw!r}") from exc
+    if not (math.isfinite(val) and lo <= val <= hi):
+        raise WorldError(f"world: scenario '{key}' = {raw!r} is outside [{lo}, {hi}]")
+    return val
+
+
+class World:
+    """MuJoCo world of the UAM and its target; NED/FRD at its API (see the module doc)."""
+
+    def __init__(self, scenario_vehicle: Optional[dict] = None, seed: int = 0):
+        from .sensors import RangeFinder  # sensors imports this module's frame functions
+
+        cfg = dict(scenario_vehicle or {})
+        self._cfg = cfg
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(self.seed)
+        self.model = mujoco.MjModel.from_xml_path(str(ASSET_PATH))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.dt_s = float(m.opt.timestep)
+
+        self._body = m.body("uam").id
+        self._bottle = m.body("bottle").id
+        self._cube = m.body("cube").id
+        self._qadr = m.jnt_qposadr[m.joint("uam_free").id]
+        self._vadr = m.jnt_dofadr[m.joint("uam_free").id]
+        self._rotor_sites = np.array([m.site(f"rotor{i}").id for i in range(1, 7)])
+        self._rf_site = m.site("rangefinder").id
+        self._cam = m.camera("d435").id
+        self._gyro_adr = m.sensor_adr[m.sensor("gyro").id]
+        self._acc_adr = m.sensor_adr[m.sensor("accel").id]
+        self._act = {name: m.actuator(name).id for name in
+                     ("shoulder", "elbow", "wrist", "finger_l", "finger_r", "slider")}
+
+        # parameters
+        self.motor_tau_s = _num(cfg, "motor_tau_s", MOTOR_TAU_S, 1e-3, 1.0)
+        self.thrust_max_n = _num(cfg, "rotor_thrust_max_n", ROTOR_THRUST_MAX_N, 1.0, 100.0)
+        self.wind_enu = ned_to_enu(_vec(cfg, "wind_ned_mps", 3, 3, [0.0, 0.0, 0.0]))
+        self.downwash_on = bool(cfg.get("downwash", True))
+        self.ground_effect_on = bool(cfg.get("ground_effect", True))
+        self.gyro_noise = _num(cfg, "imu_gyro_noise_rad_s", 0.005, 0.0, 10.0)
+        self.accel_noise = _num(cfg, "imu_accel_noise_mps2", 0.05, 0.0, 50.0)
+        self.gyro_bias_frd = _vec(cfg, "imu_gyro_bias_rad_s", 3, 3, [0.0, 0.0, 0.0])
+        self.crash_tilt_rad = math.radians(_num(cfg, "crash_tilt_deg", 60.0, 1.0, 180.0))
+        self.crash_impact_mps = _num(cfg, "crash_impact_mps", 2.5, 0.1, 100.0)
+        self.cam_width = int(_num(cfg, "camera_width", 424, 16, m.vis.global_.offwidth))
+        self.cam_height = int(_num(cfg, "camera_height", 240, 16, m.vis.global_.offheight))
+        self.camera_shadows = bool(cfg.get("camera_shadows", False))
+        self.fy_px = (self.cam_height / 2.0) / math.tan(math.radians(m.cam_fovy[self._cam]) / 2.0)
+        self._set_camera_pitch(math.radians(_num(cfg, "camera_pitch_deg", 20.0, -90.0, 90.0)))
+        self.rangefinder = RangeFinder(latency_s=_num(cfg, "range_latency_s", 0.03, 0.0, 1.0),
+                                       noise_m=_num(cfg, "range_noise_m", 0.015, 0.0, 1.0),
+                                       seed=self.seed + 1)
+
+        self.total_mass_kg = float(m.body_subtreemass[self._body])
+        self.hover_w = math.sqrt(self.total_mass_kg * GRAVITY_MPS2 / (6.0 * self.thrust_max_n))
+        self._rotor_drag_per_w = 0.3 * self.total_mass_kg / self.hover_w
+        self._flow = dw.DownwashModel()
+
+        # geom classes for contact bookkeeping
+        names = [m.geom(i).name for i in range(m.ngeom)]
+        self._is_scene = np.array([m.geom_group[i] == 0 for i in range(m.ngeom)])
+        self._is_foot = np.array([n.startswith("foot_") or n.startswith("leg_") for n in names])
+        frame = ("hub", "avionics", "d435", "dcs_rails", "arm", "motor", "battery")
+        self._is_frame = np.array([any(n == f or (n.startswith(f) and n[len(f):].isdigit())
+                                       for f in frame) for n in names])
+        self._scene_set = frozenset(np.flatnonzero(self._is_scene).tolist())
+        self._foot_set = frozenset(np.flatnonzero(self._is_foot).tolist())
+        self._frame_set = frozenset(np.flatnonzero(self._is_frame).tolist())
+        self._cos_crash_tilt = math.cos(self.crash_tilt_rad)
+        self._finger_geoms = {m.geom("finger_l").id: 1, m.geom("finger_r").id: 2}
+        self._bottle_geoms = frozenset(i for i in range(m.ngeom) if m.geom_bodyid[i] == self._bottle)
+        self._tape = m.equality("tape").id
+        self._wind_enu_t = tuple(float(v) for v in self.wind_enu)
+        self._motor_alpha = 1.0 - math.exp(-self.dt_s / self.motor_tau_s)
+        self._w_mean = 0.0
+        self._ge_gain = np.ones(6)
+
+        self._render_lock = threading.Lock()
+        self._renderer: Optional[RgbdRenderer] = None
+        self._render_thread: Optional[int] = None
+        self.reset()
+
+    # ----------------------------------------------------------------------------- setup
+
+    def _set_camera_pitch(self, pitch_down_rad: float) -> None:
+        # MuJoCo cameras look along -z with +y up: image right = body right (-y FLU),
+        # image up = body up tilted by the pitch.
+        p = pitch_down_rad
+        x_cam = np.array([0.0, -1.0, 0.0])
+        y_cam = np.array([math.sin(p), 0.0, math.cos(p)])
+        z_cam = np.cross(x_cam, y_cam)
+        mat = np.column_stack([x_cam, y_cam, z_cam]).reshape(-1)
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, mat)
+        self.model.cam_quat[self._cam] = q
+
+    def reset(self) -> None:
+        """Back to the scenario's initial state (vehicle landed at stow, target placed)."""
+        m, d, cfg = self.model, self.data, self._cfg
+        mujoco.mj_resetData(m, d)
+        start = _vec(cfg, "start_pos_ned_m", 2, 3, [0.0, 0.0])
+        yaw = math.radians(_num(cfg, "start_yaw_deg", 0.0))
+        p_enu = ned_to_enu([start[0], start[1], 0.0])
+        q = self._q_enu_from_ned(quat_from_yaw_ned(yaw))
+        a = self._qadr
+        d.qpos[a:a + 3] = [p_enu[0], p_enu[1], m.body_pos[self._body][2]]
+        d.qpos[a + 3:a + 7] = q
+
+        tgt = _vec(cfg, "target_pos_m", 2, 3, [2.0, 0.0])
+        tyaw = math.radians(_num(cfg, "target_yaw_deg", 0.0))
+        tilt = math.radians(_num(cfg, "bottle_tilt_deg", 0.0, -80.0, 80.0))
+        ground_ned = np.array([tgt[0], tgt[1], tgt[2] if tgt.size > 2 else 0.0])
+        cube_ned = ground_ned + [0.0, 0.0, -0.05]
+        q_cube = self._q_enu_from_ned(quat_from_yaw_ned(tyaw))
+        ca = m.jnt_qposadr[m.joint("cube_free").id]
+        d.qpos[ca:ca + 3] = ned_to_enu(cube_ned)
+        d.qpos[ca + 3:ca + 7] = q_cube
+        # the bottle stands on the cube's top centre, tilted about the cube's x (FRD) axis;
+        # a tilted bottle is taped (weld) as in the paper's oblique test.
+        q_tilt_frd = np.array([math.cos(tilt / 2.0), math.sin(tilt / 2.0), 0.0, 0.0])
+        q_bottle = self._q_enu_from_ned(quat_mul(quat_from_yaw_ned(tyaw), q_tilt_frd))
+        ba = m.jnt_qposadr[m.joint("bottle_free").id]
+        # a tilted bottle rests on its base rim: lift the base centre by r sin(tilt)
+        base_ned = ground_ned + [0.0, 0.0, -0.10 - 0.0325 * abs(math.sin(tilt)) - 0.001 * (tilt != 0)]
+        d.qpos[ba:ba + 3] = ned_to_enu(base_ned)
+        d.qpos[ba + 3:ba + 7] = q_bottle
+        d.eq_active[m.equality("tape").id] = 1 if abs(tilt) > 1e-6 else 0
+        if abs(tilt) > 1e-6:
+            # the weld's reference is the relative pose at the start (MuJoCo uses qpos0 otherwise)
+            self._set_tape_reference(q_cube, q_bottle, ned_to_enu(cube_ned), ned_to_enu(base_ned))
+
+        self.set_arm_targets(*STOW)
+        for name, val in (("shoulder", STOW[0]), ("elbow", STOW[1]), ("wrist", STOW[2])):
+            d.qpos[m.jnt_qposadr[m.joint(name).id]] = val
+        for name in ("finger_l", "finger_r"):
+            d.qpos[m.jnt_qposadr[m.joint(name).id]] = STOW[3] * GRIPPER_MAX_HALF_GAP_M
+        d.qpos[m.jnt_qposadr[m.joint("slider").id]] = STOW[4]
+        mujoco.mj_forward(m, d)
+
+        self.time_s = 0.0
+        self.motor_w = np.zeros(6)
+        self.thrust_n = np.zeros(6)
+        self.crashed = False
+        self.crash_reason = ""
+        self._feet_down = self._feet_in_contact()
+        self.on_ground = self._feet_down
+        self._steps = 0
+        self._range_latest: Optional[float] = None
+        self.rangefinder._next_s = None
+        self.rangefinder._pending.clear()
+        self.rangefinder.latest_m = None
+
+    def _set_tape_reference(self, q_cube, q_bottle, p_cube, p_bottle) -> None:
+        m = self.model
+        eq = m.equality("tape").id
+        # eq_data for weld: anchor(3), relpose pos(3), relpose quat(4), torquescale(1)
+        q_cube_inv = np.array([q_cube[0], -q_cube[1], -q_cube[2], -q_cube[3]])
+        rel_q = quat_mul(q_cube_inv, q_bottle)
+        rel_p = np.zeros(3)
+        mujoco.mju_rotVecQuat(rel_p, np.asarray(p_bottle) - np.asarray(p_cube), q_cube_inv)
+        m.eq_data[eq][0:3] = 0.0
+        m.eq_data[eq][3:6] = rel_p
+        m.eq_data[eq][6:10] = rel_q
+        m.eq_data[eq][10] = 1.0
+
+    @staticmethod
+    def _q_enu_from_ned(q_body_to_ned) -> np.ndarray:
+        return q_frd_ned_to_flu_enu(q_body_to_ned)
+
+    # ----------------------------------------------------------------------------- stepping
+
+    def step(self, motor_cmd) -> None:
+        """Advance one physics step with normalised motor commands (PX4 motor order, [0, 1])."""
+        m, d = self.model, self.data
+        u = np.asarray(motor_cmd, dtype=float)
+        if u.shape != (6,):
+            raise WorldError(f"world: motor_cmd needs 6 values, got shape {u.shape}")
+        if not np.isfinite(u).all():
+            u = np.nan_to_num(u, nan=0.0, posinf=1.0, neginf=0.0)
+        u = np.clip(u, 0.0, 1.0)
+        w = self.motor_w
+        w += self._motor_alpha * (u - w)
+        # drag, ground effect and contact bookkeeping at 250 Hz, downwash and the rangefinder at
+        # 100 Hz: they change slowly, and this keeps a step well under real time in Python.
+        k = self._steps
+        if k % 2 == 0:
+            self._w_mean = float(w.mean())
+            if self.ground_effect_on:
+                heights = d.site_xpos[self._rotor_sites, 2]
+                r = np.minimum(dw.PROP_RADIUS_M / (4.0 * np.maximum(heights, 1e-3)), 0.5)
+                self._ge_gain = 1.0 / (1.0 - r * r)
+            self._apply_drag()
+        thrust = (self.thrust_max_n * w * w) * self._ge_gain
+        self.thrust_n = thrust
+        d.ctrl[:6] = thrust
+        if self.downwash_on and k % 5 == 0:
+            self._apply_downwash()
+
+        v_down_before = -float(d.qvel[self._vadr + 2])
+        mujoco.mj_step(m, d)
+        self.time_s += self.dt_s
+        self._steps = k + 1
+        if k % 2 == 0:
+            self._contacts(v_down_before)
+        if k % 5 == 0:
+            self._range_latest = self.rangefinder.update(self.time_s, self._ray_down)
+
+    def _apply_drag(self) -> None:
+        # plain floats: a dozen numpy calls on 3-vectors cost more than the physics step
+        d = self.data
+        b = self._body
+        r = d.xmat[b].tolist()  # FLU -> ENU, row-major
+        qv = d.qvel[self._vadr:self._vadr + 6].tolist()
+        wx, wy, wz = self._wind_enu_t
+        ax, ay, az = qv[0] - wx, qv[1] - wy, qv[2] - wz
+        # body-frame air velocity: R^T v
+        bx = r[0] * ax + r[3] * ay + r[6] * az
+        by = r[1] * ax + r[4] * ay + r[7] * az
+        bz = r[2] * ax + r[5] * ay + r[8] * az
+        k_h = self._rotor_drag_per_w * self._w_mean
+        q = 0.5 * dw.RHO_KG_M3 * math.sqrt(bx * bx + by * by + bz * bz)
+        fx = -k_h * bx - q * 0.08 * bx
+        fy = -k_h * by - q * 0.08 * by
+        fz = -0.1 * k_h * bz - q * 0.15 * bz
+        c = -0.005  # angular damping, N m s/rad
+        ox, oy, oz = c * qv[3], c * qv[4], c * qv[5]
+        d.xfrc_applied[b] = (
+            r[0] * fx + r[1] * fy + r[2] * fz,
+            r[3] * fx + r[4] * fy + r[5] * fz,
+            r[6] * fx + r[7] * fy + r[8] * fz,
+            r[0] * ox + r[1] * oy + r[2] * oz,
+            r[3] * ox + r[4] * oy + r[5] * oz,
+            r[6] * ox + r[7] * oy + r[8] * oz,
+        )
+
+    def _apply_downwash(self) -> None:
+        d = self.data
+        total = float(self.thrust_n.sum())
+        b = self._body
+        R = d.xmat[b].reshape(3, 3)
+        rotor_plane = d.xpos[b] + R[:, 2] * 0.03
+        rotor_height = float(rotor_plane[2])
+        for body, top_area, side_area in ((self._bottle, 0.0033, 0.013), (self._cube, 0.01, 0.01)):
+            if total <= 0.0:
+                d.xfrc_applied[body, :] = 0.0
+                continue
+            rel = R.T @ (d.xipos[body] - rotor_plane)
+            depth = -rel[2]
+            r = math.hypot(rel[0], rel[1])
+            down, radial = self._flow.flow_mps(total, r, depth, rotor_height)
+            f_body = np.zeros(3)
+            f_body[2] = -dw.drag_force_n(down, top_area)
+            if r > 1e-6 and radial > 0.0:
+                f_rad = dw.drag_force_n(radial, side_area)
+                f_body[0] = f_rad * rel[0] / r
+                f_body[1] = f_rad * rel[1] / r
+            d.xfrc_applied[body, 0:3] = R @ f_body
+
+    def _contact_kinds(self) -> tuple[bool, bool]:
+        """(a foot or leg touches the scene, the airframe touches the scene); also peels the tape
+        off a tilted bottle once both fingers hold it (the gripper has it)."""
+        d = self.data
+        n = d.ncon
+        if n == 0:
+            return False, False
+        feet = frame = False
+        scene, foot, frm = self._scene_set, self._foot_set, self._frame_set
+        fingers = 0
+        for g1, g2 in d.contact.geom[:n].tolist():
+            if g1 in self._finger_geoms and g2 in self._bottle_geoms:
+                fingers |= self._finger_geoms[g1]
+            elif g2 in self._finger_geoms and g1 in self._bottle_geoms:
+                fingers |= self._finger_geoms[g2]
+            if g1 in scene:
+                other = g2
+            elif g2 in scene:
+                other = g1
+            else:
+                continue
+            if other in foot:
+                feet = True
+            elif other in frm:
+                frame = True
+        if fingers == 3 and d.eq_active[self._tape]:
+            d.eq_active[self._tape] = 0
+        return feet, frame
+
+    def _feet_in_contact(self) -> bool:
+        return self._contact_kinds()[0]
+
+    def _contacts(self, v_down_before: float) -> None:
+        feet, frame = self._contact_kinds()
+        if frame and not self.crashed:
+            self._crash("the airframe touched the ground or the target")
+        if feet and not self._feet_down and v_down_before > self.crash_impact_mps and not self.crashed:
+            self._crash(f"hard landing at {v_down_before:.1f} m/s")
+        self._feet_down = feet
+        self.on_ground = feet
+        if not self.crashed and self.data.xmat[self._body][8] < self._cos_crash_tilt:
+            self._crash(f"tilt {math.degrees(self.tilt_rad):.0f} deg")
+
+    def _crash(self, reason: str) -> None:
+        self.crashed = True
+        self.crash_reason = reason
+
+    # ----------------------------------------------------------------------------- state
+
+    @property
+    def tilt_rad(self) -> float:
+        zz = float(self.data.xmat[self._body][8])
+        return math.acos(max(-1.0, min(1.0, zz)))
+
+    def truth(self) -> Truth:
+        d = self.data
+        a, v = self._qadr, self._vadr
+        qp = d.qpos[a:a + 7].tolist()
+        qv = d.qvel[v:v + 6].tolist()
+        f = d.sensordata[self._acc_adr:self._acc_adr + 3].tolist()
+        # the same maps as enu_to_ned / flu_to_frd / q_flu_enu_to_frd_ned, unrolled for speed
+        # (test_vehicle_frames checks they agree)
+        w, x, y, z = qp[3:7]
+        s = _S
+        qn = (s * (w + z), s * (x + y), s * (x - y), s * (w - z))  # q_ned_enu ⊗ q ⊗ q_frd_flu
+        if qn[0] < 0.0:
+            qn = (-qn[0], -qn[1], -qn[2], -qn[3])
+        return Truth(
+            time_s=self.time_s,
+            p_ned=np.array((qp[1], qp[0], -qp[2])),
+            v_ned=np.array((qv[1], qv[0], -qv[2])),
+            q_body_to_ned=np.array(qn),
+            omega_frd=np.array((qv[3], -qv[4], -qv[5])),
+            specific_force_frd=np.array((f[0], -f[1], -f[2])),
+            on_ground=self.on_ground,
+            tilt_rad=self.tilt_rad,
+            crashed=self.crashed,
+        )
+
+    def imu(self) -> tuple[np.ndarray, np.ndarray]:
+        """(gyro_frd rad/s, accel_frd m/s² specific force) with white noise and the gyro bias."""
+        d = self.data
+        gyro = flu_to_frd(d.sensordata[self._gyro_adr:self._gyro_adr + 3])
+        acc = flu_to_frd(d.sensordata[self._acc_adr:self._acc_adr + 3])
+        noise = self._rng.standard_normal(6)
+        return (gyro + self.gyro_bias_frd + self.gyro_noise * noise[:3],
+                acc + self.accel_noise * noise[3:])
+
+    def _ray_down(self) -> Optional[float]:
+        d = self.data
+        start = d.site_xpos[self._rf_site].copy()
+        direction = -d.site_xmat[self._rf_site].reshape(3, 3)[:, 2].copy()
+        geomid = np.zeros(1, dtype=np.int32)
+        groups = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)
+        dist = mujoco.mj_ray(self.model, d, start, direction, groups, 1, self._body, geomid)
+        return None if dist < 0 else float(dist)
+
+    def range_m(self) -> Optional[float]:
+        """The TFmini reading now (30 ms late, 100 Hz); None when out of range (0.1–12 m)."""
+        return self._range_latest
+
+    def set_arm_targets(self, shoulder_rad: float, elbow_rad: float, wrist_rad: float,
+                        gripper_open: float, slider_m: float) -> None:
+        """Position targets of the arm servos, the gripper (0 closed .. 1 open) and the DCS slider."""
+        vals = (shoulder_rad, elbow_rad, wrist_rad, gripper_open, slider_m)
+        if not all(math.isfinite(float(v)) for v in vals):
+            raise WorldError(f"world: arm targets must be finite, got {vals}")
+        d, m, a = self.data, self.model, self._act
+
+        def clamp(i, x):
+            lo, hi = m.actuator_ctrlrange[i]
+            return min(max(float(x), lo), hi)
+
+        d.ctrl[a["shoulder"]] = clamp(a["shoulder"], shoulder_rad)
+        d.ctrl[a["elbow"]] = clamp(a["elbow"], elbow_rad)
+        d.ctrl[a["wrist"]] = clamp(a["wrist"], wrist_rad)
+        half_gap = min(max(float(gripper_open), 0.0), 1.0) * GRIPPER_MAX_HALF_GAP_M
+        d.ctrl[a["finger_l"]] = half_gap
+        d.ctrl[a["finger_r"]] = half_gap
+        d.ctrl[a["slider"]] = clamp(a["slider"], slider_m)
+
+    def arm_joint_positions(self) -> dict:
+        """Measured joint positions (rad; gripper half gap m; slider m): what the servos read back."""
+        m, d = self.model, self.data
+        out = {}
+        for name in ("shoulder", "elbow", "wrist", "finger_l", "finger_r", "slider"):
+            out[name] = float(d.qpos[m.jnt_qposadr[m.joint(name).id]])
+        return out
+
+    def cog_frd_m(self) -> np.ndarray:
+        """The whole vehicle's centre of gravity in the body frame (FRD, m) from MuJoCo's subtree CoM."""
+        d = self.data
+        b = self._body
+        R = d.xmat[b].reshape(3, 3)
+        return flu_to_frd(R.T @ (d.subtree_com[b] - d.xpos[b]))
+
+    def bottle_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """(p_ned of the bottle's base centre, q_bottle_to_ned (w,x,y,z); bottle axis = body -z)."""
+        d, m = self.data, self.model
+        ba = m.jnt_qposadr[m.joint("bottle_free").id]
+        return enu_to_ned(d.qpos[ba:ba + 3]), q_flu_enu_to_frd_ned(d.qpos[ba + 3:ba + 7])
+
+    def cube_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        d, m = self.data, self.model
+        ca = m.jnt_qposadr[m.joint("cube_free").id]
+        return enu_to_ned(d.qpos[ca:ca + 3]), q_flu_enu_to_frd_ned(d.qpos[ca + 3:ca + 7])
+
+    @property
+    def tape_active(self) -> bool:
+        """A tilted bottle is taped to the cube until both fingers hold it."""
+        return bool(self.data.eq_active[self._tape])
+
+    def tape_release(self) -> None:
+        """Release the tape holding a tilted bottle now."""
+        self.data.eq_active[self._tape] = 0
+
+    # ----------------------------------------------------------------------------- rendering
+
+    def intrinsics(self) -> dict:
+        w, h = self.cam_width, self.cam_height
+        return {"width": w, "height": h, "fx": self.fy_px, "fy": self.fy_px,
+                "cx": w / 2.0, "cy": h / 2.0, "depth_scale": 0.001}
+
+    def camera_pose_ned(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position NED, R_cam_to_ned) with the optical frame x right, y down, z forward."""
+        d = self.data
+        p = enu_to_ned(d.cam_xpos[self._cam])
+        R_mj = d.cam_xmat[self._cam].reshape(3, 3)  # columns: cam x right, y up, z back (ENU)
+        C = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+        R_opt_enu = R_mj @ np.diag([1.0, -1.0, -1.0])
+        return p, C @ R_opt_enu
+
+    def render_rgbd(self) -> tuple[np.ndarray, np.ndarray, dict]:
+        """One RGB + depth frame from the D435 camera (one render pass) of the current state.
+
+        The first calling thread owns the GL context; calling from another thread is an error
+        (a thread of its own makes its own ``RgbdRenderer``, as camera.FrameServer does).
+        Returns (rgb uint8 H×W×3, depth_mm uint16 H×W with 0 = no depth, intrinsics)."""
+        me = threading.get_ident()
+        with self._render_lock:
+            if self._renderer is None:
+                self._renderer = RgbdRenderer(self)
+                self._render_thread = me
+            elif self._render_thread != me:
+                raise RuntimeError("world: render_rgbd called from a thread that does not own "
+                                   "its GL context; give that thread its own RgbdRenderer")
+            rgb, depth_mm = self._renderer.render(self.data)
+        return rgb, depth_mm, self.intrinsics()
+
+    def snapshot(self, into: mujoco.MjData) -> float:
+        """Copy the pose state into ``into`` (for rendering on another thread); returns time_s.
+        Only qpos is copied and forward kinematics run, which is all a render needs."""
+        t = self.time_s
+        into.qpos[:] = self.data.qpos
+        mujoco.mj_kinematics(self.model, into)
+        mujoco.mj_camlight(self.model, into)
+        return t
+
+    def close(self) -> None:
+        """Free the GL context (call from the thread that rendered, if any)."""
+        with self._render_lock:
+            if self._renderer is not None:
+                self._renderer.close()
+                self._renderer = None
+
+
+class RgbdRenderer:
+    """An offscreen GL context + MuJoCo render context for the D435 camera, owned by the thread
+    that creates it. ``render(data)`` draws ``data`` and reads RGB and depth in one pass."""
+
+    def __init__(self, world: World):
+        # pick the backend ourselves: mujoco's own choice is frozen at its first import, which may
+        # have happened before this module set MUJOCO_GL (headless machines need EGL or OSMesa)
+        backend = os.environ.get("MUJOCO_GL", "egl").lower().strip() or "egl"
+        if backend == "egl":
+            from mujoco.egl import GLContext
+        elif backend == "osmesa":
+            from mujoco.osmesa import GLContext
+        else:
+            from mujoco.rendering.classic.gl_context import GLContext
+
+        self.model = world.model
+        self.width, self.height = world.cam_width, world.cam_height
+        self._thread = threading.get_ident()
+        self._ctx = GLContext(self.width, self.height)
+        self._ctx.make_current()
+        self._con = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._con)
+        self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._scene = mujoco.MjvScene(self.model, maxgeom=500)
+        # shadows and reflections double the cost of a frame on a software (llvmpipe) renderer
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 1 if world.camera_shadows else 0
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._cam.fixedcamid = world._cam
+        self._opt = mujoco.MjvOption()
+        self._opt.sitegroup[:] = 0
+        self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
+        extent = self.model.stat.extent
+        znear = np.float32(self.model.vis.map.znear * extent)
+        zfar = np.float32(self.model.vis.map.zfar * extent)
+        # reversed-Z depth buffer -> metres (as mujoco's Renderer does)
+        c_coef = -(zfar + znear) / (zfar - znear)
+        d_coef = -(np.float32(2) * zfar * znear) / (zfar - znear)
+        self._c = float(np.float32(-0.5) * c_coef - np.float32(0.5))
+        self._d = float(np.float32(-0.5) * d_coef)
+
+    def render(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        if threading.get_ident() != self._thread:
+            raise RuntimeError("world: RgbdRenderer used from a thread that did not create it")
+        self._ctx.make_current()
+        mujoco.mjv_updateScene(self.model, data, self._opt, None, self._cam,
+                               mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
+        mujoco.mjr_render(self._rect, self._scene, self._con)
+        h, w = self.height, self.width
+        rgb = np.empty((h, w, 3), dtype=np.uint8)
+        zbuf = np.empty((h, w), dtype=np.float32)
+        mujoco.mjr_readPixels(rgb, zbuf, self._rect, self._con)
+        depth_m = self._d / (zbuf.astype(np.float64) + self._c)
+        depth_mm = np.where((depth_m > 0.105) & (depth_m < 10.0), depth_m * 1000.0 + 0.5, 0.0)
+        return (np.ascontiguousarray(rgb[::-1]),
+                np.ascontiguousarray(depth_mm[::-1]).astype(np.uint16))
+
+    def close(self) -> None:
+        try:
+            self._ctx.make_current()
+            self._con.free()
+        finally:
+            self._ctx.free()

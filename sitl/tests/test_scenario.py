@@ -1,0 +1,46 @@
+"""Scenario files: the shipped ones load, and bad ones fail with the key named."""
+
+from pathlib import Path
+
+import pytest
+
+from aerograsp_sitl.scenario import ScenarioError, load_scenario, parse_scenario
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_scenarios_load(path):
+    s = load_scenario(path)
+    assert s.mission["kind"] in ("hover", "grasp")
+
+
+def test_hover_scenario_values():
+    s = load_scenario(SCENARIOS / "hover.toml")
+    assert s.mission["takeoff_alt_m"] == 1.5 and s.mission["hover_s"] == 20.0
+    assert s.params["EKF2_HGT_REF"] == 2 and s.params["EKF2_EV_CTRL"] == 1
+
+
+@pytest.mark.parametrize("data, needle", [
+    ({}, "[mission]"),
+    ({"mission": {}}, "mission.kind"),
+    ({"mission": {"kind": "loop"}}, "mission.kind"),
+    ({"mission": {"kind": "hover", "hover_s": "long"}}, "mission.hover_s"),
+    ({"mission": {"kind": "hover", "hover_z": 1}}, "mission.hover_z"),
+    ({"mission": {"kind": "hover"}, "vio": {"latency_ms": -1}}, "vio.latency_ms"),
+    ({"mission": {"kind": "hover"}, "params": {"EKF2_NOPE": 1}}, "params.EKF2_NOPE"),
+    ({"mission": {"kind": "hover"}, "faults": {"vio_dropouts": [[1]]}}, "faults.vio_dropouts[0]"),
+    ({"mission": {"kind": "hover"}, "target": {"p_ned_m": [1, 2]}}, "target.p_ned_m"),
+    ({"mission": {"kind": "hover"}, "sed": 1}, "'sed'"),
+])
+def test_bad_scenarios_name_the_key(data, needle):
+    with pytest.raises(ScenarioError, match=None) as e:
+        parse_scenario(data, "x.toml")
+    assert needle in str(e.value) and "x.toml" in str(e.value)
+
+
+def test_not_toml_names_the_file(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("mission = [\n")
+    with pytest.raises(ScenarioError, match="bad.toml: not valid TOML"):
+        load_scenario(p)

@@ -1,0 +1,99 @@
+"""Reference decode + NMS of docs/CONTRACTS.md "Detector model", in numpy only.
+
+The Rust cross-check imports this with the test venv (numpy, onnxruntime, shapely; no torch), so
+nothing here may import torch. Post-processing (ours; the contract fixes only the decode):
+keep the TOP_N highest scores (SqueezeDet's TOP_N_DETECTION = 64), drop scores below `min_score`,
+then greedy NMS (a box suppressed by a kept box only) with exact rotated polygon IoU > `nms_iou`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+from .geometry import rotated_iou
+
+TOP_N = 64
+NMS_IOU = 0.4
+MIN_SCORE = 0.3
+N_FIELDS = 6
+
+
+def safe_exp(x):
+    """exp(x) for x <= 1, e*x beyond (continuous, SqueezeDet's safe_exp with threshold 1)."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x <= 1.0, np.exp(np.minimum(x, 1.0)), math.e * x)
+
+
+def anchor_table(anchors: dict) -> np.ndarray:
+    """(81, Fh, Fw, 5) contract anchors from a parsed anchors.json."""
+    fh, fw = anchors["grid"]
+    H, W = anchors["input"]
+    sizes = anchors["sizes_px"]
+    angles = anchors["angles_rad"]
+    na = len(angles)
+    k = len(sizes) * na
+    t = np.zeros((k, fh, fw, 5))
+    t[..., 0] = ((np.arange(fw) + 0.5) * W / fw)[None, None, :]
+    t[..., 1] = ((np.arange(fh) + 0.5) * H / fh)[None, :, None]
+    for s, (w, h) in enumerate(sizes):
+        for a, th in enumerate(angles):
+            t[s * na + a, ..., 2] = w
+            t[s * na + a, ..., 3] = h
+            t[s * na + a, ..., 4] = th
+    return t
+
+
+def decode_all(preds, anchors: dict):
+    """preds (1, 486, Fh, Fw) or (486, Fh, Fw) -> boxes (N, 5), scores (N,), N = 81*Fh*Fw.
+
+    Row order: anchor k, then row i, then column j (index = (k*Fh + i)*Fw + j).
+    """
+    p = np.asarray(preds, dtype=np.float64)
+    if p.ndim == 4:
+        if p.shape[0] != 1:
+            raise ValueError(f"decode: batch of {p.shape[0]} given, expected 1")
+        p = p[0]
+    fh, fw = anchors["grid"]
+    k = len(anchors["sizes_px"]) * len(anchors["angles_rad"])
+    if p.shape != (k * N_FIELDS, fh, fw):
+        raise ValueError(f"decode: preds shape {p.shape}, expected {(k * N_FIELDS, fh, fw)}")
+    p = p.reshape(k, N_FIELDS, fh, fw)
+    a = anchor_table(anchors)
+    cx = a[..., 0] + p[:, 0] * a[..., 2]
+    cy = a[..., 1] + p[:, 1] * a[..., 3]
+    w = a[..., 2] * safe_exp(p[:, 2])
+    h = a[..., 3] * safe_exp(p[:, 3])
+    th = np.mod(a[..., 4] + p[:, 4], math.pi)
+    score = 1.0 / (1.0 + np.exp(-p[:, 5]))
+    boxes = np.stack([cx, cy, w, h, th], axis=-1).reshape(-1, 5)
+    return boxes, score.reshape(-1)
+
+
+def nms(boxes, scores, nms_iou: float = NMS_IOU):
+    """Greedy NMS by exact rotated IoU; returns kept indices, best first."""
+    order = np.argsort(-scores, kind="stable")
+    keep: list[int] = []
+    for i in order:
+        if all(rotated_iou(boxes[i], boxes[j]) <= nms_iou for j in keep):
+            keep.append(int(i))
+    return np.array(keep, dtype=np.int64)
+
+
+def detect(preds, anchors: dict, min_score: float = MIN_SCORE, top_n: int = TOP_N, nms_iou: float = NMS_IOU):
+    """Full post-processing: decode, top-N, score threshold, NMS. Returns (boxes (M,5), scores (M,))."""
+    boxes, scores = decode_all(preds, anchors)
+    top = np.argsort(-scores, kind="stable")[:top_n]
+    top = top[scores[top] >= min_score]
+    b, s = boxes[top], scores[top]
+    keep = nms(b, s, nms_iou)
+    if len(keep) == 0:
+        return np.zeros((0, 5)), np.zeros((0,))
+    return b[keep], s[keep]
+
+
+def load_anchors(path) -> dict:
+    with open(path) as f:
+        return json.load(f)

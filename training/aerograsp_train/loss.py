@@ -1,0 +1,78 @@
+"""SqueezeDet loss with a periodic angle term (nn_skeleton._add_loss_graph, KITTI coefficients).
+
+- bbox: 5 * sum over positives of (dv_x^2 + dv_y^2 + dv_w^2 + dv_h^2 + m_theta * wrap(dv_theta)^2) / N_obj,
+  with wrap into [-pi/2, pi/2) so 179 deg vs 1 deg costs 2 deg, and m_theta = 0 for angle-free
+  (near-round) boxes.
+- confidence: 75 * sum_pos (sigmoid - IoU(decoded prediction, its GT))^2 / N_obj
+  + 100 * sum_neg sigmoid^2 / (N_anchors - N_obj); the IoU target is exact (polygon) and carries no
+  gradient, as in SqueezeDet where it is assigned to a variable.
+- no class term (one class).
+N_obj counts the positives of the whole batch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import shapely
+import torch
+
+from .geometry import corners
+
+K = 81
+
+
+def decode_train(delta: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """(N,5) raw deltas at (N,5) training anchors -> boxes (safe_exp as the contract)."""
+    e = lambda x: np.where(x <= 1, np.exp(np.minimum(x, 1)), math.e * x)  # noqa: E731
+    return np.stack([anchors[:, 0] + delta[:, 0] * anchors[:, 2], anchors[:, 1] + delta[:, 1] * anchors[:, 3],
+                     anchors[:, 2] * e(delta[:, 2]), anchors[:, 3] * e(delta[:, 3]),
+                     np.mod(anchors[:, 4] + delta[:, 4], math.pi)], axis=1)
+
+
+def pair_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Exact IoU of box a[i] with b[i]."""
+    if len(a) == 0:
+        return np.zeros(0)
+    a = a.copy()
+    b = b.copy()
+    a[:, 2:4] = np.maximum(a[:, 2:4], 1e-3)
+    mid = (a[:, :2] + b[:, :2]) / 2
+    a[:, :2] -= mid
+    b[:, :2] -= mid
+    pa, pb = shapely.polygons(corners(a)), shapely.polygons(corners(b))
+    inter = shapely.area(shapely.intersection(pa, pb))
+    return inter / np.maximum(a[:, 2] * a[:, 3] + b[:, 2] * b[:, 3] - inter, 1e-9)
+
+
+def squeezedet_loss(preds: torch.Tensor, batch: dict):
+    B, C, fh, fw = preds.shape
+    p = preds.view(B, K, 6, fh, fw)
+    delta = p[:, :, :5].permute(0, 1, 3, 4, 2)  # B,K,fh,fw,5
+    conf = torch.sigmoid(p[:, :, 5])
+    pos_np = batch["pos"]
+    pos = torch.from_numpy(pos_np.astype(np.float32))
+    n_obj = float(max(pos_np.sum(), 1))
+    tgt = torch.from_numpy(batch["target"])
+    tmask = torch.from_numpy(batch["theta_mask"])
+    d = delta - tgt
+    dth = d[..., 4] - math.pi * torch.floor(d[..., 4] / math.pi + 0.5)
+    bbox = 5.0 * (pos * ((d[..., :4] ** 2).sum(-1) + tmask * dth ** 2)).sum() / n_obj
+
+    # IoU targets for the positives, from the current predictions (no gradient)
+    iou_t = np.zeros(pos_np.shape, dtype=np.float32)
+    idx = np.nonzero(pos_np)
+    if len(idx[0]):
+        dl = delta.detach().numpy()[idx].astype(np.float64)
+        an = np.broadcast_to(batch["anchors"][None], (B,) + batch["anchors"].shape)[idx]
+        pred = decode_train(dl, an)
+        gt = np.stack([batch["gt"][bi][1][batch["gt"][bi][0].reshape(K, fh, fw)[k, i, j]]
+                       for bi, k, i, j in zip(*idx)])
+        iou_t[idx] = pair_iou(pred, gt)
+    iou_t = torch.from_numpy(iou_t)
+    conf_pos = 75.0 * (pos * (conf - iou_t) ** 2).sum() / n_obj
+    conf_neg = 100.0 * ((1 - pos) * conf ** 2).sum() / (pos.numel() - n_obj)
+    total = bbox + conf_pos + conf_neg
+    return total, dict(bbox=bbox.item(), conf_pos=conf_pos.item(), conf_neg=conf_neg.item(),
+                       mean_iou=float(iou_t[pos > 0].mean()) if len(idx[0]) else 0.0, n_obj=n_obj)

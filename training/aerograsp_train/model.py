@@ -1,0 +1,99 @@
+"""Rotation-SqueezeDet network: torchvision SqueezeNet v1.1 features (from scratch) + a light ConvDet.
+
+Backbone: `torchvision.models.squeezenet1_1(weights=None).features`, with BatchNorm added after every
+conv for training from scratch in few steps (folded into the convs at export), and each ceil-mode
+max-pool replaced by a right/bottom zero pad + floor-mode pool. The two are identical here because
+every pooled tensor comes out of a ReLU (>= 0), and the explicit form avoids relying on ceil_mode
+support in tract.
+
+Head (ours): 3x3 depthwise conv + BN + ReLU, then a 1x1 conv to 81*6 = 486 channels. The reference's
+3x3x567 head is 0.95 of 1.50 GMAC (63 %); this one is about 0.09 GMAC, keeping the 3x3 spatial context
+of ConvDet for ~2 % of that head's cost. Output channel c = k*6 + f, f = (v_x, v_y, v_w, v_h, v_theta,
+conf_logit), anchor k = size*9 + angle (docs/CONTRACTS.md).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+import torchvision
+
+K = 81
+N_FIELDS = 6
+
+
+class ConvBN(nn.Module):
+    def __init__(self, conv: nn.Conv2d):
+        super().__init__()
+        self.conv = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride,
+                              conv.padding, groups=conv.groups, bias=False)
+        nn.init.kaiming_uniform_(self.conv.weight, nonlinearity="relu")
+        self.bn = nn.BatchNorm2d(conv.out_channels)
+
+    def forward(self, x):
+        return self.bn(self.conv(x))
+
+
+def _replace(module: nn.Module):
+    for name, child in list(module.named_children()):
+        if isinstance(child, nn.Conv2d):
+            setattr(module, name, ConvBN(child))
+        elif isinstance(child, nn.MaxPool2d):
+            setattr(module, name, nn.Sequential(nn.ZeroPad2d((0, 1, 0, 1)), nn.MaxPool2d(3, 2, ceil_mode=False)))
+        else:
+            _replace(child)
+
+
+class RotationSqueezeDet(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.features = torchvision.models.squeezenet1_1(weights=None).features
+        _replace(self.features)
+        self.head_dw = ConvBN(nn.Conv2d(512, 512, 3, padding=1, groups=512))
+        self.head = nn.Conv2d(512, K * N_FIELDS, 1)
+        nn.init.normal_(self.head.weight, std=1e-3)
+        with torch.no_grad():
+            b = self.head.bias.view(K, N_FIELDS)
+            b.zero_()
+            b[:, 5] = -4.0  # start with confidence ~0.02 so 29k negatives do not swamp the first steps
+
+    def forward(self, x):
+        f = self.features(x)
+        return self.head(torch.relu(self.head_dw(f)))
+
+
+def fuse(model: RotationSqueezeDet) -> nn.Module:
+    """Copy of the model with every ConvBN folded into one conv (eval-mode BN statistics)."""
+    import copy
+
+    m = copy.deepcopy(model).eval()
+
+    def fold(cb: ConvBN) -> nn.Conv2d:
+        c, bn = cb.conv, cb.bn
+        out = nn.Conv2d(c.in_channels, c.out_channels, c.kernel_size, c.stride, c.padding, groups=c.groups, bias=True)
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        out.weight.data = c.weight.data * scale.view(-1, 1, 1, 1)
+        out.bias.data = bn.bias.data - bn.running_mean * scale
+        return out
+
+    def walk(mod: nn.Module):
+        for name, child in list(mod.named_children()):
+            if isinstance(child, ConvBN):
+                setattr(mod, name, fold(child))
+            else:
+                walk(child)
+
+    walk(m)
+    return m
+
+
+class ExportWrapper(nn.Module):
+    """Fused network + the constant that moves v_x, v_y onto the contract's anchor centres."""
+
+    def __init__(self, fused: nn.Module, offsets):
+        super().__init__()
+        self.net = fused
+        self.register_buffer("offsets", torch.as_tensor(offsets).unsqueeze(0))
+
+    def forward(self, image):
+        return self.net(image) + self.offsets

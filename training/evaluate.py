@@ -1,0 +1,127 @@
+"""Evaluate models/rotation_squeezedet.onnx on the held-out test split (seeds never used in training).
+
+Runs the exported ONNX file in onnxruntime (the artifact the Rust side loads), decodes it with the
+contract's reference decode + NMS (aerograsp_train.decode), and reports:
+- AP at IoU 0.5 (and 0.25) with exact polygon IoU, VOC all-point interpolation (not 11-point);
+  a detection is a TP when IoU >= thr with a still-unmatched GT, greedy by score per image;
+- theta error (median, p95, degrees) of TPs at IoU 0.5 whose GT has a defined angle;
+- optionally (--bench) onnxruntime latency, median and p99, at 1 and 2 threads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+
+def voc_ap(scores, tps, n_gt: int) -> float:
+    import numpy as np
+
+    if n_gt == 0 or len(scores) == 0:
+        return 0.0
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    tp = np.asarray(tps, dtype=np.float64)[order]
+    ctp, cfp = np.cumsum(tp), np.cumsum(1 - tp)
+    rec = ctp / n_gt
+    prec = ctp / np.maximum(ctp + cfp, 1e-9)
+    mrec = np.concatenate([[0.0], rec, [1.0]])
+    mpre = np.concatenate([[0.0], prec, [0.0]])
+    for i in range(len(mpre) - 2, -1, -1):
+        mpre[i] = max(mpre[i], mpre[i + 1])
+    i = np.nonzero(mrec[1:] != mrec[:-1])[0]
+    return float(np.sum((mrec[i + 1] - mrec[i]) * mpre[i + 1]))
+
+
+def main(argv=None) -> int:
+    import numpy as np
+    import onnxruntime as ort
+
+    from aerograsp_train import decode as D
+    from aerograsp_train.data import ShardIndex, load_image
+    from aerograsp_train.geometry import angle_error, canonical, rotated_iou
+
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--onnx", default=os.path.join(ROOT, "models", "rotation_squeezedet.onnx"))
+    ap.add_argument("--anchors", default=os.path.join(ROOT, "models", "anchors.json"))
+    ap.add_argument("--data", default=os.path.join(HERE, "data", "test"))
+    ap.add_argument("--max-images", type=int, default=500)
+    ap.add_argument("--min-score", type=float, default=0.05)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--bench", action="store_true", help="also time onnxruntime at 1 and 2 threads")
+    ap.add_argument("--out", help="write the JSON result here too")
+    args = ap.parse_args(argv)
+
+    anchors = D.load_anchors(args.anchors)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = args.threads
+    so.inter_op_num_threads = 1
+    sess = ort.InferenceSession(args.onnx, so, providers=["CPUExecutionProvider"])
+    index = ShardIndex(args.data)
+    items = index.items[: args.max_images]
+    if not items:
+        print(f"evaluate: no test images under {args.data}", file=sys.stderr)
+        return 1
+    res = {0.5: ([], []), 0.25: ([], [])}
+    n_gt = 0
+    th_err = []
+    n_valid_gt = 0
+    for it in items:
+        x = load_image(it["path"])[None]
+        preds = sess.run(["preds"], {"image": x})[0]
+        boxes, scores = D.detect(preds, anchors, min_score=args.min_score)
+        gts = it["boxes"]
+        n_gt += len(gts)
+        n_valid_gt += int(it["valid"].sum())
+        iou = np.array([[rotated_iou(b, g) for g in gts] for b in boxes]).reshape(len(boxes), len(gts))
+        for thr, (sc, tp) in res.items():
+            used = np.zeros(len(gts), dtype=bool)
+            for di in range(len(boxes)):
+                best, bj = -1.0, -1
+                for gj in range(len(gts)):
+                    if not used[gj] and iou[di, gj] >= thr and iou[di, gj] > best:
+                        best, bj = iou[di, gj], gj
+                sc.append(float(scores[di]))
+                tp.append(bj >= 0)
+                if bj >= 0:
+                    used[bj] = True
+                    if thr == 0.5 and it["valid"][bj]:
+                        b = canonical(*boxes[di])
+                        th_err.append(float(np.degrees(angle_error(b[4], gts[bj][4]))))
+    out = dict(
+        onnx=os.path.relpath(args.onnx, ROOT), test_images=len(items), test_boxes=n_gt,
+        ap50_all_point=round(voc_ap(*res[0.5], n_gt), 4), ap25_all_point=round(voc_ap(*res[0.25], n_gt), 4),
+        theta_err_deg_median=round(float(np.median(th_err)), 2) if th_err else None,
+        theta_err_deg_p95=round(float(np.percentile(th_err, 95)), 2) if th_err else None,
+        theta_err_n=len(th_err), angle_defined_gts=n_valid_gt, min_score=args.min_score,
+        iou="exact polygon", nms=dict(top_n=D.TOP_N, iou=D.NMS_IOU),
+    )
+    if args.bench:
+        x = np.zeros((1, 3, 240, 424), dtype=np.float32)
+        for t in (1, 2):
+            so = ort.SessionOptions()
+            so.intra_op_num_threads = t
+            s = ort.InferenceSession(args.onnx, so, providers=["CPUExecutionProvider"])
+            for _ in range(5):
+                s.run(["preds"], {"image": x})
+            ts = []
+            for _ in range(50):
+                t0 = time.perf_counter()
+                s.run(["preds"], {"image": x})
+                ts.append((time.perf_counter() - t0) * 1000)
+            out[f"ort_{t}thread_ms"] = dict(median=round(float(np.median(ts)), 2), p99=round(float(np.percentile(ts, 99)), 2))
+    print(json.dumps(out))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(out, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

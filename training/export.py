@@ -1,0 +1,122 @@
+"""Export a checkpoint (or a random init) to models/rotation_squeezedet.onnx + models/anchors.json.
+
+The ONNX file follows docs/CONTRACTS.md "Detector model" exactly: input `image` 1x3x240x424,
+output `preds` 1x486x14x26, opset 13. After export it is run in onnxruntime and compared with the
+torch model, and its contract decode (aerograsp_train.decode) is checked against the training-time
+decode with the network's own anchor centres.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _constant_pads(path: str, out_shape) -> None:
+    """Replace the exporter's computed Pad amounts by constants and drop the dead subgraph.
+
+    The legacy exporter builds each ZeroPad2d's `pads` input from ConstantOfShape/Slice/Transpose;
+    a plain initializer is the same value and leaves nothing for tract to fold.
+    """
+    import numpy as np
+    import onnx
+    from onnx import numpy_helper
+
+    m = onnx.load(path)
+    g = m.graph
+    for i, n in enumerate([n for n in g.node if n.op_type == "Pad"]):
+        name = f"pads_right_bottom_{i}"
+        g.initializer.append(numpy_helper.from_array(np.array([0, 0, 0, 0, 0, 0, 1, 1], dtype=np.int64), name))
+        del n.input[1:]
+        n.input.append(name)
+    while True:
+        used = {x for n in g.node for x in n.input} | {o.name for o in g.output}
+        dead = [n for n in g.node if not any(o in used for o in n.output)]
+        if not dead:
+            break
+        for n in dead:
+            g.node.remove(n)
+    dims = g.output[0].type.tensor_type.shape.dim
+    for d, v in zip(dims, out_shape):
+        d.ClearField("dim_param")
+        d.dim_value = int(v)
+    onnx.checker.check_model(m, full_check=True)
+    onnx.save(m, path)
+
+
+def main(argv=None) -> int:
+    import numpy as np
+    import torch
+
+    from aerograsp_train import anchors as A
+    from aerograsp_train import decode as D
+    from aerograsp_train.model import ExportWrapper, RotationSqueezeDet, fuse
+
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--ckpt", help="checkpoint .pt (default: random init, needs --anchors)")
+    ap.add_argument("--anchors", help="anchors json with sizes_px (used with a random init)")
+    ap.add_argument("--out-dir", default=os.path.join(ROOT, "models"))
+    ap.add_argument("--opset", type=int, default=13)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+
+    model = RotationSqueezeDet()
+    info = {}
+    if args.ckpt:
+        ck = torch.load(args.ckpt, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["model"])
+        sizes = ck["sizes_px"]
+        info = dict(step=ck["step"], run=ck.get("run"))
+    else:
+        if not args.anchors:
+            ap.error("a random init needs --anchors")
+        sizes = A.load(args.anchors)["sizes_px"]
+        torch.manual_seed(0)
+    model.eval()
+    H, W = A.IMAGE_HW
+    fh, fw = A.grid_size(H, W)
+    wrapper = ExportWrapper(fuse(model), A.export_offsets(sizes, fh, fw)).eval()
+    os.makedirs(args.out_dir, exist_ok=True)
+    onnx_path = os.path.join(args.out_dir, "rotation_squeezedet.onnx")
+    x = torch.randn(1, 3, H, W)
+    torch.onnx.export(wrapper, x, onnx_path, opset_version=args.opset, input_names=["image"],
+                      output_names=["preds"], dynamo=False)
+    _constant_pads(onnx_path, (1, A.K * 6, fh, fw))
+    aj = A.anchors_json(sizes, fh, fw)
+    with open(os.path.join(args.out_dir, "anchors.json"), "w") as f:
+        json.dump(aj, f, indent=1)
+
+    # checks: onnxruntime == torch, contract decode == training decode
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(onnx_path, providers=["CPUExecutionProvider"])
+    out = sess.run(["preds"], {"image": x.numpy()})[0]
+    with torch.no_grad():
+        raw = model(x).numpy()
+        ref = wrapper(x).numpy()
+    assert out.shape == (1, A.K * 6, fh, fw), out.shape
+    err_ort = float(np.abs(out - ref).max())
+    err_fuse = float(np.abs(ref - (raw + A.export_offsets(sizes, fh, fw)[None])).max())
+    b_contract, _ = D.decode_all(out, aj)
+    ta = A.train_anchors(sizes, fh, fw)
+    p = raw[0].reshape(A.K, 6, fh, fw)
+    cx = ta[..., 0] + p[:, 0] * ta[..., 2]
+    cy = ta[..., 1] + p[:, 1] * ta[..., 3]
+    err_dec = float(max(np.abs(b_contract[:, 0] - cx.reshape(-1)).max(), np.abs(b_contract[:, 1] - cy.reshape(-1)).max()))
+    size_mb = os.path.getsize(onnx_path) / 1e6
+    print(json.dumps(dict(onnx=onnx_path, size_mb=round(size_mb, 2), output_shape=list(out.shape), grid=[fh, fw],
+                          max_abs_ort_vs_torch=err_ort, max_abs_fused_vs_bn=err_fuse,
+                          max_px_contract_vs_train_decode=err_dec, **info)))
+    if size_mb > 15:
+        print("export: model file exceeds 15 MB", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,59 @@
+"""Matching/targets and the export offset, without torch: targets decode back to the GT."""
+
+import math
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from aerograsp_train import anchors as A  # noqa: E402
+from aerograsp_train import decode as D  # noqa: E402
+from aerograsp_train.data import Matcher, crop_offsets, flip_boxes  # noqa: E402
+from aerograsp_train.geometry import rotated_iou  # noqa: E402
+
+SIZES = [[13, 5], [24, 6], [20, 9], [40, 10], [29, 14], [48, 18], [75, 27], [104, 42], [179, 65]]
+
+
+def test_grid_of_the_contract_input():
+    assert A.grid_size(240, 424) == (14, 26)
+    assert A.grid_size(160, 288) == (9, 17)
+
+
+def test_targets_decode_back_to_the_gt_and_best_anchor_overlaps():
+    m = Matcher(SIZES, (240, 424))
+    gts = np.array([[200.0, 120.0, 60.0, 20.0, 2.9], [50.0, 40.0, 14.0, 12.5, 0.4]])
+    pos, tgt, tmask, gti = m.match(gts, np.array([True, False]))
+    assert pos.sum() >= 2
+    for a in np.nonzero(pos)[0]:
+        an, t, g = m.anchors[a], tgt[a], gts[gti[a]]
+        dec = [an[0] + t[0] * an[2], an[1] + t[1] * an[3], an[2] * math.exp(t[2]), an[3] * math.exp(t[3]),
+               (an[4] + t[4]) % math.pi]
+        np.testing.assert_allclose(dec[:4], g[:4], atol=1e-4)
+        assert abs(((dec[4] - g[4] + math.pi / 2) % math.pi) - math.pi / 2) < 1e-5
+        assert -math.pi / 2 < t[4] <= math.pi / 2
+        assert rotated_iou(an, g) > 0.2
+    assert set(tmask[pos & (gti == 1)]) == {0.0}
+    assert set(tmask[pos & (gti == 0)]) == {1.0}
+
+
+def test_export_offset_moves_train_offsets_onto_contract_anchors():
+    fh, fw = 14, 26
+    off = A.export_offsets(SIZES, fh, fw).reshape(81, 6, fh, fw)
+    ta, ca = A.train_anchors(SIZES, fh, fw), A.contract_anchors(SIZES, fh, fw)
+    raw = np.random.default_rng(0).normal(0, 0.3, (81, 6, fh, fw))
+    cx_train = ta[..., 0] + raw[:, 0] * ta[..., 2]
+    aj = A.anchors_json(SIZES, fh, fw)
+    boxes, _ = D.decode_all((raw + off).reshape(1, 486, fh, fw), aj)
+    np.testing.assert_allclose(boxes[:, 0], cx_train.reshape(-1), atol=1e-3)
+    np.testing.assert_allclose(ca[..., 0], D.anchor_table(aj)[..., 0])
+
+
+def test_crops_contain_their_boxes_and_flip_mirrors_angle():
+    b = np.array([[100.0, 100.0, 40.0, 10.0, 0.3]])
+    offs = crop_offsets(b)
+    assert offs and all(oy % 16 == 0 and ox % 16 == 0 for oy, ox in offs)
+    assert crop_offsets(np.array([[212.0, 120.0, 400.0, 20.0, 0.0]])) == []
+    f = flip_boxes(b, 424)
+    np.testing.assert_allclose(f[0], [324.0, 100.0, 40.0, 10.0, math.pi - 0.3])

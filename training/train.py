@@ -1,0 +1,147 @@
+"""Train Rotation-SqueezeDet on the rendered shards; resumes from training/runs/<run>/last.pt.
+
+Schedule (SqueezeDet/the paper): SGD momentum 0.9, weight decay 1e-4, lr 0.01 with a linear warm-up,
+halved every 10k steps, per-tensor gradient norm clip 1.0, batch 20. Logs to runs/<run>/log.txt;
+new shards rendered while it runs are picked up every 50 steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def lr_at(step: int, base: float, warmup: int) -> float:
+    w = min(1.0, (step + 1) / warmup) if warmup > 0 else 1.0
+    return base * w * (0.5 ** (step // 10000))
+
+
+def save(path: str, obj) -> None:
+    import torch
+
+    tmp = path + ".tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--run", default="r1")
+    ap.add_argument("--data", default=os.path.join(HERE, "data", "train"))
+    ap.add_argument("--anchors", default=os.path.join(HERE, "data", "anchors_kmeans.json"),
+                    help="k-means sizes, read at the first start only (then kept in the run)")
+    ap.add_argument("--steps", type=int, default=20000)
+    ap.add_argument("--batch", type=int, default=20)
+    ap.add_argument("--lr", type=float, default=0.01)
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--full-every", type=int, default=4, help="every n-th step is a full 240x424 batch")
+    ap.add_argument("--ckpt-every", type=int, default=25)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=7)
+    args = ap.parse_args(argv)
+
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from aerograsp_train import anchors as A
+    from aerograsp_train.data import BatchMaker, ShardIndex
+    from aerograsp_train.loss import squeezedet_loss
+    from aerograsp_train.model import RotationSqueezeDet
+
+    torch.set_num_threads(args.threads)
+    run_dir = os.path.join(HERE, "runs", args.run)
+    os.makedirs(run_dir, exist_ok=True)
+    last = os.path.join(run_dir, "last.pt")
+    model = RotationSqueezeDet()
+    opt = torch.optim.SGD(model.parameters(), lr=args.lr, momentum=0.9, weight_decay=1e-4)
+    step = 0
+    if os.path.exists(last):
+        ck = torch.load(last, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        step = ck["step"]
+        sizes = ck["sizes_px"]
+        resumed = True
+    else:
+        sizes = A.load(args.anchors)["sizes_px"]
+        torch.manual_seed(args.seed)
+        resumed = False
+    with open(os.path.join(run_dir, "anchors_sizes.json"), "w") as f:
+        json.dump(dict(sizes_px=sizes), f)
+    index = ShardIndex(args.data)
+    if not index.items:
+        print(f"train: no finished shards under {args.data}", file=sys.stderr)
+        return 1
+    maker = BatchMaker(index, sizes, args.batch, args.seed, args.full_every)
+    log = open(os.path.join(run_dir, "log.txt"), "a")
+    log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {'resume' if resumed else 'start'} at step {step}, "
+              f"{len(index.items)} images, args {vars(args)}\n")
+    log.flush()
+    import signal
+
+    stop = {"sig": None}
+
+    def on_signal(signum, _frame):
+        stop["sig"] = signum  # finish the step, save, exit: a kill by pid loses nothing
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    model.train()
+    ema = None
+    bar = tqdm(total=args.steps, initial=step, dynamic_ncols=True, mininterval=10, file=sys.stdout)
+    t_last = time.time()
+    while step < args.steps:
+        if step % 50 == 0 and index.refresh():
+            log.write(f"# step {step}: index now {len(index.items)} images\n")
+        t0 = time.time()
+        batch = maker.make(step)
+        t_data = time.time() - t0
+        lr = lr_at(step, args.lr, args.warmup)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        preds = model(torch.from_numpy(batch["image"]))
+        loss, parts = squeezedet_loss(preds, batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        for p in model.parameters():
+            if p.grad is not None:
+                torch.nn.utils.clip_grad_norm_([p], 1.0)
+        opt.step()
+        step += 1
+        lv = float(loss)
+        if not np.isfinite(lv):
+            log.write(f"# step {step}: non-finite loss, stopping without saving\n")
+            log.close()
+            return 2
+        ema = lv if ema is None else 0.95 * ema + 0.05 * lv
+        dt = time.time() - t_last
+        t_last = time.time()
+        bar.set_postfix(loss=f"{ema:.3f}", iou=f"{parts['mean_iou']:.2f}", lr=f"{lr:.4f}")
+        bar.update(1)
+        log.write(json.dumps(dict(step=step, loss=round(lv, 4), ema=round(ema, 4), lr=lr, full=batch["full"],
+                                  s_step=round(dt, 2), s_data=round(t_data, 2),
+                                  **{k: round(v, 4) for k, v in parts.items()})) + "\n")
+        log.flush()
+        if step % args.ckpt_every == 0 or step == args.steps or stop["sig"] is not None:
+            save(last, dict(model=model.state_dict(), opt=opt.state_dict(), step=step, sizes_px=sizes, run=args.run,
+                            images=len(index.items), ema_loss=ema))
+            if step % 500 == 0:
+                shutil.copy(last, os.path.join(run_dir, f"step_{step:06d}.pt"))
+        if stop["sig"] is not None:
+            log.write(f"# step {step}: signal {stop['sig']}, saved {last}, stopping\n")
+            break
+    bar.close()
+    log.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,127 @@
+"""Write models/MODEL_CARD.md from the checkpoint that was exported and an evaluate.py result."""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
+
+**Status: {status}.** Trained {step} steps (batch 20) on synthetic data only; run `{run}`.
+
+## Files
+- `models/rotation_squeezedet.onnx` ({size_mb} MB, opset 13): input `image` float32 1x3x240x424 (RGB,
+  `(pixel/255 - mean)/std`, mean (0.485, 0.456, 0.406), std (0.229, 0.224, 0.225)); output `preds`
+  float32 1x486x14x26, channel `k*6 + f`, f = (v_x, v_y, v_w, v_h, v_theta, conf_logit) — exactly
+  docs/CONTRACTS.md "Detector model". `models/anchors.json`: the 9 k-means sizes x 9 angles, grid, mean/std.
+- Reference decode + NMS: `training/aerograsp_train/decode.py` (numpy). Post-processing used for the
+  figures below: top 64 scores, score >= {min_score}, greedy NMS at exact polygon IoU 0.4.
+
+## Model
+- Backbone: torchvision `squeezenet1_1(weights=None).features`, from scratch (no ImageNet weights), BatchNorm
+  after every conv in training, folded into the convs at export; ceil-mode max-pools exported as a right/bottom
+  zero pad + floor pool (identical after ReLU).
+- Head: 3x3 depthwise conv (+BN, ReLU) + 1x1 conv 512 -> 486 (K = 81 R-anchors = 9 sizes x 9 angles
+  {{0, pi/9, ..., 8pi/9}}, 6 values each, no class score). About 0.09 GMAC instead of the 0.95 GMAC of a
+  3x3x567 ConvDet (63 % of the whole reference model), keeping a 3x3 receptive field for the head.
+- Encoding as the paper: v_x = (cx - cx_a)/w_a, v_y = (cy - cy_a)/h_a, v_w = log(w/w_a), v_h = log(h/h_a),
+  v_theta = theta - theta_a wrapped into (-pi/2, pi/2]. Long side is w; theta in [0, pi) from image +x towards +y.
+- The network regresses from its true receptive-field centres (16*j + 15.5, 16*i + 15.5); the export adds a
+  constant to v_x, v_y so the file decodes against the contract's centres ((j+0.5)*424/26, (i+0.5)*240/14)
+  exactly (checked at export: max difference {dec_err} px).
+- Anchor sizes (w, h px): {sizes}.
+
+## Training
+- Loss: SqueezeDet (KITTI coefficients): 5 x squared deltas over positives / N_obj with the angle residual
+  wrapped (periodic, period pi) and masked for angle-free boxes; confidence (sigmoid - IoU(pred, GT))^2
+  x 75 / N_obj on positives, sigmoid^2 x 100 / (N_anchor - N_obj) on negatives; no class term.
+- Matching: SqueezeDet's one best unclaimed anchor per GT by exact polygon IoU (candidates pre-ranked by the
+  paper's IoU*, wrapped, top 160 computed exactly), nearest-anchor fallback; plus (ours) anchors with IoU >= 0.5
+  (at most 6 per GT) as positives.
+- Schedule: SGD momentum 0.9, weight decay 1e-4, lr 0.01 with a linear warm-up (300 steps for the first 25, 100 after) (x0.5 every 10k),
+  per-tensor gradient clip 1.0, batch 20. 3 of 4 steps use 160x288 crops aligned to the stride (boxes whole
+  inside), every 4th a full 240x424 frame; horizontal flips.
+- Steps: **{step}** ({ema} smoothed loss at the end). CPU only, one thread, on a shared 2-core machine.
+
+## Data (synthetic only)
+- Rendered with MuJoCo (`training/gen_data.py`, seeds recorded per image): {n_train} training images in
+  {n_shards} shards at the time of this export ({ck_images} were indexed by the run when the checkpoint was
+  saved), 424x240, D435-like pinhole (fx = fy = 308 px). Bottles (4 shape families; clear, tinted, glass,
+  opaque; label bands; alpha 0.25-1), tilt 0-180 deg (lying, upright, upside down, any), on the floor or on a
+  cube; 0, 1 or 2 bottles a frame (10 % none); procedural floor/wall/sky textures; random sun/fill/head
+  lights and shadows; camera height 0.35-3 m, pitch down 20-90 deg, roll +-12 deg; up to 10 distractors
+  (cans, boxes, sticks, leaves, stones); exposure, gamma, white balance, Gaussian and motion blur, noise, JPEG.
+- Labels: the bottle's 3D geometry projected; the box is aligned with the projected bottle axis; boxes with
+  w/h < 1.2 (upright bottles seen from above) have their angle masked ({n_masked} of {n_test_boxes} test boxes).
+- Test split: {n_test} images, shard seeds 900000+ (training shards use 1000+; never shared).
+
+## Results (test split, `training/evaluate.py`)
+| metric | value |
+|---|---|
+| AP@0.5, exact polygon IoU, VOC all-point | {ap50} |
+| AP@0.25, same | {ap25} |
+| theta error median / p95 (TPs at IoU 0.5, angle defined) | {th_med} / {th_p95} deg (n = {th_n}) |
+| onnxruntime latency 1 / 2 threads, median (p99) | {lat1} / {lat2} ms |
+
+Latency was measured with onnxruntime on the shared, loaded 2-core build machine (other jobs running), so it
+is an upper bound; the goal (<= 20 ms median end-to-end on 2 cores in tract) is measured by the Rust
+`bench detect`. The reference 3x3x567-head model measured 27 ms in tract at 2 threads unloaded.
+
+## Limits
+- Synthetic data only: never seen a real photograph, a real D435 image, UAV-BD, motion of the drone, the
+  arm/gripper in view, crushed/deformed bottles, cans or bottles lying in grass, water reflections, people.
+- Bottles are always fully inside the frame in training (no truncated bottles); behaviour on bottles cut by
+  the image border is unknown. Bottles smaller than about 10 px are rare in the data.
+- {step} steps is far from converged (SqueezeDet trains for tens of thousands): treat detections as a smoke
+  test of the pipeline, not as a perception system. Training continues from `training/runs/{run}/last.pt`
+  (see training/README.md).
+"""
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--ckpt", required=True)
+    ap.add_argument("--eval", required=True, help="evaluate.py --out json")
+    ap.add_argument("--export-json", help="export.py's printed json, saved to a file")
+    ap.add_argument("--status", default="early checkpoint, training in progress")
+    ap.add_argument("--out", default=os.path.join(ROOT, "models", "MODEL_CARD.md"))
+    args = ap.parse_args(argv)
+    import torch
+
+    ck = torch.load(args.ckpt, map_location="cpu", weights_only=False)
+    ev = json.load(open(args.eval))
+    ex = json.load(open(args.export_json)) if args.export_json else {}
+    shards = sorted(glob.glob(os.path.join(HERE, "data", "train", "shard_*", "labels.json")))
+    n_train = sum(len(json.load(open(f))["images"]) for f in shards)
+    test = sorted(glob.glob(os.path.join(HERE, "data", "test", "shard_*", "labels.json")))
+    test_items = [it for f in test for it in json.load(open(f))["images"]][: ev["test_images"]]
+    n_masked = sum(1 for it in test_items for v in it["angle_valid"] if not v)
+
+    def lat(k):
+        v = ev.get(k)
+        return f"{v['median']} ({v['p99']})" if v else "not measured"
+
+    text = TEMPLATE.format(
+        status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
+        min_score=ev["min_score"], dec_err=ex.get("max_px_contract_vs_train_decode", "?"),
+        sizes=", ".join(f"{w:g}x{h:g}" for w, h in ck["sizes_px"]), ema=round(ck.get("ema_loss") or 0, 3),
+        n_train=n_train, n_shards=len(shards), ck_images=ck.get("images"), n_masked=n_masked,
+        n_test_boxes=ev["test_boxes"], n_test=ev["test_images"], ap50=ev["ap50_all_point"],
+        ap25=ev["ap25_all_point"], th_med=ev["theta_err_deg_median"], th_p95=ev["theta_err_deg_p95"],
+        th_n=ev["theta_err_n"], lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
+    )
+    with open(args.out, "w") as f:
+        f.write(text)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
