@@ -157,9 +157,16 @@ class FrameServer:
         self._accept.start()
         self._render: Optional[threading.Thread] = None
         if self.render_thread:
+            # the GL context is made before we return (~1 s on a software renderer), so that cost
+            # does not land in the middle of a real-time run when the first client connects
+            self._ready = threading.Event()
             self._render = threading.Thread(target=self._render_loop, name="frame-render",
                                             daemon=True)
             self._render.start()
+            self._ready.wait(30.0)
+            if self.last_error is not None:
+                self.close()
+                raise RuntimeError(self.last_error)
 
     @property
     def clients(self) -> int:
@@ -187,10 +194,16 @@ class FrameServer:
 
         from .world import RgbdRenderer
 
-        renderer = None
         scratch = mujoco.MjData(self.world.model)
         next_due = time.monotonic()
         last_t: Optional[float] = None
+        try:
+            renderer = RgbdRenderer(self.world)
+        except Exception as exc:  # no GL here: the constructor reports it
+            self.last_error = f"camera: cannot create the offscreen GL context: {exc}"
+            self._ready.set()
+            return
+        self._ready.set()
         try:
             while not self._stop.is_set():
                 if self.clients == 0:
@@ -203,8 +216,6 @@ class FrameServer:
                     continue
                 next_due = max(next_due + self.period_s, time.monotonic())
                 try:
-                    if renderer is None:
-                        renderer = RgbdRenderer(self.world)
                     t_s = self.world.snapshot(scratch)
                     if t_s == last_t:
                         continue  # the simulation is paused: nothing new to show
@@ -217,8 +228,7 @@ class FrameServer:
                     continue
                 self._publish(t_s, rgb, depth_mm, self.world.intrinsics())
         finally:
-            if renderer is not None:
-                renderer.close()
+            renderer.close()
 
     def _publish(self, t_s: float, rgb, depth_mm, intr) -> None:
         frame = encode_frame(self.seq, int(round(t_s * 1e6)), rgb, depth_mm, intr)

@@ -17,14 +17,22 @@ yaw NaN -> the current yaw is kept as setpoint each cycle (PX4: ``_yaw_sp = yaw`
 ``yaw_rate`` (NaN = 0) acts. Axes are paired as in PX4: x/y together and z alone. An axis with
 nothing finite gets a zero-velocity setpoint (PX4's failsafe setpoint would; documented choice).
 
+On the ground (``landed``) and without a take-off request (FlightTask::_checkTakeoff: a position
+setpoint > 0.2 m above, or a climb faster than 0.3 m/s) the setpoint is replaced by PX4's
+"stay on the ground" one (acceleration 100 m/s² down → thrust MPC_THR_MIN, integrators reset),
+as mc_pos_control does before take-off; with a take-off request it flies with the integrators
+frozen until the land detector clears ``landed``.
+
 This airframe's settings (differences from PX4's defaults, and why):
 * THR_MDL_FAC = 1.0: the simulated rotors' thrust is quadratic in the command (world.py), so the
   airframe sets PX4's thrust model factor to linearise thrust, as PX4's docs advise.
 * MPC_THR_HOVER = 0.50: 4.08 kg * g / (6 * 13.4 N) = 0.498 of full thrust (vehicle.md §4).
 * Rate gains: PX4's defaults (0.15/0.2/0.003) are for ~1.5 kg quads. Here a normalised roll torque
-  of 1 is 11 N m on Ixx ~ 0.073 kg m² (150 rad/s²), about two thirds of a typical 450 quad's
-  authority, so P and D are scaled up by 1.5 (MC_ROLLRATE_P/MC_PITCHRATE_P 0.225, D 0.0045, I 0.3;
-  yaw P 0.3) to keep PX4's rate-loop bandwidth; the structure is unchanged.
+  of 1 is 11 N m on a composite Ixx/Iyy of 0.063/0.079 kg m² (140–175 rad/s²), about two thirds of
+  a typical 450 quad's authority, so P, I and D are scaled up by 1.5 (MC_ROLLRATE_P/MC_PITCHRATE_P
+  0.225, I 0.3, D 0.0045; yaw P 0.3) to keep PX4's rate-loop bandwidth; the structure is unchanged.
+  PX4's defaults also fly it (a 2 m step: same 10 % overshoot; rate-tracking error 0.14 vs
+  0.12 rad/s rms with the scaled gains).
 
 Rotor order and geometry are PX4's 6001_hexa_x (world.ROTOR_POS_FRD_M / ROTOR_SPIN).
 Sans-IO: ``update(dt_s, ...)`` takes time in; nothing here reads a clock.
@@ -180,8 +188,7 @@ def _yaw_of(q):
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-def _finite(x) -> bool:
-    return math.isfinite(x)
+_finite = math.isfinite
 
 
 def _clamp(x, lo, hi):
@@ -321,7 +328,20 @@ class MulticopterController:
         self.actuator_sp = np.array(act)
         return self._output(act)
 
+    @staticmethod
+    def want_takeoff(pos, sp: TrajectorySetpoint) -> bool:
+        """FlightTask::_checkTakeoff: the setpoint is > 0.2 m above us or climbs faster than 0.3 m/s."""
+        pz = float(sp.pos_ned[2])
+        vz = float(sp.vel_ned[2])
+        return (_finite(pz) and pz < pos[2] - 0.2) or (_finite(vz) and vz < -0.3)
+
     def _position_velocity(self, dt, pos, vel, sp: TrajectorySetpoint, yaw, landed):
+        if landed and not self.want_takeoff(pos, sp):
+            # mc_pos_control before take-off (TakeoffHandling < rampup): no corrections, an
+            # acceleration setpoint that keeps the vehicle on the ground (thrust at MPC_THR_MIN),
+            # integrators reset
+            self.vel_int = [0.0, 0.0, 0.0]
+            sp = TrajectorySetpoint(acc_ned=np.array([0.0, 0.0, 100.0]))
         psp = [float(v) for v in sp.pos_ned]
         vsp = [float(v) for v in sp.vel_ned]
         asp = [float(v) for v in sp.acc_ned]
@@ -587,6 +607,8 @@ def _desaturation_gain(vec, act, lo, hi):
 
 
 def _desaturate(act, vec, lo, hi, increase_only=False):
+    if min(act) >= lo[0] and max(act) <= hi[0]:
+        return  # nothing saturated (lo/hi are uniform here): the gain would be 0
     gain = _desaturation_gain(vec, act, lo, hi)
     if increase_only and gain < 0.0:
         return

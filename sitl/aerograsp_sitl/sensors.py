@@ -114,7 +114,12 @@ class RangeFinder:
         self.noise_m = noise_m
         self.min_m = min_m
         self.max_m = max_m
-        self._rng = np.random.default_rng(seed)
+        self._seed = seed
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all samples (a fresh sensor with the same seed)."""
+        self._rng = np.random.default_rng(self._seed)
         self._next_s: Optional[float] = None
         self._pending: collections.deque[tuple[float, Optional[float]]] = collections.deque()
         self.latest_m: Optional[float] = None

@@ -29,12 +29,27 @@ Sensors: ``imu()`` gyro 0.005 rad/s and accel 0.05 m/s² white noise (a filtered
 0.03–1.7 stds are far noisier than a real Pixhawk 4 after its filters), ``range_m()`` a ray cast
 down from the TFmini site through sensors.RangeFinder (100 Hz, 30 ms latency).
 
+Arm (the paper's 3-DoF arm + DCS): shoulder/elbow hinges about body y (angles from body forward
+towards down, the paper's downward-elbow convention), L1 = 0.23 m, L2 = 0.20 m to the grasp point
+(``ARM_*`` constants), the wrist turns the gripper about the link axis, two fingers slide (gripper
+0 closed .. 1 open = 10 cm), the battery slides ±0.14 m along body x. All are position servos
+(``set_arm_targets``; ``arm_joint_positions`` reads back what the servos would report). ``STOW``
+folds the arm under the hub, out of the camera's view, with the CoG at the geometric centre
+(``cog_frd_m``). A tilted bottle is taped to the cube (a weld) until both fingers hold it.
+
+Beyond the contract: ``reset()``, ``cog_frd_m()``, ``arm_joint_positions()``, ``cube_pose()``,
+``tape_active`` / ``tape_release()``, ``intrinsics()``, ``camera_pose_ned()``, ``snapshot()``
+(for rendering on another thread, see ``RgbdRenderer``), ``thrust_n``, ``motor_w``,
+``crash_reason``, ``total_mass_kg``, ``hover_w``.
+
 Scenario keys (all optional): ``start_pos_ned_m`` [x, y] (on the ground), ``start_yaw_deg``,
 ``target_pos_m`` [x, y] or [x, y, z] NED of the cube's bottom centre on the ground (default
 [2, 0]: 2 m ahead of the vehicle, which starts facing north), ``target_yaw_deg``,
 ``bottle_tilt_deg`` (tilted about the cube's x axis and held by a tape weld), ``camera_pitch_deg``
 (down, default 20), ``camera_width``/``camera_height`` (424×240), ``camera_shadows`` (False:
-shadows double a software-rendered frame's cost), ``wind_ned_mps``,
+shadows double a software-rendered frame's cost), ``wind_gust_std_mps`` (0) and
+``wind_gust_tau_s`` (2 s): Gauss–Markov gusts on the mean wind, ``depth_noise`` (True: D435-like stereo depth
+error, sigma = 0.0052 z² m at 424×240, ~2 cm at 2 m), ``wind_ned_mps``,
 ``motor_tau_s``, ``rotor_thrust_max_n``, ``downwash`` (bool), ``ground_effect`` (bool),
 ``imu_gyro_noise_rad_s``, ``imu_accel_noise_mps2``, ``imu_gyro_bias_rad_s`` [3],
 ``range_noise_m``, ``range_latency_s``, ``crash_tilt_deg`` (60), ``crash_impact_mps`` (2.5).
@@ -42,6 +57,7 @@ shadows double a software-rendered frame's cost), ``wind_ned_mps``,
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import threading
@@ -72,6 +88,10 @@ ARM_BASE_FRD_M = np.array([0.06, 0.0, 0.075])
 ARM_L1_M = 0.23
 ARM_L2_M = 0.20
 SLIDER_RANGE_M = (-0.14, 0.14)
+# Sensor mounts (body FRD, m): the D435's optical centre (pitched down by the scenario's
+# camera_pitch_deg, default 20°) and the TFmini (pointing along body +z, down).
+CAMERA_POS_FRD_M = np.array([0.14, 0.0, 0.01])
+RANGEFINDER_POS_FRD_M = np.array([-0.06, -0.06, 0.025])
 GRIPPER_MAX_HALF_GAP_M = 0.05
 # The stow pose: the arm folded under the hub (shoulder, elbow, wrist rad; gripper open 0..1;
 # slider m), which puts the CoG at the geometric centre (the paper's symmetric placement).
@@ -175,6 +195,15 @@ def _num(cfg: dict, key: str, default: float, lo: float = -math.inf, hi: float =
     return val
 
 
+SCENARIO_KEYS = frozenset((
+    "start_pos_ned_m", "start_yaw_deg", "target_pos_m", "target_yaw_deg", "bottle_tilt_deg",
+    "camera_pitch_deg", "camera_width", "camera_height", "camera_shadows", "depth_noise",
+    "wind_ned_mps", "wind_gust_std_mps", "wind_gust_tau_s",
+    "motor_tau_s", "rotor_thrust_max_n", "downwash", "ground_effect", "imu_gyro_noise_rad_s",
+    "imu_accel_noise_mps2", "imu_gyro_bias_rad_s", "range_noise_m", "range_latency_s",
+    "crash_tilt_deg", "crash_impact_mps"))
+
+
 class World:
     """MuJoCo world of the UAM and its target; NED/FRD at its API (see the module doc)."""
 
@@ -182,6 +211,10 @@ class World:
         from .sensors import RangeFinder  # sensors imports this module's frame functions
 
         cfg = dict(scenario_vehicle or {})
+        unknown = sorted(k for k in cfg if k not in SCENARIO_KEYS)
+        if unknown:
+            raise WorldError(f"world: unknown scenario vehicle key(s) {', '.join(map(repr, unknown))}; "
+                             f"known: {', '.join(sorted(SCENARIO_KEYS))}")
         self._cfg = cfg
         self.seed = int(seed)
         self._rng = np.random.default_rng(self.seed)
@@ -207,6 +240,8 @@ class World:
         self.motor_tau_s = _num(cfg, "motor_tau_s", MOTOR_TAU_S, 1e-3, 1.0)
         self.thrust_max_n = _num(cfg, "rotor_thrust_max_n", ROTOR_THRUST_MAX_N, 1.0, 100.0)
         self.wind_enu = ned_to_enu(_vec(cfg, "wind_ned_mps", 3, 3, [0.0, 0.0, 0.0]))
+        self.gust_std_mps = _num(cfg, "wind_gust_std_mps", 0.0, 0.0, 20.0)
+        self.gust_tau_s = _num(cfg, "wind_gust_tau_s", 2.0, 0.05, 100.0)
         self.downwash_on = bool(cfg.get("downwash", True))
         self.ground_effect_on = bool(cfg.get("ground_effect", True))
         self.gyro_noise = _num(cfg, "imu_gyro_noise_rad_s", 0.005, 0.0, 10.0)
@@ -217,6 +252,7 @@ class World:
         self.cam_width = int(_num(cfg, "camera_width", 424, 16, m.vis.global_.offwidth))
         self.cam_height = int(_num(cfg, "camera_height", 240, 16, m.vis.global_.offheight))
         self.camera_shadows = bool(cfg.get("camera_shadows", False))
+        self.depth_noise = bool(cfg.get("depth_noise", True))
         self.fy_px = (self.cam_height / 2.0) / math.tan(math.radians(m.cam_fovy[self._cam]) / 2.0)
         self._set_camera_pitch(math.radians(_num(cfg, "camera_pitch_deg", 20.0, -90.0, 90.0)))
         self.rangefinder = RangeFinder(latency_s=_num(cfg, "range_latency_s", 0.03, 0.0, 1.0),
@@ -318,9 +354,10 @@ class World:
         self.on_ground = self._feet_down
         self._steps = 0
         self._range_latest: Optional[float] = None
-        self.rangefinder._next_s = None
-        self.rangefinder._pending.clear()
-        self.rangefinder.latest_m = None
+        self.rangefinder.reset()
+        self._rng = np.random.default_rng(self.seed)
+        self._gust_rng = np.random.default_rng(self.seed + 3)
+        self._gust_enu = np.zeros(3)
 
     def _set_tape_reference(self, q_cube, q_bottle, p_cube, p_bottle) -> None:
         m = self.model
@@ -384,6 +421,13 @@ class World:
         r = d.xmat[b].tolist()  # FLU -> ENU, row-major
         qv = d.qvel[self._vadr:self._vadr + 6].tolist()
         wx, wy, wz = self._wind_enu_t
+        if self.gust_std_mps > 0.0:
+            # Gauss–Markov gusts on top of the mean wind (correlation time gust_tau_s)
+            dt = 2.0 * self.dt_s
+            a = dt / self.gust_tau_s
+            g = self._gust_enu
+            g += -a * g + self.gust_std_mps * math.sqrt(2.0 * a) * self._gust_rng.standard_normal(3)
+            wx, wy, wz = wx + g[0], wy + g[1], wz + 0.3 * g[2]
         ax, ay, az = qv[0] - wx, qv[1] - wy, qv[2] - wz
         # body-frame air velocity: R^T v
         bx = r[0] * ax + r[3] * ay + r[6] * az
@@ -634,6 +678,9 @@ class World:
                 self._renderer = None
 
 
+_RENDERER_SEQ = itertools.count()
+
+
 class RgbdRenderer:
     """An offscreen GL context + MuJoCo render context for the D435 camera, owned by the thread
     that creates it. ``render(data)`` draws ``data`` and reads RGB and depth in one pass."""
@@ -667,6 +714,10 @@ class RgbdRenderer:
         self._opt = mujoco.MjvOption()
         self._opt.sitegroup[:] = 0
         self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
+        # D435 stereo: baseline 50 mm, ~0.08 px subpixel disparity error (RMS) at the depth
+        # stream's focal length -> ~2 cm at 2 m; each renderer draws from its own seeded stream
+        self._depth_noise_k = 0.08 / (world.fy_px * 0.050) if world.depth_noise else 0.0
+        self._rng = np.random.default_rng(world.seed + 17 + next(_RENDERER_SEQ))
         extent = self.model.stat.extent
         znear = np.float32(self.model.vis.map.znear * extent)
         zfar = np.float32(self.model.vis.map.zfar * extent)
@@ -688,6 +739,10 @@ class RgbdRenderer:
         zbuf = np.empty((h, w), dtype=np.float32)
         mujoco.mjr_readPixels(rgb, zbuf, self._rect, self._con)
         depth_m = self._d / (zbuf.astype(np.float64) + self._c)
+        if self._depth_noise_k > 0.0:
+            # stereo depth error grows with z²: sigma = z² * subpixel / (f * baseline)
+            depth_m = depth_m + self._depth_noise_k * depth_m * depth_m * \
+                self._rng.standard_normal(depth_m.shape, dtype=np.float32)
         depth_mm = np.where((depth_m > 0.105) & (depth_m < 10.0), depth_m * 1000.0 + 0.5, 0.0)
         return (np.ascontiguousarray(rgb[::-1]),
                 np.ascontiguousarray(depth_mm[::-1]).astype(np.uint16))

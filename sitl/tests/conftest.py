@@ -60,8 +60,10 @@ def target(request, tmp_path_factory):
         yield Target(parse_udp_address(addr), standin=False)
         return
     log_dir = tmp_path_factory.mktemp("sim")
-    with harness.SimProcess(log_dir, truth_log=False) as sim:
+    with harness.SimProcess(log_dir, truth_log=True) as sim:
         yield Target(sim.listen, sim=sim)
+    # the simulator's own account (real-time factor, lost time) for whoever reads a failure
+    print(f"\nsession simulator: {sim.stats} (logs in {log_dir})")
 
 
 @pytest.fixture(scope="session")

@@ -83,3 +83,30 @@ def test_reboot_required_params_wait_for_reboot():
     assert Ekf(params).ev_delay_s == 0.0, "EKF2_EV_DELAY is reboot_required"
     params.reboot()
     assert Ekf(params).ev_delay_s == pytest.approx(0.14)
+
+
+def _hovering_ekf(ev_ctrl=1):
+    params = ParamStore({"EKF2_EV_CTRL": ev_ctrl, "EKF2_EV_DELAY": 0.0})
+    ekf = Ekf(params)
+    t = 0.0
+    for k in range(750):  # 3 s at 250 Hz, vision at 20 Hz at the origin
+        t = k * 0.004
+        ekf.predict(t, np.array([0, 0, -G]), LEVEL)
+        ekf.step_time(t)
+        if k % 12 == 0:
+            ekf.fuse_ev(EvSample(t, np.zeros(3), None, np.full(3, 1e-4), None, reset_counter=0), t)
+    return ekf, t
+
+
+def test_vio_jump_is_gated_unless_reset_counter_changes():
+    """A 0.8 m jump without a reset_counter change fails the innovation gate; with one, EKF2 resets."""
+    ekf, t = _hovering_ekf()
+    jump = np.array([0.8, 0.0, 0.0])
+    t += 0.05
+    ekf.predict(t, np.array([0, 0, -G]), LEVEL)
+    ekf.fuse_ev(EvSample(t, jump, None, np.full(3, 1e-4), None, reset_counter=0), t)
+    assert abs(ekf.p[0]) < 0.05, "the jump must fail the innovation gate"
+    t += 0.05
+    ekf.predict(t, np.array([0, 0, -G]), LEVEL)
+    assert ekf.fuse_ev(EvSample(t, jump, None, np.full(3, 1e-4), None, reset_counter=1), t)
+    assert ekf.p[0] == pytest.approx(0.8, abs=0.02)

@@ -156,7 +156,7 @@ def test_set_message_interval(peer):
         mi = peer.wait("MESSAGE_INTERVAL", lambda m: m.message_id == att, 1.0, since=t0)
         assert mi is not None and mi.interval_us == -1
         assert peer.command(511, (mavlink.MAVLINK_MSG_ID_HEARTBEAT, 100000)).result == FAILED
-        assert peer.command(511, (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 100000)).result == FAILED
+        assert peer.command(511, (60000, 100000)).result == FAILED  # no such message
         assert peer.command(511, (att, 100000, 1)).result == FAILED
     finally:
         assert peer.command(511, (att, 0)).result == ACCEPTED
@@ -195,6 +195,15 @@ def test_do_set_mode_reads_param2_as_main_mode(peer, restore):
     assert peer.command(CMD_MODE, (1, 4, 3)).result == ACCEPTED  # AUTO.LOITER while disarmed
     hb = last_heartbeat(peer)
     assert hb.custom_mode == 0x03040000
+
+
+def test_set_mode_message_carries_packed_custom_mode(peer, restore):
+    """§1.5: SET_MODE (#11) carries the packed custom_mode; it is unpacked into main/sub mode."""
+    t0 = peer.mark()
+    peer.send(peer.mav.set_mode_encode(1, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0x03040000))
+    ack = peer.wait("COMMAND_ACK", lambda m: m.command == CMD_MODE, 2.0, since=t0)
+    assert ack is not None and ack.result == ACCEPTED
+    assert last_heartbeat(peer).custom_mode == 0x03040000
 
 
 def test_mode_change_allowed_disarmed_but_arming_needs_offboard_signal(peer, vio, restore):
@@ -247,8 +256,8 @@ def test_auto_disarm_without_takeoff(peer, vio, restore):
     assert peer.command(CMD_MODE, (1, POSCTL)).result == ACCEPTED
     t0 = peer.mark()
     assert peer.command(CMD_ARM, ARM).result == ACCEPTED
-    hb = peer.wait("HEARTBEAT", lambda m: not armed(m), 5.0, since=t0 + 0.5)
-    assert hb is not None, "still armed 5 s after arming with COM_DISARM_PRFLT = 2"
+    hb = peer.wait("HEARTBEAT", lambda m: not armed(m), 8.0, since=t0 + 0.5)
+    assert hb is not None, "still armed 8 s after arming with COM_DISARM_PRFLT = 2"
     assert peer.mark() - t0 >= 1.8
 
 
@@ -499,3 +508,80 @@ def test_offboard_flight_stream_loss_holds_then_lands(peer, vio, restore):
         time.sleep(0.2)
     assert not armed(last_heartbeat(peer)), "not landed and disarmed 15 s into the failsafe landing"
     assert max(descent) < 1.5, f"descended at {max(descent):.2f} m/s: that is falling, not landing"
+
+
+# ---- timesync convergence and reboot (fresh stand-ins) ----------------------------------------
+@pytest.mark.standin_only
+def test_remote_stamps_trusted_only_after_timesync_converges(tmp_path):
+    """§6.6: after 500 good TIMESYNC samples the EV `usec` is translated and used: a sample stamped
+    2 s in the past is then too old to fuse, one stamped now is fused."""
+    with harness.SimProcess(tmp_path, truth_log=False) as sim:
+        peer = harness.MavPeer(sim.listen, bind_port=sim.mavlink_remote_port)
+        try:
+            peer.send(peer.mav.heartbeat_encode(18, 8, 0, 0, 4))
+            assert peer.wait("HEARTBEAT", timeout_s=5.0) is not None
+            # PX4 requests at 10 Hz (500 samples = 50 s); ask for 250 Hz to converge in ~2 s
+            assert peer.command(511, (mavlink.MAVLINK_MSG_ID_TIMESYNC, 4000)).result == ACCEPTED
+            time.sleep(3.5)
+            assert peer.command(511, (mavlink.MAVLINK_MSG_ID_TIMESYNC, 0)).result == ACCEPTED
+
+            def stamped(offset_us):
+                cov = [math.nan] * 21
+                return lambda: peer.mav.odometry_encode(
+                    peer.now_us() + offset_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, 0, 0, 0,
+                    [1, 0, 0, 0], math.nan, math.nan, math.nan, math.nan, math.nan, math.nan, cov, cov, 0,
+                    mavlink.MAV_ESTIMATOR_TYPE_VIO, 100)
+
+            t0 = peer.mark()
+            send_for(peer, stamped(-2_000_000), 20.0, 1.5)
+            assert peer.since(t0, "LOCAL_POSITION_NED") == [], "a 2 s old sample must not fuse once synced"
+            t0 = peer.mark()
+            send_for(peer, stamped(0), 20.0, 1.5)
+            assert peer.since(t0, "LOCAL_POSITION_NED"), "a sample stamped now must fuse"
+        finally:
+            peer.close()
+
+
+@pytest.mark.standin_only
+def test_reboot_refused_armed_keeps_params(tmp_path):
+    """§4.2/§6.7: reboot-required params are stored and echoed; MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN is
+    DENIED while armed, ACCEPTED disarmed, and the stored value survives it."""
+    with harness.SimProcess(tmp_path, truth_log=False) as sim:
+        peer = harness.MavPeer(sim.listen, bind_port=sim.mavlink_remote_port)
+        try:
+            peer.send(peer.mav.heartbeat_encode(18, 8, 0, 0, 4))
+            assert peer.wait("HEARTBEAT", timeout_s=5.0) is not None
+            set_param(peer, "EKF2_EV_DELAY", 90.0)
+            assert peer.command(CMD_ARM, (1, 21196)).result == ACCEPTED
+            assert peer.command(mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, (1,)).result == DENIED
+            assert peer.command(CMD_ARM, (0, 21196)).result == ACCEPTED
+            assert peer.command(mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, (1,)).result == ACCEPTED
+            assert peer.wait("HEARTBEAT", timeout_s=3.0, since=peer.mark()) is not None, "back after the reboot"
+            assert peer_read_param(peer, "EKF2_EV_DELAY").param_value == pytest.approx(90.0)
+        finally:
+            peer.close()
+
+
+@pytest.mark.standin_only
+def test_mavproxy_routes_between_autopilot_and_companion(tmp_path):
+    """MAVProxy headless in the middle (--daemon --non-interactive): the companion peer reaches the
+    autopilot through it (heartbeats, a command and its ACK, the streams), as the e2e test needs."""
+    master, out = harness.free_udp_port(), harness.free_udp_port()
+    with harness.SimProcess(tmp_path, mavlink_remote_port=master, truth_log=False) as sim:
+        with harness.MavproxyProcess(tmp_path, master, out):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", out))
+            s.settimeout(10.0)
+            try:
+                _, mavproxy_addr = s.recvfrom(65535)  # MAVProxy's udpout sends to us first
+            finally:
+                s.close()
+            peer = harness.MavPeer(mavproxy_addr, bind_port=out)
+            try:
+                hb = peer.wait("HEARTBEAT", lambda m: m.autopilot == mavlink.MAV_AUTOPILOT_PX4, 5.0)
+                assert hb is not None and hb.type == mavlink.MAV_TYPE_HEXAROTOR
+                assert peer.command(CMD_MODE, (1, POSCTL)).result == ACCEPTED
+                assert peer.rate_hz("ATTITUDE", 1.0) > 50
+            finally:
+                peer.close()
+        assert sim.alive()

@@ -16,7 +16,8 @@ from aerograsp_sitl.world import World
 @pytest.fixture(scope="module")
 def hovering_world():
     """The vehicle placed (kinematically) 1 m up, the bottle 2 m ahead on the cube."""
-    w = World({"camera_width": 212, "camera_height": 120, "camera_pitch_deg": 25.0}, seed=0)
+    w = World({"camera_width": 212, "camera_height": 120, "camera_pitch_deg": 25.0,
+               "depth_noise": False}, seed=0)
     w.data.qpos[2] = 1.0
     mujoco.mj_forward(w.model, w.data)
     yield w
@@ -58,6 +59,25 @@ def test_bottle_is_in_the_rgb_and_depth_where_the_pinhole_model_puts_it(hovering
     assert not side[0] > side[1] + 40
     # and the floor behind is further away than the bottle
     assert depth[iv, min(iu + 15, 211)] > depth[iv, iu] + 300
+
+
+def test_depth_noise_grows_with_range_like_a_d435():
+    w = World({}, seed=0)  # 424x240, depth noise on
+    w.data.qpos[2] = 1.0
+    mujoco.mj_forward(w.model, w.data)
+    _, d1, _ = w.render_rgbd()
+    _, d2, _ = w.render_rgbd()
+    w.close()
+    valid = (d1 > 0) & (d2 > 0)
+    z = (d1.astype(float) + d2) / 2000.0
+    diff = (d1.astype(float) - d2) / 1000.0
+    near = valid & (np.abs(z - 1.5) < 0.2)
+    far = valid & (np.abs(z - 4.0) < 0.3)
+    sigma_near = diff[near].std() / np.sqrt(2)
+    sigma_far = diff[far].std() / np.sqrt(2)
+    k = 0.08 / (305.0 * 0.05)
+    assert abs(sigma_near - k * 1.5 ** 2) < 0.5 * k * 1.5 ** 2, sigma_near
+    assert sigma_far > 4 * sigma_near  # ~z²
 
 
 def test_frame_codec_round_trip_and_errors():

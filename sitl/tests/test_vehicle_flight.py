@@ -14,15 +14,17 @@ from aerograsp_sitl.world import GRAVITY_MPS2, World
 CTRL_DIV = 2  # controller at 250 Hz on the 500 Hz physics
 
 
-def fly(world, ctrl, sp, duration_s, armed=True, landed=False):
-    """Run the closed loop on truth for duration_s; returns (t, p_ned) samples at 250 Hz."""
+def fly(world, ctrl, sp, duration_s, armed=True, landed=False, noisy_gyro=False):
+    """Run the closed loop on truth for duration_s; returns (t, p_ned) samples at 250 Hz.
+    With noisy_gyro the rate loop flies on the simulated IMU's gyro instead of the true rates."""
     n = int(round(duration_s / world.dt_s))
     cmd = np.zeros(6)
     out = []
     for k in range(n):
         if k % CTRL_DIV == 0:
             t = world.truth()
-            est = ControlState(t.p_ned, t.v_ned, t.q_body_to_ned, t.omega_frd)
+            omega = world.imu()[0] if noisy_gyro else t.omega_frd
+            est = ControlState(t.p_ned, t.v_ned, t.q_body_to_ned, omega)
             cmd = ctrl.update(CTRL_DIV * world.dt_s, est, sp, armed, landed)
             out.append((world.time_s, *t.p_ned))
         world.step(cmd)
@@ -40,11 +42,11 @@ def world():
 def test_takeoff_and_hover_holds_1p5_m_within_2_cm(world):
     ctrl = MulticopterController()
     sp = TrajectorySetpoint(pos_ned=np.array([0.0, 0.0, -1.5]), yaw_rad=0.0)
-    fly(world, ctrl, sp, 6.0)
-    hold = fly(world, ctrl, sp, 10.0)
+    fly(world, ctrl, sp, 6.0, noisy_gyro=True)
+    hold = fly(world, ctrl, sp, 10.0, noisy_gyro=True)
     p = hold[:, 1:]
     sigma = p.std(axis=0)
-    print(f"hover sigma x/y/z = {sigma[0]*100:.3f} / {sigma[1]*100:.3f} / {sigma[2]*100:.3f} cm")
+    print(f"hover sigma (truth, IMU gyro) x/y/z = {sigma[0]*100:.3f} / {sigma[1]*100:.3f} / {sigma[2]*100:.3f} cm")
     assert np.all(sigma < 0.02), sigma
     assert abs(p[:, 2].mean() + 1.5) < 0.03
     assert np.all(np.abs(p[:, :2].mean(axis=0)) < 0.03)
@@ -113,3 +115,29 @@ def test_saturated_allocation_reduces_thrust_not_attitude():
     # roll authority kept: right (motor 1) low, left (motor 2) high, thrust reduced
     assert act[1] - act[0] > 0.9
     assert sum(act) / 6 < 0.95
+
+
+def test_landed_without_takeoff_request_stays_on_the_ground_at_min_thrust(world):
+    ctrl = MulticopterController()
+    here = world.truth().p_ned
+    sp = TrajectorySetpoint(pos_ned=here.copy(), yaw_rad=0.0)  # hold where it stands
+    fly(world, ctrl, sp, 2.0, landed=True)
+    t = world.truth()
+    assert t.on_ground and abs(t.p_ned[2] - here[2]) < 0.005
+    assert np.allclose(ctrl.actuator_sp, ctrl.params["MPC_THR_MIN"], atol=0.02)
+    # a setpoint 1 m up is a take-off request: it climbs although still "landed"
+    fly(world, ctrl, TrajectorySetpoint(pos_ned=here + [0.0, 0.0, -1.0], yaw_rad=0.0), 2.0, landed=True)
+    assert world.truth().p_ned[2] < here[2] - 0.3
+
+
+def test_light_gusts_disturb_the_hover_but_it_holds():
+    w = World({"wind_gust_std_mps": 0.3}, seed=2)
+    ctrl = MulticopterController()
+    sp = TrajectorySetpoint(pos_ned=np.array([0.0, 0.0, -1.5]), yaw_rad=0.0)
+    fly(w, ctrl, sp, 5.0)
+    hold = fly(w, ctrl, sp, 10.0)
+    sigma = hold[:, 1:].std(axis=0)
+    print(f"hover sigma with 0.3 m/s gusts x/y/z = {sigma[0]*100:.2f} / {sigma[1]*100:.2f} / {sigma[2]*100:.2f} cm")
+    assert sigma[0] > 0.002 and sigma[1] > 0.002  # the gusts do push it
+    assert np.all(sigma < 0.10)
+    w.close()

@@ -68,9 +68,15 @@ def test_mass_is_4p08_kg_and_hover_command_holds_the_weight():
     expected_w = math.sqrt(w.total_mass_kg * GRAVITY_MPS2 / (6 * W.ROTOR_THRUST_MAX_N))
     assert abs(w.hover_w - expected_w) < 1e-9
     assert 0.65 < w.hover_w < 0.75  # ~0.71 with quadratic thrust, i.e. 50 % of max thrust
-    # inertia of a 4 kg F550-class hexa with its arm: Ixx, Iyy ~0.05-0.1, Izz ~0.07-0.12 kg m²
+    # the composite inertia (the free joint's rotational block of the mass matrix, about the body
+    # origin) of a 4 kg F550-class hexa with its arm: Ixx, Iyy ~0.04-0.12, Izz ~0.06-0.15 kg m²
     import mujoco
     mujoco.mj_forward(w.model, w.data)
+    M = np.zeros((w.model.nv, w.model.nv))
+    mujoco.mj_fullM(w.model, w.data, M)
+    inertia = np.diag(M[3:6, 3:6])
+    print("composite inertia FLU (kg m²)", inertia)
+    assert 0.04 < inertia[0] < 0.12 and 0.04 < inertia[1] < 0.12 and 0.06 < inertia[2] < 0.15
     w.close()
 
 
@@ -176,7 +182,7 @@ def _cog_x_at(w, shoulder, elbow):
 
 
 def _trajectory(seed):
-    w = World({"vio_reset_prob": 0.0}, seed=seed)
+    w = World({}, seed=seed)
     c = MulticopterController()
     sp = TrajectorySetpoint(pos_ned=np.array([0.3, -0.2, -1.0]), yaw_rad=0.2)
     out = []
@@ -226,6 +232,8 @@ def test_tilt_past_60_degrees_is_a_crash():
 def test_bad_scenario_values_are_named():
     with pytest.raises(WorldError, match="target_pos_m"):
         World({"target_pos_m": ["a"]}, seed=0)
+    with pytest.raises(WorldError, match="'target_pos'"):
+        World({"target_pos": [1.0, 0.0]}, seed=0)  # a typo is named, not ignored
     with pytest.raises(WorldError, match="motor_cmd"):
         w = World({}, seed=0)
         w.step(np.zeros(4))
@@ -239,4 +247,33 @@ def test_target_is_placed_from_the_scenario_and_a_tilted_bottle_stays_taped():
     axis = _R(q)[:, 2]  # bottle axis (body -z is up) in NED
     tilt = math.degrees(math.acos(min(1.0, abs(axis[2]))))
     assert abs(tilt - 45.0) < 2.0
+    w.close()
+
+
+def test_sensor_mount_constants_match_the_model():
+    w = World({}, seed=0)
+    d = w.data
+    R = d.xmat[w._body].reshape(3, 3)
+    cam_flu = R.T @ (d.cam_xpos[w._cam] - d.xpos[w._body])
+    rf_flu = R.T @ (d.site_xpos[w._rf_site] - d.xpos[w._body])
+    assert np.allclose(W.flu_to_frd(cam_flu), W.CAMERA_POS_FRD_M)
+    assert np.allclose(W.flu_to_frd(rf_flu), W.RANGEFINDER_POS_FRD_M)
+    w.close()
+
+
+def test_dropping_from_2_m_is_a_hard_landing_crash_and_a_gentle_one_is_not():
+    w = World({}, seed=0)
+    import mujoco
+    w.data.qpos[2] += 2.0
+    mujoco.mj_forward(w.model, w.data)
+    for _ in range(500):
+        w.step(np.zeros(6))
+    assert w.crashed and "hard landing" in w.crash_reason
+    w.close()
+    w = World({}, seed=0)
+    w.data.qpos[2] += 0.05
+    mujoco.mj_forward(w.model, w.data)
+    for _ in range(500):
+        w.step(np.zeros(6))
+    assert not w.crashed and w.on_ground
     w.close()

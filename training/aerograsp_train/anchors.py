@@ -97,7 +97,7 @@ def kmeans_sizes(wh: np.ndarray, k: int = N_SIZES, seed: int = 0, iters: int = 1
             break
         cent = new
     cent = cent[np.argsort(cent[:, 0] * cent[:, 1])]
-    return [[round(float(w), 2), round(float(h), 2)] for w, h in cent]
+    return [[round(float(max(w, h)), 2), round(float(min(w, h)), 2)] for w, h in cent]  # contract: w >= h
 
 
 def anchors_json(sizes_px, fh: int, fw: int) -> dict:

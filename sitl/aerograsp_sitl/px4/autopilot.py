@@ -297,7 +297,9 @@ class Autopilot:
                 result = cmdr.DENIED
             else:
                 self._ack(msg, c, cmdr.ACCEPTED)
+                pending = self.out  # the ACK leaves before the reboot
                 self.reboot()
+                self.out = pending
                 return
         self._ack(msg, c, result)
 

@@ -280,6 +280,10 @@ class Commander:
                 self.failsafe = None
                 self.failsafe_mode = None
                 self.say(6, "Failsafe cleared: offboard control signal regained")
+            elif self.failsafe == "hold" and not position_ok and self.failsafe_mode != DESCEND:
+                self.failsafe_mode = DESCEND  # nothing to hold a position with
+                self._enter(DESCEND, t_s, est)
+                self.say(4, "Failsafe: no local position, descending")
             elif self.failsafe == "hold" and t_s - self.failsafe_since_s >= self.params.get("COM_FAIL_ACT_T"):
                 act = int(self.params.get("COM_OBL_RC_ACT"))
                 if act == 3:
@@ -363,9 +367,6 @@ class Commander:
         if mode == (AUTO, SUB_TAKEOFF):
             return Setpoint(pos_ned=np.array([a[0], a[1], self.takeoff_ramp_z]), yaw_rad=self.anchor_yaw)
         if mode == (AUTO, SUB_LAND) or (mode == (AUTO, SUB_RTL) and self.rtl_phase == 1):
-            if self.landed:
-                return Setpoint(pos_ned=np.array([a[0], a[1], math.nan]),
-                                vel_ned=np.array([math.nan, math.nan, land_speed]), yaw_rad=self.anchor_yaw)
             return Setpoint(pos_ned=np.array([a[0], a[1], math.nan]),
                             vel_ned=np.array([math.nan, math.nan, land_speed]), yaw_rad=self.anchor_yaw)
         if mode == (AUTO, SUB_RTL):

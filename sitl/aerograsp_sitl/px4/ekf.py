@@ -218,6 +218,13 @@ class Ekf:
             axes.append(2)
         fused = False
         gate = max(self.params.get("EKF2_EVP_GATE"), 1.0)
+        if not reset and 0 in axes:
+            # EKF2 gates the horizontal position as one: either axis failing rejects both
+            ratios = [(sample.p_ned[a] - self.p[a]) ** 2 / (gate * gate * (self.p00[a] + pos_var[a]))
+                      for a in (0, 1) if math.isfinite(sample.p_ned[a])]
+            if ratios and max(ratios) > 1.0:
+                self.pos_test_ratio = max(ratios)
+                axes = [a for a in axes if a == 2]
         for axis in axes:
             z = sample.p_ned[axis]
             if not math.isfinite(z):
