@@ -1,1 +1,11 @@
-//! driver placeholder
+//! Async shells over the sans-IO codecs: they own a port (anything `AsyncRead + AsyncWrite`,
+//! a real serial port in production, a pty in tests), move bytes between it and a decoder, and
+//! add what needs a clock: per-request timeouts, retries, staleness.
+
+mod gy53_reader;
+mod lx_bus;
+mod serial;
+
+pub use gy53_reader::{Gy53Config, Gy53Error, Gy53Reader, Gy53Stats};
+pub use lx_bus::{BusConfig, BusError, BusStats, Echo, LxBus};
+pub use serial::{open_gy53_port, open_lx_port, OpenError, GY53_BAUD, LX_BAUD};
