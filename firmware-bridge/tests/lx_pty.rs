@@ -87,7 +87,7 @@ async fn garbage_before_a_reply_is_resynced_within_the_try() {
     let emu = ServoBusEmu::start(arm_servos(), true);
     let mut bus = bus(&emu, RELAXED);
     // A false header whose length swallows the real reply's start, then line noise.
-    emu.push_fault(Fault::GarbageBeforeNextReply(vec![
+    emu.push_fault(Fault::GarbageFirst(vec![
         0x55, 0x55, 0x02, 0x05, 0x00, 0x13,
     ]));
     assert_eq!(bus.read_position(2).await.unwrap(), 250);
@@ -108,7 +108,7 @@ async fn garbage_before_a_reply_is_resynced_within_the_try() {
 async fn a_corrupted_reply_is_dropped_and_the_retry_succeeds() {
     let emu = ServoBusEmu::start(arm_servos(), true);
     let mut bus = bus(&emu, RELAXED);
-    emu.push_fault(Fault::CorruptNextReply);
+    emu.push_fault(Fault::FlipChecksum);
     assert_eq!(bus.read_vin(1).await.unwrap(), 7400);
     let s = bus.stats();
     assert_eq!(s.decoder.errors, 1, "{s:?}");
@@ -129,7 +129,7 @@ async fn a_dropped_reply_is_retried() {
             ..RELAXED
         },
     );
-    emu.push_fault(Fault::DropNextReply);
+    emu.push_fault(Fault::Silence);
     assert_eq!(bus.read_position(1).await.unwrap(), 500);
     assert_eq!(bus.stats().retries, 1);
 }

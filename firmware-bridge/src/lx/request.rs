@@ -165,51 +165,36 @@ impl Request {
     /// Checks every argument against the table's ranges.
     pub fn validate(&self) -> Result<(), CommandError> {
         let cmd = self.cmd();
+        let range = |what, value, range| Err(CommandError::out_of_range(what, value, range));
         match *self {
-            Request::MoveTimeWrite { time_ms, .. } | Request::MoveTimeWaitWrite { time_ms, .. } => {
-                if time_ms > MOVE_TIME_MAX_MS {
-                    return Err(CommandError::out_of_range(
-                        "move time",
-                        format!("{time_ms} ms"),
-                        "0..=30000 ms",
-                    ));
-                }
+            Request::MoveTimeWrite { time_ms, .. } | Request::MoveTimeWaitWrite { time_ms, .. }
+                if time_ms > MOVE_TIME_MAX_MS =>
+            {
+                range("move time", format!("{time_ms} ms"), "0..=30000 ms")
             }
-            Request::IdWrite { new_id } => {
-                if new_id > MAX_SERVO_ID {
-                    return Err(CommandError::out_of_range(
-                        "new servo id",
-                        new_id.to_string(),
-                        "0..=253",
-                    ));
-                }
+            Request::IdWrite { new_id } if new_id > MAX_SERVO_ID => {
+                range("new servo id", new_id.to_string(), "0..=253")
             }
-            Request::AngleOffsetAdjust { offset_units } => {
-                if !(-OFFSET_MAX_UNITS..=OFFSET_MAX_UNITS).contains(&offset_units) {
-                    return Err(CommandError::out_of_range(
-                        "angle offset",
-                        format!("{offset_units} units"),
-                        "-125..=125 units",
-                    ));
-                }
+            Request::AngleOffsetAdjust { offset_units }
+                if !(-OFFSET_MAX_UNITS..=OFFSET_MAX_UNITS).contains(&offset_units) =>
+            {
+                range(
+                    "angle offset",
+                    format!("{offset_units} units"),
+                    "-125..=125 units",
+                )
             }
-            Request::AngleLimitWrite { min, max } => {
-                if min >= max {
-                    return Err(CommandError::MinNotBelowMax {
-                        cmd,
-                        min: min.units(),
-                        max: max.units(),
-                    });
-                }
+            Request::AngleLimitWrite { min, max } if min >= max => {
+                Err(CommandError::MinNotBelowMax {
+                    cmd,
+                    min: min.units(),
+                    max: max.units(),
+                })
             }
             Request::VinLimitWrite { min_mv, max_mv } => {
                 for v in [min_mv, max_mv] {
                     if !(VIN_LIMIT_MIN_MV..=VIN_LIMIT_MAX_MV).contains(&v) {
-                        return Err(CommandError::out_of_range(
-                            "voltage limit",
-                            format!("{v} mV"),
-                            "4500..=12000 mV",
-                        ));
+                        return range("voltage limit", format!("{v} mV"), "4500..=12000 mV");
                     }
                 }
                 if min_mv >= max_mv {
@@ -219,39 +204,23 @@ impl Request {
                         max: max_mv,
                     });
                 }
+                Ok(())
             }
-            Request::TempMaxLimitWrite { temp_c } => {
-                if !(TEMP_LIMIT_MIN_C..=TEMP_LIMIT_MAX_C).contains(&temp_c) {
-                    return Err(CommandError::out_of_range(
-                        "temperature limit",
-                        format!("{temp_c} °C"),
-                        "50..=100 °C",
-                    ));
-                }
+            Request::TempMaxLimitWrite { temp_c }
+                if !(TEMP_LIMIT_MIN_C..=TEMP_LIMIT_MAX_C).contains(&temp_c) =>
+            {
+                range("temperature limit", format!("{temp_c} °C"), "50..=100 °C")
             }
             Request::MotorModeWrite {
                 mode: MotorMode::Motor { speed },
-            } => {
-                if !(-MOTOR_SPEED_MAX..=MOTOR_SPEED_MAX).contains(&speed) {
-                    return Err(CommandError::out_of_range(
-                        "motor speed",
-                        speed.to_string(),
-                        "-1000..=1000",
-                    ));
-                }
+            } if !(-MOTOR_SPEED_MAX..=MOTOR_SPEED_MAX).contains(&speed) => {
+                range("motor speed", speed.to_string(), "-1000..=1000")
             }
-            Request::LedErrorWrite { faults } => {
-                if faults.bits() > FaultMask::ALL.bits() {
-                    return Err(CommandError::out_of_range(
-                        "LED fault mask",
-                        faults.bits().to_string(),
-                        "0..=7",
-                    ));
-                }
+            Request::LedErrorWrite { faults } if faults.bits() > FaultMask::ALL.bits() => {
+                range("LED fault mask", faults.bits().to_string(), "0..=7")
             }
-            _ => {}
+            _ => Ok(()),
         }
-        Ok(())
     }
 
     fn params(&self) -> ([u8; 4], usize) {

@@ -116,11 +116,11 @@ impl Drop for Stopper {
 #[derive(Debug, Clone)]
 pub enum Fault {
     /// Flip the low bit of the reply's checksum.
-    CorruptNextReply,
+    FlipChecksum,
     /// Send these bytes just before the next reply.
-    GarbageBeforeNextReply(Vec<u8>),
+    GarbageFirst(Vec<u8>),
     /// Say nothing to the next request that wants a reply.
-    DropNextReply,
+    Silence,
 }
 
 #[derive(Debug, Clone)]
@@ -291,15 +291,15 @@ fn lx_handle(state: &Mutex<BusState>, frame: &[u8]) -> Option<Vec<u8>> {
     }
     let mut reply = reply?;
     match st.faults.pop_front() {
-        Some(Fault::CorruptNextReply) => {
+        Some(Fault::FlipChecksum) => {
             let last = reply.len() - 1;
             reply[last] ^= 0x01;
         }
-        Some(Fault::GarbageBeforeNextReply(mut g)) => {
+        Some(Fault::GarbageFirst(mut g)) => {
             g.extend_from_slice(&reply);
             reply = g;
         }
-        Some(Fault::DropNextReply) => return None,
+        Some(Fault::Silence) => return None,
         None => {}
     }
     Some(reply)
