@@ -7,7 +7,7 @@ mod common;
 use std::time::Duration;
 
 use common::{Fault, Servo, ServoBusEmu};
-use firmware_bridge::driver::{open_lx_port, BusConfig, BusError, Echo, LxBus};
+use firmware_bridge::driver::{open_lx_port, BusConfig, BusError, Echo, LxBus, TimeoutError};
 use firmware_bridge::lx::{Position, Request};
 
 /// Generous per-try timeout for tests that must succeed on a loaded machine; the timeout test
@@ -67,11 +67,11 @@ async fn missing_servo_times_out_with_the_clear_error() {
     let err = bus.read_position(9).await.unwrap_err();
     assert!(matches!(
         err,
-        BusError::NoReply {
+        BusError::Timeout(TimeoutError::NoReply {
             id: 9,
             tries: 3,
             ..
-        }
+        })
     ));
     assert_eq!(
         err.to_string(),
@@ -205,4 +205,20 @@ async fn expecting_an_echo_on_a_silent_wire_is_a_clear_error() {
             .starts_with("servo 1: no echo of LOAD_OR_UNLOAD_WRITE after 2 tries (timeout 10 ms)"),
         "{err}"
     );
+}
+
+#[tokio::test]
+async fn a_stray_reply_from_another_servo_is_not_taken() {
+    let emu = ServoBusEmu::start(arm_servos(), true);
+    let mut bus = bus(&emu, RELAXED);
+    // A well-formed POS_READ reply from servo 3 (say, late from an earlier timed-out request)
+    // arrives between our echo and servo 2's reply.
+    emu.push_fault(Fault::GarbageFirst(common::lx_frame(
+        3,
+        28,
+        &777i16.to_le_bytes(),
+    )));
+    assert_eq!(bus.read_position(2).await.unwrap(), 250);
+    let s = bus.stats();
+    assert_eq!((s.stale_frames, s.retries, s.decoder.errors), (1, 0, 0));
 }

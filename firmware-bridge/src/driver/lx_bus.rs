@@ -7,47 +7,14 @@
 //! setting: [`Echo::Expect`] waits for it (and so proves every write reached the wire),
 //! [`Echo::Ignore`] does not wait but still drops it when it shows up.
 
-use std::time::Duration;
-
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::time::{timeout_at, Instant};
 
+pub use crate::lx::{BusConfig, Echo};
 use crate::lx::{
     Cmd, CommandError, DecodeError, Decoded, Decoder, DecoderStats, Frame, Position, Reply,
-    ReplyError, Request, BROADCAST_ID, MAX_SERVO_ID,
+    ReplyError, Request, Step, TimeoutError, Transaction, MAX_SERVO_ID,
 };
-
-/// Whether the bus repeats our own transmission back to us.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Echo {
-    /// Every request's echo must come back before its reply (or, for a write, before it counts
-    /// as sent).
-    #[default]
-    Expect,
-    /// Do not wait for an echo; drop it if one arrives.
-    Ignore,
-}
-
-/// Timing of one bus. The servo's turnaround time is unconfirmed; libraries use 10–30 ms with up
-/// to 3 tries (`devices.md` §1 "Reply timing"), so tune these on hardware.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct BusConfig {
-    /// How long one try waits for its echo and reply.
-    pub timeout: Duration,
-    /// Tries per request, at least 1.
-    pub tries: u32,
-    pub echo: Echo,
-}
-
-impl Default for BusConfig {
-    fn default() -> Self {
-        BusConfig {
-            timeout: Duration::from_millis(10),
-            tries: 3,
-            echo: Echo::Expect,
-        }
-    }
-}
 
 /// Why a bus operation failed.
 #[derive(Debug, thiserror::Error)]
@@ -56,22 +23,9 @@ pub enum BusError {
     Io(#[from] std::io::Error),
     #[error("servo bus: the port closed (end of file)")]
     Closed,
-    #[error("servo {id}: no reply to {cmd} after {tries} tries (timeout {timeout_ms} ms)")]
-    NoReply {
-        id: u8,
-        cmd: Cmd,
-        tries: u32,
-        timeout_ms: u64,
-    },
-    #[error(
-        "servo {id}: no echo of {cmd} after {tries} tries (timeout {timeout_ms} ms); is the bus connected, and does this adapter echo (set echo to ignore if not)?"
-    )]
-    NoEcho {
-        id: u8,
-        cmd: Cmd,
-        tries: u32,
-        timeout_ms: u64,
-    },
+    /// No reply (or no echo) on any try; see [`TimeoutError`].
+    #[error(transparent)]
+    Timeout(#[from] TimeoutError),
     #[error("servo {id}: {source}")]
     Command {
         id: u8,
@@ -188,7 +142,7 @@ impl<P: AsyncRead + AsyncWrite + Unpin> LxBus<P> {
         for id in ids {
             match self.query(id, Request::IdRead).await {
                 Ok(_) => found.push(id),
-                Err(BusError::NoReply { .. }) => {}
+                Err(BusError::Timeout(TimeoutError::NoReply { .. })) => {}
                 Err(e) => return Err(e),
             }
         }
@@ -235,75 +189,43 @@ impl<P: AsyncRead + AsyncWrite + Unpin> LxBus<P> {
     /// Sends any request; returns the reply for reads addressed to one servo (and ID_READ to
     /// broadcast), `None` for writes.
     pub async fn request(&mut self, id: u8, req: Request) -> Result<Option<Reply>, BusError> {
-        let frame = req
-            .encode(id)
+        let mut t = Transaction::new(id, req, self.cfg)
             .map_err(|source| BusError::Command { id, source })?;
-        let cmd = req.cmd();
-        let bytes = frame.encode();
-        // No servo answers a broadcast except ID_READ ([LXPDF] Table 4 note).
-        let wants_reply = cmd.is_read() && (id != BROADCAST_ID || cmd == Cmd::IdRead);
-        let wants_echo = self.cfg.echo == Echo::Expect;
+        let bytes = t.frame().encode();
         self.stats.requests += 1;
-        if !wants_reply && !wants_echo {
-            self.decoder.clear();
-            self.send(&bytes).await?;
-            return Ok(None);
-        }
-        let mut echo_seen = false;
-        for attempt in 0..self.cfg.tries {
-            if attempt > 0 {
-                self.stats.retries += 1;
-            }
+        let result = self.run(&mut t, &bytes).await;
+        let ts = t.stats();
+        self.stats.retries += u64::from(ts.tries - 1);
+        self.stats.echoes += u64::from(ts.echoes);
+        self.stats.stale_frames += u64::from(ts.stale_frames);
+        result
+    }
+
+    async fn run(&mut self, t: &mut Transaction, bytes: &[u8]) -> Result<Option<Reply>, BusError> {
+        loop {
             // Nothing received before our request can answer it.
             self.decoder.clear();
-            self.send(&bytes).await?;
-            echo_seen = !wants_echo;
+            self.send(bytes).await?;
+            if t.is_done_when_sent() {
+                return Ok(None);
+            }
             let deadline = Instant::now() + self.cfg.timeout;
             loop {
                 while let Some(got) = self.next_frame() {
-                    if got == frame {
-                        self.stats.echoes += 1;
-                        echo_seen = true;
-                        if !wants_reply {
-                            return Ok(None);
-                        }
-                    } else if echo_seen
-                        && wants_reply
-                        && got.cmd_byte() == cmd as u8
-                        && (got.id() == id || id == BROADCAST_ID)
-                    {
-                        return Ok(Some(Reply::parse(&got)?));
-                    } else {
-                        self.stats.stale_frames += 1;
+                    if let Step::Done(reply) = t.on_frame(&got)? {
+                        return Ok(reply);
                     }
                 }
                 match timeout_at(deadline, self.port.read(&mut self.buf)).await {
-                    Err(_) => {
-                        self.stats.timeouts += 1;
-                        break;
-                    }
+                    Err(_) => break,
                     Ok(Ok(0)) => return Err(BusError::Closed),
                     Ok(Ok(n)) => self.decoder.push(&self.buf[..n]),
                     Ok(Err(e)) => return Err(BusError::Io(e)),
                 }
             }
+            self.stats.timeouts += 1;
+            t.on_timeout()?;
         }
-        let (tries, timeout_ms) = (self.cfg.tries, self.cfg.timeout.as_millis() as u64);
-        Err(if echo_seen {
-            BusError::NoReply {
-                id,
-                cmd,
-                tries,
-                timeout_ms,
-            }
-        } else {
-            BusError::NoEcho {
-                id,
-                cmd,
-                tries,
-                timeout_ms,
-            }
-        })
     }
 
     async fn send(&mut self, bytes: &[u8]) -> Result<(), BusError> {

@@ -3,7 +3,8 @@
 //!
 //! Layers, bottom up: [`Frame`] and [`checksum`] (untyped), [`Decoder`] (bytes → frames, with
 //! resync), [`Request`] / [`Reply`] (typed, units in names), [`units`] (0..=1000 units ↔
-//! degrees/radians). Nothing here does I/O; `driver::LxBus` is the async shell.
+//! degrees/radians), [`Transaction`] (one exchange on the half-duplex bus: echo, reply, retries).
+//! Nothing here does I/O; `driver::LxBus` is the async shell.
 
 mod cmd;
 mod decode;
@@ -11,6 +12,7 @@ mod fault;
 mod frame;
 mod reply;
 mod request;
+mod transaction;
 pub mod units;
 
 pub use cmd::Cmd;
@@ -22,4 +24,5 @@ pub use frame::{
 };
 pub use reply::{Reply, ReplyError};
 pub use request::{CommandError, MotorMode, Request};
+pub use transaction::{BusConfig, Echo, Step, TimeoutError, Transaction, TransactionStats};
 pub use units::Position;

@@ -164,7 +164,7 @@ fn lx_sum(bytes: &[u8]) -> u8 {
     !bytes.iter().fold(0u8, |a, &b| a.wrapping_add(b))
 }
 
-fn lx_frame(id: u8, cmd: u8, params: &[u8]) -> Vec<u8> {
+pub fn lx_frame(id: u8, cmd: u8, params: &[u8]) -> Vec<u8> {
     let mut f = vec![0x55, 0x55, id, params.len() as u8 + 3, cmd];
     f.extend_from_slice(params);
     f.push(lx_sum(&f[2..]));
