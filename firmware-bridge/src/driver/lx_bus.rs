@@ -3,7 +3,7 @@
 //! with a per-try timeout, and retries; anything else on the wire is counted and dropped.
 //!
 //! The echo: with the 74HC126 or open-drain circuits the host's RX hears its own TX
-//! (`devices.md` §1, [MH], [AB]). Whether a given adapter echoes is not always known, so it is a
+//! (`devices.md` §1, \[MH\], \[AB\]). Whether a given adapter echoes is not always known, so it is a
 //! setting: [`Echo::Expect`] waits for it (and so proves every write reached the wire),
 //! [`Echo::Ignore`] does not wait but still drops it when it shows up.
 

@@ -1,5 +1,5 @@
 //! Opening the devices' real serial ports with their wire settings: the LX bus at 115200 8N1
-//! ([LXPDF] §2), the GY-53 at 9600 8N1 by default (115200 selectable, [GYPDF]).
+//! (\[LXPDF\] §2), the GY-53 at 9600 8N1 by default (115200 selectable, \[GYPDF\]).
 
 use tokio_serial::{DataBits, FlowControl, Parity, SerialPortBuilderExt, SerialStream, StopBits};
 

@@ -1,4 +1,4 @@
-//! Host → GY-53 commands ([GYPDF]): three bytes `A5 cmd sum`, sum = (0xA5 + cmd) & 0xFF.
+//! Host → GY-53 commands (\[GYPDF\]): three bytes `A5 cmd sum`, sum = (0xA5 + cmd) & 0xFF.
 //! Nothing persists across power-down without [`Command::SaveConfig`].
 
 use super::RangeMode;

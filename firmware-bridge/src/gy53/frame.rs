@@ -1,4 +1,4 @@
-//! GY-53 output frames and their decoder. Per [GYPDF] (`devices.md` §3) every frame is 8 bytes,
+//! GY-53 output frames and their decoder. Per \[GYPDF\] (`devices.md` §3) every frame is 8 bytes,
 //! `5A 5A 15 03 DH DL MODE SUM`: data type 0x15 (distance), 3 data bytes, distance big-endian in
 //! mm, the ranging mode, and SUM = low byte of the plain sum of bytes 0..=6.
 //!
@@ -15,7 +15,7 @@ pub const TYPE_DISTANCE: u8 = 0x15;
 pub const DISTANCE_DATA_LEN: u8 = 3;
 pub const FRAME_LEN: usize = 8;
 
-/// Ranging modes ([GYPDF]; T measured at 115200 baud).
+/// Ranging modes (\[GYPDF\]; T measured at 115200 baud).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum RangeMode {

@@ -1,5 +1,5 @@
 //! The LX command numbers and their frame lengths, from the reference's command table
-//! (`devices.md` §1, [LXPDF] Table 2/4). Errata honoured: ANGLE_OFFSET_READ is 19 (not 9) with
+//! (`devices.md` §1, \[LXPDF\] Table 2/4). Errata honoured: ANGLE_OFFSET_READ is 19 (not 9) with
 //! request Length 3 and reply Length 4.
 
 use std::fmt;

@@ -1,4 +1,4 @@
-//! The LED fault bitmask of LED_ERROR_WRITE/READ ([LXPDF] Table 3): which faults make the LED
+//! The LED fault bitmask of LED_ERROR_WRITE/READ (\[LXPDF\] Table 3): which faults make the LED
 //! flash. It configures the alarm; it is not a live fault register.
 
 /// Bit set of servo faults: 1 over-temperature, 2 over-voltage, 4 locked rotor.

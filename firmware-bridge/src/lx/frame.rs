@@ -18,7 +18,7 @@ pub const MAX_LENGTH: u8 = MAX_PARAMS as u8 + 3;
 /// Longest frame on the wire (header + id + length + cmd + 4 params + checksum).
 pub const MAX_FRAME_LEN: usize = MAX_PARAMS + 6;
 
-/// `!(id + length + cmd + params)`, low byte, as [LXPDF] §3 defines it.
+/// `!(id + length + cmd + params)`, low byte, as \[LXPDF\] §3 defines it.
 pub fn checksum(id: u8, length: u8, cmd: u8, params: &[u8]) -> u8 {
     let sum = params.iter().fold(
         u32::from(id) + u32::from(length) + u32::from(cmd),

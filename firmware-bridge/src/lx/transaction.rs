@@ -13,7 +13,7 @@ use std::time::Duration;
 use super::{Cmd, CommandError, Frame, Reply, ReplyError, Request, BROADCAST_ID};
 
 /// Whether the bus repeats our own transmission back to us. With the 74HC126 or open-drain
-/// circuits the host's RX hears its own TX (`devices.md` §1, [MH], [AB]); whether a given USB
+/// circuits the host's RX hears its own TX (`devices.md` §1, \[MH\], \[AB\]); whether a given USB
 /// adapter does is not always known, so it is a setting.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Echo {

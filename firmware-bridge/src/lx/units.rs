@@ -1,6 +1,6 @@
 //! Units of the LX protocol and their conversions: position 0..=1000 units ↔ 0..=240°
 //! (0.24°/unit, 500 = centre), angle offset −125..=125 units ↔ ±30°, move time 0..=30000 ms,
-//! voltages in mV, temperatures in °C ([LXPDF] cmd 1, 17, 22, 24).
+//! voltages in mV, temperatures in °C (\[LXPDF\] cmd 1, 17, 22, 24).
 //!
 //! Commanded positions are range-checked here; positions read back are plain signed units
 //! because POS_READ "may be negative".
