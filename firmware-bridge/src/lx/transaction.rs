@@ -291,4 +291,41 @@ mod tests {
             "servo 3: LOAD_OR_UNLOAD_READ reply load flag is 9, expected 0 or 1"
         );
     }
+
+    #[test]
+    fn bus_transcript_at_every_chunk_size() {
+        // What RX hears on a half-duplex bus for POS_READ to servo 1: a leftover VIN reply, line
+        // noise, our own request, then the reference POS reply (pos −5).
+        let mut rx = vec![0x55, 0x55, 0x01, 0x05, 0x1B, 0xE8, 0x1C, 0xDA, 0x00, 0x55];
+        rx.extend_from_slice(&[0x55, 0x55, 0x01, 0x03, 0x1C, 0xDF]);
+        rx.extend_from_slice(&[0x55, 0x55, 0x01, 0x05, 0x1C, 0xFB, 0xFF, 0xE3]);
+        for chunk in 1..=rx.len() {
+            let mut t = Transaction::new(1, Request::PosRead, BusConfig::default()).unwrap();
+            let mut d = crate::lx::Decoder::new();
+            let mut done = None;
+            let mut errors = 0;
+            for c in rx.chunks(chunk) {
+                d.push(c);
+                loop {
+                    match d.decode() {
+                        Ok(crate::lx::Decoded::Frame(f)) => {
+                            if let Step::Done(r) = t.on_frame(&f).unwrap() {
+                                done = Some(r);
+                            }
+                        }
+                        Ok(crate::lx::Decoded::NeedMore) => break,
+                        Err(_) => errors += 1,
+                    }
+                }
+            }
+            let want = Some(Some(Reply::Pos { pos_units: -5 }));
+            assert_eq!(done, want, "chunk {chunk}");
+            let s = t.stats();
+            assert_eq!(
+                (s.echoes, s.stale_frames, errors),
+                (1, 1, 1),
+                "chunk {chunk}"
+            );
+        }
+    }
 }
