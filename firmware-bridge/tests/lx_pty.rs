@@ -222,3 +222,24 @@ async fn a_stray_reply_from_another_servo_is_not_taken() {
     let s = bus.stats();
     assert_eq!((s.stale_frames, s.retries, s.decoder.errors), (1, 0, 0));
 }
+
+#[tokio::test]
+async fn a_garbled_echo_means_the_reply_is_not_trusted_and_the_request_is_retried() {
+    let emu = ServoBusEmu::start(arm_servos(), true);
+    let mut bus = bus(
+        &emu,
+        BusConfig {
+            timeout: Duration::from_millis(100),
+            ..RELAXED
+        },
+    );
+    emu.push_fault(Fault::CorruptEcho);
+    assert_eq!(bus.read_position(1).await.unwrap(), 500);
+    let s = bus.stats();
+    // First try: the echo failed its checksum, so the reply that followed was dropped as stale.
+    assert_eq!(
+        (s.retries, s.stale_frames, s.decoder.errors),
+        (1, 1, 1),
+        "{s:?}"
+    );
+}

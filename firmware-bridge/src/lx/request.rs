@@ -461,6 +461,21 @@ mod tests {
     }
 
     #[test]
+    fn erratum_the_typo_frame_is_not_offset_read() {
+        // A frame built from the typo (cmd 9, Length 7) is not understood as ANGLE_OFFSET_READ.
+        let typo = Frame::new(1, 9, &[0, 0, 0, 0]).unwrap();
+        assert_eq!(
+            Request::parse(&typo).unwrap_err().to_string(),
+            "command byte 9 is not in the LX command table"
+        );
+        let long = Frame::new(1, 19, &[0, 0, 0, 0]).unwrap();
+        assert_eq!(
+            Request::parse(&long).unwrap_err().to_string(),
+            "servo 1: ANGLE_OFFSET_READ request has 4 parameter bytes, expected 0"
+        );
+    }
+
+    #[test]
     fn erratum_offset_write_has_no_parameter() {
         // [MK] sends cmd 18 with a parameter; the protocol says 17 carries it and 18 has none.
         let f = bytes(Request::AngleOffsetWrite, 1);

@@ -121,6 +121,9 @@ pub enum Fault {
     GarbageFirst(Vec<u8>),
     /// Say nothing to the next request that wants a reply.
     Silence,
+    /// Flip a bit in the echo of the next bytes received (a bus collision), while the servo
+    /// still hears the request right and answers it.
+    CorruptEcho,
 }
 
 #[derive(Debug, Clone)]
@@ -219,7 +222,14 @@ fn lx_loop(pty: &Pty, state: &Mutex<BusState>, stop: &AtomicBool, echo: bool) {
             continue;
         }
         if echo {
-            write_fd(fd, &buf[..n]);
+            let mut e = buf[..n].to_vec();
+            let mut st = state.lock().unwrap();
+            if matches!(st.faults.front(), Some(Fault::CorruptEcho)) {
+                st.faults.pop_front();
+                e[n - 1] ^= 0x04;
+            }
+            drop(st);
+            write_fd(fd, &e);
         }
         rx.extend_from_slice(&buf[..n]);
         // Hand-rolled frame hunt: header, length 3..=7, checksum.
@@ -300,6 +310,7 @@ fn lx_handle(state: &Mutex<BusState>, frame: &[u8]) -> Option<Vec<u8>> {
             reply = g;
         }
         Some(Fault::Silence) => return None,
+        Some(f @ Fault::CorruptEcho) => st.faults.push_front(f),
         None => {}
     }
     Some(reply)
