@@ -272,7 +272,8 @@ class DaemonProcess:
 
     def mission(self, kind: str, on_event=None, timeout_s: float = 120.0) -> tuple[int | None, list[dict]]:
         """`aerograsp mission start --kind KIND --watch`; (exit code or None on timeout, events)."""
-        cmd = [str(self.binary), "mission", "start", "--kind", kind, "--watch", "--socket", str(self.socket_path)]
+        cmd = [str(self.binary), "mission", "start", "--kind", kind, "--watch", "--socket", str(self.socket_path),
+               "--json"]
         events = []
         with open(self.log_dir / "mission.log", "w") as log:
             proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True)

@@ -177,14 +177,23 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
         with harness.DaemonProcess(logs, link_port, vio_port, binary=binary, overrides=overrides) as daemon:
             kill_after = scenario.faults.get("kill_daemon_after_hover_s")
 
+            timers = []
+
             def on_event(ev):
-                if kill_after is not None and ev.get("event") == "phase" and ev.get("phase") == "hover":
+                if kill_after is not None and ev.get("event") == "phase" and ev.get("phase") == "hover" and not timers:
                     def _kill():
                         killed["wall"] = time.time()
                         daemon.kill()
-                    threading.Timer(kill_after, _kill).start()
+                    timer = threading.Timer(kill_after, _kill)
+                    timer.daemon = True
+                    timers.append(timer)
+                    timer.start()
 
-            rc, events = daemon.mission(scenario.mission["kind"], on_event, scenario.mission["timeout_s"])
+            try:
+                rc, events = daemon.mission(scenario.mission["kind"], on_event, scenario.mission["timeout_s"])
+            finally:
+                for timer in timers:
+                    timer.cancel()
             if daemon.proc.poll() is None:
                 try:
                     ev_delay = find_key(daemon.status(), "lag_ms")

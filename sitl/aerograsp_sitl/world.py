@@ -48,8 +48,8 @@ Scenario keys (all optional): ``start_pos_ned_m`` [x, y] (on the ground), ``star
 ``bottle_tilt_deg`` (tilted about the cube's x axis and held by a tape weld), ``camera_pitch_deg``
 (down, default 20), ``camera_width``/``camera_height`` (424×240), ``camera_shadows`` (False:
 shadows double a software-rendered frame's cost), ``wind_gust_std_mps`` (0) and
-``wind_gust_tau_s`` (2 s): Gauss–Markov gusts on the mean wind, ``depth_noise`` (True: D435-like stereo depth
-error, sigma = 0.0052 z² m at 424×240, ~2 cm at 2 m), ``wind_ned_mps``,
+``wind_gust_tau_s`` (2 s): Gauss–Markov gusts on the mean wind, ``depth_noise`` (True:
+D435-like stereo depth error, sigma = 0.0052 z² m at 424×240, ~2 cm at 2 m), ``wind_ned_mps``,
 ``motor_tau_s``, ``rotor_thrust_max_n``, ``downwash`` (bool), ``ground_effect`` (bool),
 ``imu_gyro_noise_rad_s``, ``imu_accel_noise_mps2``, ``imu_gyro_bias_rad_s`` [3],
 ``range_noise_m``, ``range_latency_s``, ``crash_tilt_deg`` (60), ``crash_impact_mps`` (2.5).

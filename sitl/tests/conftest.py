@@ -91,8 +91,6 @@ def vio(target, peer):
 @pytest.fixture
 def restore(peer):
     """Disarm (forced) and put the mode and changed parameters back after a test."""
-    from aerograsp_sitl.px4 import params as P
-
     changed: dict[str, tuple[float, int]] = {}
 
     def remember(name: str):

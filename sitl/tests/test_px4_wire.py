@@ -206,6 +206,15 @@ def test_set_mode_message_carries_packed_custom_mode(peer, restore):
     assert last_heartbeat(peer).custom_mode == 0x03040000
 
 
+def test_command_int_takes_the_same_path(peer, restore):
+    """COMMAND_INT is handled as COMMAND_LONG is (ACKed with the same rules)."""
+    t0 = peer.mark()
+    peer.send(peer.mav.command_int_encode(1, 1, 0, CMD_MODE, 0, 0, 1, 4, 3, 0, 0, 0, 0))
+    ack = peer.wait("COMMAND_ACK", lambda m: m.command == CMD_MODE, 2.0, since=t0)
+    assert ack is not None and ack.result == ACCEPTED
+    assert last_heartbeat(peer).custom_mode == 0x03040000
+
+
 def test_mode_change_allowed_disarmed_but_arming_needs_offboard_signal(peer, vio, restore):
     """§6.4: OFFBOARD without a stream is ACCEPTED while disarmed; arming is then refused."""
     assert wait_position(peer) is not None

@@ -46,7 +46,8 @@ def test_takeoff_and_hover_holds_1p5_m_within_2_cm(world):
     hold = fly(world, ctrl, sp, 10.0, noisy_gyro=True)
     p = hold[:, 1:]
     sigma = p.std(axis=0)
-    print(f"hover sigma (truth, IMU gyro) x/y/z = {sigma[0]*100:.3f} / {sigma[1]*100:.3f} / {sigma[2]*100:.3f} cm")
+    cm = sigma * 100
+    print(f"hover sigma (truth, IMU gyro) x/y/z = {cm[0]:.3f} / {cm[1]:.3f} / {cm[2]:.3f} cm")
     assert np.all(sigma < 0.02), sigma
     assert abs(p[:, 2].mean() + 1.5) < 0.03
     assert np.all(np.abs(p[:, :2].mean(axis=0)) < 0.03)
@@ -137,7 +138,8 @@ def test_light_gusts_disturb_the_hover_but_it_holds():
     fly(w, ctrl, sp, 5.0)
     hold = fly(w, ctrl, sp, 10.0)
     sigma = hold[:, 1:].std(axis=0)
-    print(f"hover sigma with 0.3 m/s gusts x/y/z = {sigma[0]*100:.2f} / {sigma[1]*100:.2f} / {sigma[2]*100:.2f} cm")
+    cm = sigma * 100
+    print(f"hover sigma with 0.3 m/s gusts x/y/z = {cm[0]:.2f} / {cm[1]:.2f} / {cm[2]:.2f} cm")
     assert sigma[0] > 0.002 and sigma[1] > 0.002  # the gusts do push it
     assert np.all(sigma < 0.10)
     w.close()

@@ -277,3 +277,36 @@ def test_dropping_from_2_m_is_a_hard_landing_crash_and_a_gentle_one_is_not():
         w.step(np.zeros(6))
     assert not w.crashed and w.on_ground
     w.close()
+
+
+def test_motor_order_and_spin_are_px4_hexa_x():
+    """PX4 6001_hexa_x: motor 1 mid-right CW, 2 mid-left CCW, 3 front-left CW, 4 rear-right CCW,
+    5 front-right CCW, 6 rear-left CW (vehicle.md §1.7)."""
+    import mujoco
+
+    def kick(motor):
+        w = World({"ground_effect": False}, seed=0)
+        w.data.qpos[2] = 10.0
+        mujoco.mj_forward(w.model, w.data)
+        u = np.full(6, w.hover_w)
+        w.motor_w[:] = w.hover_w
+        u[motor] += 0.1
+        for _ in range(50):
+            w.step(u)
+        om = w.truth().omega_frd
+        w.close()
+        return om
+
+    expect = {  # (sign of roll rate, sign of pitch rate, sign of yaw rate) in FRD
+        0: (-1, 0, -1),  # right side up -> rolls left; CW rotor -> body yaws CCW (negative)
+        1: (+1, 0, +1),
+        2: (+1, +1, -1),  # front-left up -> roll right, pitch up (nose up is +pitch in FRD)
+        3: (-1, -1, +1),
+        4: (-1, +1, +1),
+        5: (+1, -1, -1),
+    }
+    for motor, signs in expect.items():
+        om = kick(motor)
+        for axis, sgn in enumerate(signs):
+            if sgn:
+                assert np.sign(om[axis]) == sgn, (motor + 1, axis, om)

@@ -9,7 +9,6 @@ commands from PX4's own sysid/compid dropped, no ACK on a wrong target); `on_imu
 from __future__ import annotations
 
 import math
-import struct
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
