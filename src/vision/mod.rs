@@ -1,1 +1,24 @@
-//! Detection (vision author fills this).
+//! Vision: frame sources, the oriented-box detector (tract), decoding, IoU and NMS, and target
+//! localization from depth (DESIGN.md: "frame stream ──► detect ──► localize").
+//!
+//! Pure parts (`obb`, `iou`, `nms`, `decode`, `localize`, the frame parser in `frame`) are plain
+//! functions tested without sockets or models; `detector` owns tract and runs on its own thread
+//! (`DetectorWorker`), never on the async reactor.
+
+pub mod bench;
+pub mod cli;
+pub mod decode;
+pub mod detector;
+pub mod error;
+pub mod frame;
+pub mod iou;
+pub mod localize;
+pub mod nms;
+pub mod obb;
+#[cfg(feature = "realsense")]
+pub mod realsense;
+
+pub use decode::{Anchors, DecodeConfig, Detection};
+pub use error::VisionError;
+pub use iou::IouKind;
+pub use obb::Obb;

@@ -1,0 +1,414 @@
+//! Decoding the detector's `preds` tensor into scored oriented boxes (docs/CONTRACTS.md,
+//! "Detector model"), and the anchor table from `anchors.json` that goes with the model.
+//!
+//! Layout: `preds` is NCHW `1×486×Fh×Fw`; channel `c = k·6 + f` for anchor `k = s·9 + a` (size `s`,
+//! angle `a`) and field `f` = (v_x, v_y, v_w, v_h, v_θ, conf_logit). A flat anchor id is
+//! `k·Fh·Fw + i·Fw + j` (channel-major, the order the confidence plane is stored in); ties in
+//! score are broken by the lower id, as in the Python reference, so both pick the same top-N.
+//!
+//! Order of work, for speed: only the confidence plane is read for all 29,484 anchors; the best
+//! `top_n` logits (sigmoid is monotonic) are then thresholded, decoded and handed to NMS. Boxes are
+//! normalized (w = long side, θ in [0, π)) and not clipped to the image: clipping an oriented box
+//! changes its shape, and a bottle cut by the border still has its true centre outside.
+
+use std::cmp::Ordering;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use super::error::VisionError;
+use super::iou::IouKind;
+use super::nms::nms_into;
+use super::obb::{wrap_pi, Obb};
+
+pub const SIZES: usize = 9;
+pub const ANGLES: usize = 9;
+pub const ANCHORS_PER_CELL: usize = SIZES * ANGLES;
+pub const FIELDS: usize = 6;
+pub const PREDS_CHANNELS: usize = ANCHORS_PER_CELL * FIELDS;
+
+/// One scored box. `anchor` is the flat anchor id it came from (see the module doc).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Detection {
+    pub obb: Obb,
+    pub score: f64,
+    pub anchor: usize,
+}
+
+/// Post-processing knobs (CLI flags / detector config).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DecodeConfig {
+    /// Minimum sigmoid(conf_logit) to keep a box, applied after the top-N cut.
+    pub score_threshold: f64,
+    /// How many best-scoring anchors are decoded at all (SqueezeDet's TOP_N_DETECTION = 64).
+    pub top_n: usize,
+    /// NMS drops a box that overlaps a kept one by more than this (SqueezeDet's NMS_THRESH = 0.4).
+    pub nms_iou: f64,
+    pub iou: IouKind,
+}
+
+impl Default for DecodeConfig {
+    fn default() -> Self {
+        Self {
+            score_threshold: 0.5,
+            top_n: 64,
+            nms_iou: 0.4,
+            iou: IouKind::Exact,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AnchorsFile {
+    sizes_px: Vec<[f64; 2]>,
+    angles_rad: Vec<f64>,
+    input: [usize; 2],
+    grid: [usize; 2],
+    mean: [f32; 3],
+    std: [f32; 3],
+}
+
+/// The anchor table and input normalization that belong to one model file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Anchors {
+    /// (w, h) in pixels of the network input, w ≥ h.
+    pub sizes_px: [(f64, f64); SIZES],
+    pub angles_rad: [f64; ANGLES],
+    /// Network input (height, width), e.g. (240, 424).
+    pub input_hw: (usize, usize),
+    /// Output grid (Fh, Fw), e.g. (14, 26).
+    pub grid_hw: (usize, usize),
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    /// Where it was read from, for error messages.
+    pub path: PathBuf,
+}
+
+impl Anchors {
+    pub fn load(path: &Path) -> Result<Self, VisionError> {
+        let err = |message: String| VisionError::Anchors {
+            path: path.to_path_buf(),
+            message,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
+        Self::parse(&text, path)
+    }
+
+    pub fn parse(text: &str, path: &Path) -> Result<Self, VisionError> {
+        let err = |message: String| VisionError::Anchors {
+            path: path.to_path_buf(),
+            message,
+        };
+        let f: AnchorsFile =
+            serde_json::from_str(text).map_err(|e| err(format!("invalid json: {e}")))?;
+        if f.sizes_px.len() != SIZES {
+            return Err(err(format!(
+                "sizes_px has {} entries, the contract wants {SIZES}",
+                f.sizes_px.len()
+            )));
+        }
+        if f.angles_rad.len() != ANGLES {
+            return Err(err(format!(
+                "angles_rad has {} entries, the contract wants {ANGLES}",
+                f.angles_rad.len()
+            )));
+        }
+        let mut sizes_px = [(0.0, 0.0); SIZES];
+        for (n, [w, h]) in f.sizes_px.iter().copied().enumerate() {
+            if !(w.is_finite() && h.is_finite() && h > 0.0 && w >= h) {
+                return Err(err(format!(
+                    "sizes_px[{n}] = [{w}, {h}]: want finite w ≥ h > 0"
+                )));
+            }
+            sizes_px[n] = (w, h);
+        }
+        let mut angles_rad = [0.0; ANGLES];
+        for (n, a) in f.angles_rad.iter().copied().enumerate() {
+            if !a.is_finite() {
+                return Err(err(format!("angles_rad[{n}] = {a} is not finite")));
+            }
+            angles_rad[n] = a;
+        }
+        if f.input.contains(&0) || f.grid.contains(&0) {
+            return Err(err(format!(
+                "input {:?} and grid {:?} must be positive",
+                f.input, f.grid
+            )));
+        }
+        if let Some(n) = f.std.iter().position(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err(err(format!("std[{n}] = {} must be positive", f.std[n])));
+        }
+        if let Some(n) = f.mean.iter().position(|m| !m.is_finite()) {
+            return Err(err(format!("mean[{n}] is not finite")));
+        }
+        Ok(Self {
+            sizes_px,
+            angles_rad,
+            input_hw: (f.input[0], f.input[1]),
+            grid_hw: (f.grid[0], f.grid[1]),
+            mean: f.mean,
+            std: f.std,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// The `preds` shape this table expects: [1, 486, Fh, Fw].
+    pub fn preds_shape(&self) -> [usize; 4] {
+        [1, PREDS_CHANNELS, self.grid_hw.0, self.grid_hw.1]
+    }
+
+    pub fn anchor_count(&self) -> usize {
+        ANCHORS_PER_CELL * self.grid_hw.0 * self.grid_hw.1
+    }
+}
+
+/// SqueezeDet's safe_exp: exp(x) up to 1, then linear (e·x) so a wild delta cannot overflow.
+pub fn safe_exp(x: f64) -> f64 {
+    if x <= 1.0 {
+        x.exp()
+    } else {
+        std::f64::consts::E * x
+    }
+}
+
+pub fn sigmoid(x: f64) -> f64 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Decodes `preds` frame after frame, reusing its buffers (no allocation once warm).
+#[derive(Debug)]
+pub struct Decoder {
+    anchors: Anchors,
+    candidates: Vec<(f32, usize)>,
+    boxes: Vec<Detection>,
+    kept: Vec<Detection>,
+}
+
+fn by_score_then_id(a: &(f32, usize), b: &(f32, usize)) -> Ordering {
+    b.0.partial_cmp(&a.0)
+        .unwrap_or(Ordering::Equal)
+        .then(a.1.cmp(&b.1))
+}
+
+impl Decoder {
+    pub fn new(anchors: Anchors) -> Self {
+        let n = anchors.anchor_count();
+        Self {
+            anchors,
+            candidates: Vec::with_capacity(n),
+            boxes: Vec::new(),
+            kept: Vec::new(),
+        }
+    }
+
+    pub fn anchors(&self) -> &Anchors {
+        &self.anchors
+    }
+
+    /// The box anchor `id` predicts from its six fields (no score threshold, no NMS).
+    pub fn decode_anchor(&self, preds: &[f32], id: usize) -> Obb {
+        let (fh, fw) = self.anchors.grid_hw;
+        let (ih, iw) = self.anchors.input_hw;
+        let hw = fh * fw;
+        let (k, cell) = (id / hw, id % hw);
+        let (i, j) = (cell / fw, cell % fw);
+        let (s, a) = (k / ANGLES, k % ANGLES);
+        let v = |f: usize| preds[(k * FIELDS + f) * hw + cell] as f64;
+        let cx_a = (j as f64 + 0.5) * iw as f64 / fw as f64;
+        let cy_a = (i as f64 + 0.5) * ih as f64 / fh as f64;
+        let (w_a, h_a) = self.anchors.sizes_px[s];
+        let theta_a = self.anchors.angles_rad[a];
+        Obb {
+            cx: cx_a + v(0) * w_a,
+            cy: cy_a + v(1) * h_a,
+            w: w_a * safe_exp(v(2)),
+            h: h_a * safe_exp(v(3)),
+            theta_rad: wrap_pi(theta_a + v(4)),
+        }
+        .normalized()
+    }
+
+    /// Top-N by score, threshold, decode, NMS. `preds` is the flat NCHW tensor.
+    pub fn decode(
+        &mut self,
+        preds: &[f32],
+        cfg: &DecodeConfig,
+    ) -> Result<&[Detection], VisionError> {
+        let (fh, fw) = self.anchors.grid_hw;
+        let hw = fh * fw;
+        let want = PREDS_CHANNELS * hw;
+        if preds.len() != want {
+            return Err(VisionError::Preds(format!(
+                "{} values, want {want} (1×{PREDS_CHANNELS}×{fh}×{fw})",
+                preds.len()
+            )));
+        }
+        self.candidates.clear();
+        for k in 0..ANCHORS_PER_CELL {
+            let plane = &preds[(k * FIELDS + FIELDS - 1) * hw..][..hw];
+            for (cell, &logit) in plane.iter().enumerate() {
+                if !logit.is_nan() {
+                    self.candidates.push((logit, k * hw + cell));
+                }
+            }
+        }
+        let top_n = cfg.top_n.min(self.candidates.len());
+        if top_n == 0 {
+            self.kept.clear();
+            return Ok(&self.kept);
+        }
+        if self.candidates.len() > top_n {
+            self.candidates
+                .select_nth_unstable_by(top_n - 1, by_score_then_id);
+            self.candidates.truncate(top_n);
+        }
+        self.candidates.sort_unstable_by(by_score_then_id);
+        self.boxes.clear();
+        for &(logit, id) in &self.candidates {
+            let score = sigmoid(logit as f64);
+            if score < cfg.score_threshold {
+                break;
+            }
+            let obb = self.decode_anchor(preds, id);
+            if obb.is_finite() {
+                self.boxes.push(Detection {
+                    obb,
+                    score,
+                    anchor: id,
+                });
+            }
+        }
+        nms_into(&self.boxes, cfg.nms_iou, cfg.iou, &mut self.kept);
+        Ok(&self.kept)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::f64::consts::PI;
+
+    pub(crate) fn test_anchors() -> Anchors {
+        let sizes: Vec<[f64; 2]> = (0..9)
+            .map(|s| [20.0 + 10.0 * s as f64, 8.0 + 2.0 * s as f64])
+            .collect();
+        let angles: Vec<f64> = (0..9).map(|a| a as f64 * PI / 9.0).collect();
+        let text = serde_json::json!({
+            "sizes_px": sizes, "angles_rad": angles, "input": [240, 424], "grid": [14, 26],
+            "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]
+        })
+        .to_string();
+        Anchors::parse(&text, Path::new("test-anchors.json")).unwrap()
+    }
+
+    fn index(k: usize, f: usize, i: usize, j: usize) -> usize {
+        ((k * FIELDS + f) * 14 + i) * 26 + j
+    }
+
+    fn quiet_preds() -> Vec<f32> {
+        let mut p = vec![0.0f32; PREDS_CHANNELS * 14 * 26];
+        for k in 0..81 {
+            for c in 0..14 * 26 {
+                p[(k * FIELDS + 5) * 14 * 26 + c] = -10.0;
+            }
+        }
+        p
+    }
+
+    #[test]
+    fn one_hot_anchor_decodes_to_the_expected_box() {
+        let mut d = Decoder::new(test_anchors());
+        let mut p = quiet_preds();
+        // Anchor size 2 (40×12), angle 3 (60°), cell row 5 col 7.
+        let (k, i, j) = (2 * 9 + 3, 5, 7);
+        for (f, v) in [
+            (0, 0.25f32),
+            (1, -0.5),
+            (2, 0.5),
+            (3, 2.0),
+            (4, 0.1),
+            (5, 3.0),
+        ] {
+            p[index(k, f, i, j)] = v;
+        }
+        let dets = d.decode(&p, &DecodeConfig::default()).unwrap().to_vec();
+        assert_eq!(dets.len(), 1);
+        let b = dets[0].obb;
+        let cx_a = 7.5 * 424.0 / 26.0;
+        let cy_a = 5.5 * 240.0 / 14.0;
+        assert!((b.cx - (cx_a + 0.25 * 40.0)).abs() < 1e-9);
+        assert!((b.cy - (cy_a - 0.5 * 12.0)).abs() < 1e-9);
+        // v_h = 2 is past safe_exp's knee (linear there): h = 12·2e ≈ 65.2 stays below w = 40·√e ≈ 65.9.
+        assert!((b.w - 40.0 * 0.5f64.exp()).abs() < 1e-6, "{}", b.w);
+        assert!(
+            (b.h - 12.0 * 2.0 * std::f64::consts::E).abs() < 1e-6,
+            "{}",
+            b.h
+        );
+        assert!((b.theta_rad - (PI / 3.0 + 0.1)).abs() < 1e-6);
+        assert!((dets[0].score - sigmoid(3.0)).abs() < 1e-9);
+        assert_eq!(dets[0].anchor, k * 14 * 26 + i * 26 + j);
+    }
+
+    #[test]
+    fn theta_wraps_and_short_long_swap() {
+        let mut d = Decoder::new(test_anchors());
+        let mut p = quiet_preds();
+        // Angle anchor 8 (160°) + 0.5 rad wraps past π; v_h large makes h the long side.
+        let (k, i, j) = (8, 0, 0);
+        p[index(k, 4, i, j)] = 0.5;
+        p[index(k, 3, i, j)] = 1.0; // h = 8·e = 21.7 > w = 20
+        p[index(k, 5, i, j)] = 5.0;
+        let b = d.decode(&p, &DecodeConfig::default()).unwrap()[0].obb;
+        assert!((b.w - 8.0 * std::f64::consts::E).abs() < 1e-6 && (b.h - 20.0).abs() < 1e-9);
+        let raw = (160f64.to_radians() + 0.5).rem_euclid(PI);
+        assert!(
+            (b.theta_rad - (raw + PI / 2.0).rem_euclid(PI)).abs() < 1e-6,
+            "{}",
+            b.theta_rad
+        );
+    }
+
+    #[test]
+    fn top_n_threshold_and_shape_errors() {
+        let mut d = Decoder::new(test_anchors());
+        let mut p = quiet_preds();
+        // Far-apart boxes in different cells, scores descending.
+        for (n, j) in [0usize, 5, 10, 15, 20].iter().enumerate() {
+            p[index(0, 5, 3, *j)] = 4.0 - n as f32;
+        }
+        let cfg = DecodeConfig {
+            top_n: 3,
+            ..DecodeConfig::default()
+        };
+        let dets = d.decode(&p, &cfg).unwrap();
+        assert_eq!(dets.len(), 3);
+        assert!(dets.windows(2).all(|w| w[0].score > w[1].score));
+        let cfg = DecodeConfig {
+            score_threshold: sigmoid(1.5),
+            ..DecodeConfig::default()
+        };
+        assert_eq!(d.decode(&p, &cfg).unwrap().len(), 3); // logits 4, 3, 2
+        let e = d.decode(&p[..100], &cfg).unwrap_err().to_string();
+        assert!(e.contains("100 values") && e.contains("1×486×14×26"), "{e}");
+        // NaN logits are skipped, not sorted into the top.
+        p[index(1, 5, 0, 0)] = f32::NAN;
+        assert_eq!(d.decode(&p, &cfg).unwrap().len(), 3);
+    }
+
+    #[test]
+    fn anchors_file_errors_name_the_field() {
+        let bad = r#"{"sizes_px": [[1,2]], "angles_rad": [], "input": [240,424], "grid": [14,26], "mean": [0,0,0], "std": [1,1,1]}"#;
+        let e = Anchors::parse(bad, Path::new("a.json"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("a.json") && e.contains("sizes_px has 1"), "{e}");
+        let e = Anchors::parse("{", Path::new("a.json"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("invalid json"), "{e}");
+        assert_eq!(safe_exp(2.0), 2.0 * std::f64::consts::E);
+        assert_eq!(safe_exp(0.0), 1.0);
+    }
+}
