@@ -1,0 +1,97 @@
+"""Independent reference decode + NMS of docs/CONTRACTS.md "Detector model" (numpy + shapely).
+
+Written from the contract by the vision author, separately from both the Rust decoder and the
+training author's `training/aerograsp_train/decode.py`; the cross-check compares the Rust
+pipeline with each. Same post-processing as the Rust side: top-N by score (ties: lower anchor id
+first, id = k*Fh*Fw + i*Fw + j), keep score >= threshold, normalize (w = long side, θ in [0, π)),
+greedy NMS (only kept boxes suppress) with the exact polygon IoU (shapely) or the paper's IoU*.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from shapely.geometry import Polygon
+
+
+def safe_exp(x: np.ndarray) -> np.ndarray:
+    return np.where(x <= 1.0, np.exp(np.minimum(x, 1.0)), math.e * x)
+
+
+def corners(b) -> list[tuple[float, float]]:
+    cx, cy, w, h, t = b
+    c, s = math.cos(t), math.sin(t)
+    u, v = (c * w / 2, s * w / 2), (-s * h / 2, c * h / 2)
+    return [(cx + sx * u[0] + sy * v[0], cy + sx * u[1] + sy * v[1]) for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
+
+
+def iou_exact(a, b) -> float:
+    if a[2] * a[3] <= 0 or b[2] * b[3] <= 0:
+        return 0.0
+    pa, pb = Polygon(corners(a)), Polygon(corners(b))
+    inter = pa.intersection(pb).area
+    union = pa.area + pb.area - inter
+    return 0.0 if union <= 0 else inter / union
+
+
+def iou_approx(a, b) -> float:
+    ix = max(0.0, min(a[0] + a[2] / 2, b[0] + b[2] / 2) - max(a[0] - a[2] / 2, b[0] - b[2] / 2))
+    iy = max(0.0, min(a[1] + a[3] / 2, b[1] + b[3] / 2) - max(a[1] - a[3] / 2, b[1] - b[3] / 2))
+    inter = ix * iy
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    d = abs(a[4] - b[4]) % math.pi
+    d = min(d, math.pi - d)
+    return (0.0 if union <= 0 else inter / union) * (1 - d / math.pi)
+
+
+def normalize(b):
+    cx, cy, w, h, t = b
+    if h > w:
+        w, h, t = h, w, t + math.pi / 2
+    t = t % math.pi
+    return [cx, cy, w, h, 0.0 if t >= math.pi else t]
+
+
+def decode(preds, anchors: dict, threshold=0.5, top_n=64, nms_iou=0.4, iou="exact"):
+    """preds (1, 486, Fh, Fw) -> list of (box [cx, cy, w, h, theta], score, anchor id), best first."""
+    fh, fw = anchors["grid"]
+    ih, iw = anchors["input"]
+    p = np.asarray(preds, dtype=np.float64).reshape(81, 6, fh * fw)
+    logits = p[:, 5, :].reshape(-1)
+    ids = np.arange(logits.size)
+    ok = ~np.isnan(logits)
+    ids, lg = ids[ok], logits[ok]
+    order = np.lexsort((ids, -lg))[:top_n]
+    out = []
+    for n in order:
+        aid, logit = int(ids[n]), float(lg[n])
+        score = 1 / (1 + math.exp(-logit))
+        if score < threshold:
+            break
+        k, cell = divmod(aid, fh * fw)
+        i, j = divmod(cell, fw)
+        s, a = divmod(k, 9)
+        v = p[k, :, cell]
+        wa, ha = anchors["sizes_px"][s]
+        box = [
+            (j + 0.5) * iw / fw + v[0] * wa,
+            (i + 0.5) * ih / fh + v[1] * ha,
+            wa * float(safe_exp(v[2])),
+            ha * float(safe_exp(v[3])),
+            (anchors["angles_rad"][a] + v[4]) % math.pi,
+        ]
+        out.append((normalize(box), score, aid))
+    f = iou_exact if iou == "exact" else iou_approx
+    kept = []
+    for cand in out:
+        if all(f(k[0], cand[0]) <= nms_iou for k in kept):
+            kept.append(cand)
+    return kept
+
+
+def preprocess(rgb: np.ndarray, anchors: dict) -> np.ndarray:
+    """H×W×3 uint8 RGB -> 1×3×H×W float32, (p/255 − mean)/std."""
+    x = rgb.astype(np.float32) / 255.0
+    x = (x - np.asarray(anchors["mean"], np.float32)) / np.asarray(anchors["std"], np.float32)
+    return np.ascontiguousarray(x.transpose(2, 0, 1)[None], dtype=np.float32)
