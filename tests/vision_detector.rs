@@ -116,6 +116,21 @@ fn wrong_output_shape_is_refused_naming_file_and_shapes() {
 }
 
 #[test]
+fn wrong_declared_input_is_refused_naming_file_and_shapes() {
+    let cfg = DetectorConfig {
+        model: Some(fixture("stub_wrong_input.onnx")),
+        anchors: Some(fixture("anchors.json")),
+        ..DetectorConfig::default()
+    };
+    let e = Detector::load(&cfg).err().expect("must fail").to_string();
+    assert!(
+        e.contains("stub_wrong_input.onnx") && e.contains("input has shape 1×3×320×320"),
+        "{e}"
+    );
+    assert!(e.contains("1×3×240×424"), "{e}");
+}
+
+#[test]
 fn missing_model_and_anchors_say_where_they_looked() {
     let dir = tempfile::tempdir().unwrap();
     let missing = dir.path().join("nope.onnx");

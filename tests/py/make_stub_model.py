@@ -7,8 +7,8 @@ The graph is a stride-16 conv stack with few channels (far below 1 MB), so its o
 the image and the tract/onnxruntime cross-check means something. The biases push most confidence
 logits below zero so that only a handful of anchors score high, as in a trained detector.
 
-Also writes `stub_wrong_output.onnx` (output 1x480x14x26) for the shape-mismatch test, and the
-anchors.json fixture. Run with the training venv (it has `onnx`):
+Also writes `stub_wrong_output.onnx` (output 1x480x14x26) and `stub_wrong_input.onnx` (declared
+input 1x3x320x320) for the shape-mismatch tests, and the anchors.json fixture. Run with the training venv (it has `onnx`):
 
     training/.venv/bin/python tests/py/make_stub_model.py tests/fixtures/vision
 """
@@ -51,7 +51,7 @@ def conv(name, x, w, b, stride, pads, out):
     ], [numpy_helper.from_array(w, f"{name}_w"), numpy_helper.from_array(b, f"{name}_b")]
 
 
-def build(out_channels: int, seed: int) -> onnx.ModelProto:
+def build(out_channels: int, seed: int, in_hw=(H, W), out_hw=(FH, FW)) -> onnx.ModelProto:
     rng = np.random.default_rng(seed)
     nodes, inits = [], []
 
@@ -84,8 +84,8 @@ def build(out_channels: int, seed: int) -> onnx.ModelProto:
     graph = helper.make_graph(
         nodes,
         "rotation_squeezedet_stand_in",
-        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, H, W])],
-        [helper.make_tensor_value_info("preds", TensorProto.FLOAT, [1, out_channels, FH, FW])],
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, *in_hw])],
+        [helper.make_tensor_value_info("preds", TensorProto.FLOAT, [1, out_channels, *out_hw])],
         inits,
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
@@ -100,6 +100,8 @@ def main() -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     onnx.save(build(ANCHORS * FIELDS, seed=7), out_dir / "stub_detector.onnx")
     onnx.save(build(480, seed=8), out_dir / "stub_wrong_output.onnx")
+    # Declares a 320x320 input (as a square-trained export would): refused before any inference.
+    onnx.save(build(ANCHORS * FIELDS, seed=9, in_hw=(320, 320), out_hw=(19, 20)), out_dir / "stub_wrong_input.onnx")
     anchors = {
         "sizes_px": SIZES_PX,
         "angles_rad": [a * math.pi / 9 for a in range(9)],
