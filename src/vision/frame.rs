@@ -368,6 +368,11 @@ impl ReplaySource {
         self.files.len()
     }
 
+    /// The frame files, in play order.
+    pub fn paths(&self) -> &[PathBuf] {
+        &self.files
+    }
+
     pub fn is_empty(&self) -> bool {
         self.files.is_empty()
     }

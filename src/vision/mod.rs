@@ -3,7 +3,8 @@
 //!
 //! Pure parts (`obb`, `iou`, `nms`, `decode`, `localize`, the frame parser in `frame`) are plain
 //! functions tested without sockets or models; `detector` owns tract and runs on its own thread
-//! (`DetectorWorker`), never on the async reactor.
+//! (`DetectorWorker`), never on the async reactor; `pipeline` is the async task that feeds it
+//! frames and publishes the newest located detections on a watch channel.
 
 pub mod bench;
 pub mod cli;
@@ -15,6 +16,7 @@ pub mod iou;
 pub mod localize;
 pub mod nms;
 pub mod obb;
+pub mod pipeline;
 #[cfg(feature = "realsense")]
 pub mod realsense;
 

@@ -1,0 +1,181 @@
+//! The vision task for the daemon: frames from a source (the SITL TCP stream or a replay folder)
+//! into the `DetectorWorker` thread, and the newest result out on a `watch` channel.
+//!
+//! The detector is the slow stage, so the task keeps it fed with the newest frame and drops frames
+//! that arrive while it is busy (counted), like a camera driver; results are never queued behind
+//! stale frames. A broken TCP stream is reconnected after `reconnect` (the frame format cannot
+//! resync inside a stream, reference: `frame`). The task stops when `shutdown` turns true, leaving
+//! nothing behind (the worker thread finishes its frame and exits).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use tokio::sync::{mpsc, watch};
+
+use super::detector::{DetectReply, DetectorConfig, DetectorWorker, LocatedDetection, Timings};
+use super::error::VisionError;
+use super::frame::{read_frame_file, Frame, FrameError, FrameStream, ReplaySource};
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum FrameSourceConfig {
+    /// `host:port` of an AGF1 frame server (SITL: 127.0.0.1:5600).
+    Tcp(String),
+    /// A folder of `*.agf` frame files, played once at `period` per frame.
+    Replay { dir: PathBuf, period: Duration },
+}
+
+/// The newest detection result.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct VisionOutput {
+    pub seq: u64,
+    pub stamp_us: u64,
+    /// Best score first; each with its target position when depth allowed.
+    pub detections: Vec<LocatedDetection>,
+    pub timings: Timings,
+    pub stats: VisionStats,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct VisionStats {
+    pub frames_in: u64,
+    pub frames_dropped_busy: u64,
+    pub frames_done: u64,
+    pub frame_errors: u64,
+    pub source_errors: u64,
+}
+
+/// Runs until `shutdown` is true (or a replay ends and its last frame is done).
+pub async fn run(
+    source: FrameSourceConfig,
+    cfg: DetectorConfig,
+    out: watch::Sender<Option<VisionOutput>>,
+    mut shutdown: watch::Receiver<bool>,
+    reconnect: Duration,
+) -> Result<VisionStats, VisionError> {
+    let (worker, mut replies) = tokio::task::spawn_blocking(move || DetectorWorker::spawn(cfg, 1))
+        .await
+        .map_err(|e| VisionError::Worker(format!("model loading task failed: {e}")))??;
+    let (frame_tx, mut frame_rx) = mpsc::channel::<Result<Frame, FrameError>>(2);
+    let reader = tokio::spawn(read_frames(source, frame_tx, shutdown.clone(), reconnect));
+    let mut stats = VisionStats::default();
+    let mut in_flight = 0u32;
+    let mut source_done = false;
+    loop {
+        if source_done && in_flight == 0 {
+            break;
+        }
+        tokio::select! {
+            _ = shutdown.changed() => {
+                if *shutdown.borrow() {
+                    break;
+                }
+            }
+            f = frame_rx.recv(), if !source_done => match f {
+                Some(Ok(frame)) => {
+                    stats.frames_in += 1;
+                    match worker.try_submit(frame) {
+                        Ok(()) => in_flight += 1,
+                        Err(_) => stats.frames_dropped_busy += 1,
+                    }
+                }
+                Some(Err(e)) => {
+                    stats.source_errors += 1;
+                    tracing::warn!("vision: {e}");
+                }
+                None => source_done = true,
+            },
+            r = replies.recv() => match r {
+                Some(reply) => {
+                    in_flight = in_flight.saturating_sub(1);
+                    publish(reply, &mut stats, &out);
+                }
+                None => return Err(VisionError::Worker("the detector thread stopped".into())),
+            },
+        }
+    }
+    reader.abort();
+    drop(frame_rx);
+    // The worker ends once its queue is closed; its replies are dropped with the receiver.
+    drop(replies);
+    tokio::task::spawn_blocking(move || worker.shutdown())
+        .await
+        .ok();
+    Ok(stats)
+}
+
+fn publish(reply: DetectReply, stats: &mut VisionStats, out: &watch::Sender<Option<VisionOutput>>) {
+    match reply.result {
+        Ok((detections, timings)) => {
+            stats.frames_done += 1;
+            out.send_replace(Some(VisionOutput {
+                seq: reply.seq,
+                stamp_us: reply.stamp_us,
+                detections,
+                timings,
+                stats: *stats,
+            }));
+        }
+        Err(e) => {
+            stats.frame_errors += 1;
+            tracing::warn!("vision: frame {}: {e}", reply.seq);
+        }
+    }
+}
+
+async fn read_frames(
+    source: FrameSourceConfig,
+    tx: mpsc::Sender<Result<Frame, FrameError>>,
+    shutdown: watch::Receiver<bool>,
+    reconnect: Duration,
+) {
+    match source {
+        FrameSourceConfig::Tcp(addr) => {
+            while !*shutdown.borrow() {
+                match FrameStream::connect(&addr).await {
+                    Ok(mut stream) => loop {
+                        match stream.next_frame().await {
+                            Ok(Some(f)) => {
+                                if tx.send(Ok(f)).await.is_err() {
+                                    return;
+                                }
+                            }
+                            Ok(None) => break,
+                            Err(e) => {
+                                if tx.send(Err(e)).await.is_err() {
+                                    return;
+                                }
+                                break;
+                            }
+                        }
+                    },
+                    Err(e) => {
+                        if tx.send(Err(e)).await.is_err() {
+                            return;
+                        }
+                    }
+                }
+                tokio::time::sleep(reconnect).await;
+            }
+        }
+        FrameSourceConfig::Replay { dir, period } => {
+            let replay = match ReplaySource::open(&dir) {
+                Ok(r) => r,
+                Err(e) => {
+                    let _ = tx.send(Err(e)).await;
+                    return;
+                }
+            };
+            for path in replay.paths().to_vec() {
+                let f = tokio::task::spawn_blocking(move || read_frame_file(&path))
+                    .await
+                    .unwrap_or_else(|e| {
+                        Err(FrameError::Io(format!("replay reader task failed: {e}")))
+                    });
+                if tx.send(f).await.is_err() {
+                    return;
+                }
+                tokio::time::sleep(period).await;
+            }
+        }
+    }
+}
