@@ -551,3 +551,34 @@ fn detect_frame(
         .collect();
     Ok((located, timings))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_input_buffer_is_reused_across_frames() {
+        let model =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/vision/stub_detector.onnx");
+        let mut det = Detector::load(&DetectorConfig {
+            model: Some(model),
+            ..DetectorConfig::default()
+        })
+        .unwrap();
+        let rgb = vec![128u8; 424 * 240 * 3];
+        let before = Arc::as_ptr(&det.input);
+        for _ in 0..3 {
+            det.detect(&rgb, 424, 240).unwrap();
+            assert_eq!(
+                Arc::strong_count(&det.input),
+                1,
+                "tract released the input after the run"
+            );
+        }
+        assert_eq!(
+            Arc::as_ptr(&det.input),
+            before,
+            "no new input tensor was allocated"
+        );
+    }
+}
