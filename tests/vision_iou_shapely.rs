@@ -32,6 +32,7 @@ fn exact_iou_matches_shapely() {
     let fx: Fixture = serde_json::from_str(&text).unwrap();
     assert!(fx.pairs.len() > 200);
     let mut worst = (0.0f64, String::new());
+    let (mut approx_err, mut random) = (0.0f64, 0usize);
     for (n, p) in fx.pairs.iter().enumerate() {
         let (a, b) = (obb(p.a), obb(p.b));
         for (got, order) in [
@@ -61,6 +62,15 @@ fn exact_iou_matches_shapely() {
             approx.is_finite() && (0.0..=1.0).contains(&approx),
             "pair {n}: IoU* {approx}"
         );
+        if p.kind == "random" {
+            approx_err += (approx - p.iou).abs();
+            random += 1;
+        }
     }
     eprintln!("worst |rust - shapely| = {:.3e} at {}", worst.0, worst.1);
+    // Not a pass criterion: how far the paper's IoU* is from the polygon IoU on random pairs.
+    eprintln!(
+        "mean |IoU* - IoU| over {random} random pairs = {:.3}",
+        approx_err / random as f64
+    );
 }

@@ -90,8 +90,29 @@ def decode(preds, anchors: dict, threshold=0.5, top_n=64, nms_iou=0.4, iou="exac
     return kept
 
 
+def resize_bilinear(rgb: np.ndarray, dw: int, dh: int) -> np.ndarray:
+    """Pixel-centre bilinear (OpenCV INTER_LINEAR, no antialias), as the Rust preprocessing; float64."""
+    sh, sw = rgb.shape[:2]
+
+    def coords(n_src, n_dst):
+        s = np.maximum((np.arange(n_dst) + 0.5) * (n_src / n_dst) - 0.5, 0.0)
+        i0 = np.minimum(np.floor(s).astype(int), n_src - 1)
+        i1 = np.minimum(i0 + 1, n_src - 1)
+        return i0, i1, s - i0
+
+    x0, x1, wx = coords(sw, dw)
+    y0, y1, wy = coords(sh, dh)
+    src = rgb.astype(np.float64)
+    top = src[y0][:, x0] * (1 - wx)[None, :, None] + src[y0][:, x1] * wx[None, :, None]
+    bot = src[y1][:, x0] * (1 - wx)[None, :, None] + src[y1][:, x1] * wx[None, :, None]
+    return top * (1 - wy)[:, None, None] + bot * wy[:, None, None]
+
+
 def preprocess(rgb: np.ndarray, anchors: dict) -> np.ndarray:
-    """H×W×3 uint8 RGB -> 1×3×H×W float32, (p/255 − mean)/std."""
+    """H×W×3 uint8 RGB -> 1×3×h×w float32, (p/255 − mean)/std, resized to the model input if needed."""
+    ih, iw = anchors["input"]
+    if rgb.shape[:2] != (ih, iw):
+        rgb = resize_bilinear(rgb, iw, ih)
     x = rgb.astype(np.float32) / 255.0
     x = (x - np.asarray(anchors["mean"], np.float32)) / np.asarray(anchors["std"], np.float32)
     return np.ascontiguousarray(x.transpose(2, 0, 1)[None], dtype=np.float32)

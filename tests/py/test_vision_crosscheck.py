@@ -8,7 +8,9 @@ training author's `training/aerograsp_train/decode.py` when it is present. Boxes
 (tests/fixtures/vision/stub_detector.onnx, random weights, the real I/O contract), plus the real
 `models/rotation_squeezedet.onnx` (or $AEROGRASP_MODEL) when it exists.
 
-Only images at the model's size are compared: resizing is implemented differently in Rust and PIL.
+Images of another size with the model's aspect ratio (636x360, 848x480) go through the same
+pixel-centre bilinear resize on both sides (ref_decode.resize_bilinear mirrors the Rust one; PIL's
+resize antialiases, so it is not used), and boxes are compared in the original image's pixels.
 Run: .venv/bin/python -m pytest tests/py/test_vision_crosscheck.py
 """
 
@@ -112,6 +114,11 @@ def run_detect(binary: Path, model: Path, images: list[Path], threshold: float, 
     return json.loads(r.stdout)
 
 
+def scale_boxes(ref, sx: float, sy: float):
+    s = (sx + sy) / 2
+    return [([b[0] * sx, b[1] * sy, b[2] * s, b[3] * s, b[4]], score) for b, score in ref]
+
+
 def assert_same(rust: list[dict], ref: list[tuple[list[float], float]], what: str) -> None:
     assert len(rust) == len(ref), f"{what}: rust {len(rust)} boxes, reference {len(ref)}"
     unmatched = list(range(len(ref)))
@@ -153,6 +160,27 @@ def test_rust_pipeline_matches_onnxruntime_and_reference(binary, tmp_path, name,
                         f"{name}/{p.name} vs training decode.py")
         total += len(res["detections"])
     assert total > 0, f"{name}: no boxes on these scenes, so nothing was compared"
+
+
+def test_resized_images_match_the_reference_resize(binary, tmp_path):
+    model = FIXTURES / "stub_detector.onnx"
+    anchors = json.loads((FIXTURES / "anchors.json").read_text())
+    sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
+    paths, arrays = [], []
+    for seed, (w, h) in enumerate([(636, 360), (848, 480)]):
+        p = tmp_path / f"big{seed}.png"
+        arrays.append(scene(p, 10 + seed, w, h))
+        paths.append(p)
+    report = run_detect(binary, model, paths, 0.5, "exact")
+    total = 0
+    for rgb, res in zip(arrays, report["images"]):
+        assert res["error"] is None and res["resized"]
+        h, w = rgb.shape[:2]
+        preds = sess.run(None, {sess.get_inputs()[0].name: ref_decode.preprocess(rgb, anchors)})[0]
+        ref = [(b, s) for b, s, _ in ref_decode.decode(preds, anchors, threshold=0.5)]
+        assert_same(res["detections"], scale_boxes(ref, w / 424, h / 240), f"{w}x{h}")
+        total += len(ref)
+    assert total > 0
 
 
 def test_cli_errors_name_the_file(binary, tmp_path):
