@@ -192,7 +192,7 @@ fn run_peer(
     let text = String::from_utf8_lossy(&out.stdout);
     let line = text.lines().last().unwrap_or("");
     let v: serde_json::Value = serde_json::from_str(line)
-        .map_err(|e| format!("onnxruntime peer printed {line:?}: {e}"))?;
+        .map_err(|e| format!("onnxruntime peer printed '{line}': {e}"))?;
     let num = |k: &str| {
         v.get(k)
             .and_then(|x| x.as_f64())

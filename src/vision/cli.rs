@@ -171,10 +171,7 @@ fn annotate_path(out: &Path, image: &Path, several: bool) -> PathBuf {
 /// Runs the detector over `args.images`. Errors only if the detector cannot start; per-image
 /// failures are in the report.
 pub fn detect_images(args: &DetectArgs) -> Result<DetectReport, VisionError> {
-    let cfg = config(args).map_err(|m| VisionError::Model {
-        path: args.model.clone().unwrap_or_default(),
-        message: m,
-    })?;
+    let cfg = config(args).map_err(VisionError::Config)?;
     let mut det = Detector::load(&cfg)?;
     let several = args.images.len() > 1;
     if let (Some(out), true) = (&args.annotate, several) {

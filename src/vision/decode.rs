@@ -132,8 +132,8 @@ impl Anchors {
         }
         if f.input.contains(&0) || f.grid.contains(&0) {
             return Err(err(format!(
-                "input {:?} and grid {:?} must be positive",
-                f.input, f.grid
+                "input [{}, {}] and grid [{}, {}] must be positive",
+                f.input[0], f.input[1], f.grid[0], f.grid[1]
             )));
         }
         if let Some(n) = f.std.iter().position(|s| !(s.is_finite() && *s > 0.0)) {

@@ -98,6 +98,11 @@ pub fn resolve_model_path(explicit: Option<&Path>) -> Result<PathBuf, VisionErro
         .ok_or(VisionError::ModelNotFound { looked })
 }
 
+fn datum_name(dt: DatumType) -> String {
+    // DatumType has no Display; its Debug form is the bare type name (F32, I64, ...).
+    format!("{dt:?}").to_lowercase()
+}
+
 fn shape_str(shape: &[usize]) -> String {
     shape
         .iter()
@@ -106,8 +111,8 @@ fn shape_str(shape: &[usize]) -> String {
         .join("×")
 }
 
-/// The loaded model with its buffers. Not `Send`-bound by design: build it on the thread that
-/// runs it (see [`DetectorWorker`]).
+/// The loaded model with its buffers. Build it on the thread that runs it (see
+/// [`DetectorWorker`]): loading is slow and inference blocks.
 pub struct Detector {
     model_path: PathBuf,
     plan: Arc<TypedRunnableModel>,
@@ -182,9 +187,9 @@ impl Detector {
             Some(s) if s == want_out && out_fact.datum_type == f32::datum_type() => {}
             Some(s) => {
                 return Err(model_err(format!(
-                    "output has shape {} ({:?}), but {} and the contract want {} (f32)",
+                    "output has shape {} ({}), but {} and the contract want {} (f32)",
                     shape_str(s),
-                    out_fact.datum_type,
+                    datum_name(out_fact.datum_type),
                     anchors.path.display(),
                     shape_str(&want_out)
                 )))

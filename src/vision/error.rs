@@ -21,6 +21,8 @@ pub enum VisionError {
     },
     #[error("preds tensor: {0}")]
     Preds(String),
+    #[error("{0}")]
+    Config(String),
     #[error("detector worker: {0}")]
     Worker(String),
 }
