@@ -474,6 +474,38 @@ mod tests {
     }
 
     #[test]
+    fn mutated_and_random_bytes_never_panic() {
+        // A small fuzz: every single-byte mutation of a valid stream, and seeded random streams,
+        // must give frames, "need more" or an error; never a panic or a runaway allocation.
+        let good = frame(7, 3, 2).encode().unwrap();
+        for pos in 0..good.len() {
+            for v in [0u8, 0xff, good[pos].wrapping_add(1)] {
+                let mut bytes = good.clone();
+                bytes[pos] = v;
+                let mut dec = FrameDecoder::new();
+                dec.push(&bytes);
+                while let Ok(Some(_)) = dec.next_frame() {}
+            }
+        }
+        let mut s = 0x9e37_79b9_7f4a_7c15u64;
+        for _ in 0..200 {
+            let mut bytes = MAGIC.to_vec();
+            for _ in 0..64 {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                bytes.push(s as u8);
+            }
+            let mut dec = FrameDecoder::new();
+            dec.push(&bytes);
+            let _ = dec.next_frame();
+            assert!(dec
+                .frame_bytes_wanted()
+                .is_none_or(|n| n <= 8 + MAX_HEADER_BYTES + 5 * MAX_PIXELS));
+        }
+    }
+
+    #[test]
     fn float_stamps_from_python_are_accepted() {
         let json = r#"{"seq":3,"stamp_us":1700000000000000.0,"width":1,"height":1,"fx":1,"fy":1,"cx":0,"cy":0,"depth_scale":0.001,"extra":1}"#;
         let h: FrameHeader = serde_json::from_str(json).unwrap();
