@@ -632,8 +632,10 @@ class World:
 
     def intrinsics(self) -> dict:
         w, h = self.cam_width, self.cam_height
+        # librealsense's convention (ppx/ppy): pixel centres sit at whole numbers, so the optical
+        # axis of MuJoCo's symmetric frustum is at (w-1)/2, (h-1)/2 — not w/2, h/2.
         return {"width": w, "height": h, "fx": self.fy_px, "fy": self.fy_px,
-                "cx": w / 2.0, "cy": h / 2.0, "depth_scale": 0.001}
+                "cx": (w - 1) / 2.0, "cy": (h - 1) / 2.0, "depth_scale": 0.001}
 
     def camera_pose_ned(self) -> tuple[np.ndarray, np.ndarray]:
         """(position NED, R_cam_to_ned) with the optical frame x right, y down, z forward."""
