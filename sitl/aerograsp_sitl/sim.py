@@ -166,6 +166,8 @@ class Sim:
             "t": round(t, 4), "wall": round(time.time(), 4),
             "p": [round(float(x), 4) for x in truth.p_ned], "v": [round(float(x), 4) for x in truth.v_ned],
             "est": [round(float(x), 4) for x in self.ap.ekf.p],
+            "est_v": [round(float(x), 4) for x in self.ap.ekf.v],
+            "range_m": None if self.ap.range_m is None else round(float(self.ap.range_m), 4),
             "tilt_deg": round(math.degrees(float(truth.tilt_rad)), 3), "on_ground": bool(truth.on_ground),
             "crashed": bool(truth.crashed), "armed": armed, "mode": [main, sub],
             "failsafe": c.failsafe, "landed": c.landed, "xy_valid": self.ap.ekf.xy_valid(t),
