@@ -1,1 +1,1 @@
-//! VIO delay estimation (link author fills this).
+//! VIO delay estimation.

@@ -5,6 +5,7 @@
 //! daemon, the mission and the control socket build on. Their signatures stay; bodies and private
 //! items are free. Add items as needed.
 
+pub mod bench;
 pub mod command;
 pub mod connection;
 pub mod heartbeat;
@@ -14,13 +15,24 @@ pub mod px4_mode;
 pub mod telemetry;
 pub mod timesync;
 pub mod vision;
-pub mod bench;
 
-use std::time::Duration;
+use std::collections::{HashMap, VecDeque};
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
-use tokio::sync::{broadcast, watch};
+use mavlink::dialects::common::{
+    MavCmd, MavMessage, MavResult, COMMAND_LONG_DATA, HEARTBEAT_DATA, PARAM_REQUEST_READ_DATA,
+    PARAM_SET_DATA,
+};
+use mavlink::MavHeader;
+use tokio::sync::{broadcast, mpsc, watch};
 
 use crate::config::{LinkConfig, OffboardConfig};
+use command::{CommandAttempts, Step};
+use connection::{Conn, Dispatch};
+use heartbeat::HeartbeatMonitor;
+use timesync::OffsetEstimator;
 
 pub use command::CommandError;
 pub use offboard::{Offboard, Setpoint};
@@ -56,19 +68,231 @@ pub struct LinkStats {
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
     #[error("link: cannot open '{address}': {source}")]
-    Open { address: String, source: std::io::Error },
+    Open {
+        address: String,
+        source: std::io::Error,
+    },
     #[error("link: signing key '{path}': {reason}")]
     SigningKey { path: String, reason: String },
     #[error("link: no heartbeat from the autopilot within {0:?}")]
     NoHeartbeat(Duration),
     #[error("link: stopped")]
     Stopped,
+    #[error("link: config: {0}")]
+    BadConfig(String),
+    #[error("link: send failed: {0}")]
+    Send(String),
+}
+
+/// Our clock in ms for `time_boot_ms` fields (the same epoch as [`timesync::mono_ns`]).
+pub fn time_boot_ms() -> u32 {
+    (timesync::mono_ns() / 1_000_000) as u32
+}
+
+/// STATUSTEXTs kept for denial reasons.
+const TEXT_HISTORY: usize = 32;
+/// How long a denial waits for a late STATUSTEXT reason when none came before the ACK.
+const REASON_GRACE: Duration = Duration::from_millis(150);
+
+struct Inner {
+    conn: Arc<Conn>,
+    cfg: LinkConfig,
+    telemetry_tx: watch::Sender<Telemetry>,
+    events_tx: broadcast::Sender<LinkEvent>,
+    timesync_tx: watch::Sender<TimesyncState>,
+    monitor: Mutex<HeartbeatMonitor>,
+    estimator: Mutex<OffsetEstimator>,
+    acks: Mutex<HashMap<u32, mpsc::UnboundedSender<MavResult>>>,
+    param_waiters: Mutex<Vec<(String, mpsc::UnboundedSender<ParamValue>)>>,
+    texts: Mutex<VecDeque<(Instant, u8, String)>>,
+    command_lock: tokio::sync::Mutex<()>,
+    param_lock: tokio::sync::Mutex<()>,
+    offboard: Offboard,
+    local_addr: Option<SocketAddr>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+impl Inner {
+    fn emit(&self, event: LinkEvent) {
+        match &event {
+            LinkEvent::Lost => {
+                tracing::warn!("link: autopilot heartbeat lost");
+                self.telemetry_tx.send_modify(|t| t.connected = false);
+            }
+            LinkEvent::Connected | LinkEvent::Regained => {
+                tracing::info!(
+                    "link: autopilot heartbeat {}",
+                    if event == LinkEvent::Connected {
+                        "seen"
+                    } else {
+                        "regained"
+                    }
+                );
+                self.telemetry_tx.send_modify(|t| t.connected = true);
+            }
+            LinkEvent::StatusText { .. } => {}
+        }
+        let _ = self.events_tx.send(event);
+    }
+
+    fn on_statustext(&self, severity: u8, text: String) {
+        match severity {
+            0..=3 => tracing::error!(severity, "px4: {text}"),
+            4 => tracing::warn!(severity, "px4: {text}"),
+            5 | 6 => tracing::info!(severity, "px4: {text}"),
+            _ => tracing::debug!(severity, "px4: {text}"),
+        }
+        {
+            let mut texts = lock(&self.texts);
+            if texts.len() == TEXT_HISTORY {
+                texts.pop_front();
+            }
+            texts.push_back((Instant::now(), severity, text.clone()));
+        }
+        let _ = self
+            .events_tx
+            .send(LinkEvent::StatusText { severity, text });
+    }
+
+    fn reason_since(&self, since: Instant) -> Option<String> {
+        let texts: Vec<_> = lock(&self.texts).iter().cloned().collect();
+        command::pick_reason(&texts, since)
+    }
+}
+
+impl Dispatch for Inner {
+    fn dispatch(&self, _header: MavHeader, msg: MavMessage) -> Option<MavMessage> {
+        let now = Instant::now();
+        match &msg {
+            MavMessage::HEARTBEAT(_) => {
+                let ev = lock(&self.monitor).on_heartbeat(now);
+                self.telemetry_tx.send_modify(|t| {
+                    telemetry::apply(t, &msg, now);
+                });
+                if let Some(ev) = ev {
+                    self.emit(ev);
+                }
+                return None;
+            }
+            MavMessage::TIMESYNC(ts) => {
+                let our_now = timesync::mono_ns();
+                if let Some(reply) = timesync::answer(ts, our_now, self.conn.target()) {
+                    return Some(MavMessage::TIMESYNC(reply));
+                }
+                let state = {
+                    let mut est = lock(&self.estimator);
+                    est.on_reply(our_now, ts.tc1, ts.ts1);
+                    est.state()
+                };
+                self.timesync_tx.send_if_modified(|s| {
+                    let changed = *s != state;
+                    *s = state;
+                    changed
+                });
+                return None;
+            }
+            MavMessage::COMMAND_ACK(ack) => {
+                if let Some(tx) = lock(&self.acks).get(&(ack.command as u32)) {
+                    let _ = tx.send(ack.result);
+                }
+                return None;
+            }
+            MavMessage::PARAM_VALUE(pv) => {
+                let name = params::decode_name(&pv.param_id[..]);
+                if let Some(value) = ParamValue::from_wire(pv.param_value, pv.param_type) {
+                    for (n, tx) in lock(&self.param_waiters).iter() {
+                        if *n == name {
+                            let _ = tx.send(value);
+                        }
+                    }
+                }
+                return None;
+            }
+            MavMessage::STATUSTEXT(st) => {
+                let text = params::decode_name(&st.text[..]);
+                self.on_statustext(st.severity as u8, text);
+                return None;
+            }
+            _ => {}
+        }
+        self.telemetry_tx
+            .send_if_modified(|t| telemetry::apply(t, &msg, now));
+        None
+    }
+}
+
+async fn run_heartbeat(inner: Arc<Inner>, mut shutdown: watch::Receiver<bool>) {
+    let hz = if inner.cfg.heartbeat_hz > 0.0 {
+        inner.cfg.heartbeat_hz
+    } else {
+        1.0
+    };
+    let period = Duration::from_secs_f64(1.0 / hz);
+    let mut next_beat = Instant::now();
+    let mut ticker = tokio::time::interval(Duration::from_millis(50));
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    loop {
+        tokio::select! {
+            _ = ticker.tick() => {}
+            c = shutdown.changed() => {
+                if c.is_err() || *shutdown.borrow() { return; }
+                continue;
+            }
+        }
+        let now = Instant::now();
+        if now >= next_beat {
+            next_beat = now + period;
+            let hb: HEARTBEAT_DATA = heartbeat::our_heartbeat();
+            if let Err(e) = inner.conn.send(&MavMessage::HEARTBEAT(hb)).await {
+                tracing::debug!("link: heartbeat not sent: {e}");
+            }
+        }
+        let ev = lock(&inner.monitor).poll(now);
+        if let Some(ev) = ev {
+            inner.emit(ev);
+        }
+    }
+}
+
+async fn run_timesync(inner: Arc<Inner>, mut shutdown: watch::Receiver<bool>) {
+    if !(inner.cfg.timesync_hz > 0.0) {
+        return;
+    }
+    let mut ticker = tokio::time::interval(Duration::from_secs_f64(1.0 / inner.cfg.timesync_hz));
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    loop {
+        tokio::select! {
+            _ = ticker.tick() => {}
+            c = shutdown.changed() => {
+                if c.is_err() || *shutdown.borrow() { return; }
+                continue;
+            }
+        }
+        let req = timesync::request(timesync::mono_ns(), inner.conn.target());
+        if let Err(e) = inner.conn.send(&MavMessage::TIMESYNC(req)).await {
+            tracing::debug!("link: timesync request not sent: {e}");
+        }
+    }
+}
+
+/// Removes a waiter from a table when the waiting future ends (also on cancellation).
+struct AckGuard<'a> {
+    inner: &'a Inner,
+    command: u32,
+}
+impl Drop for AckGuard<'_> {
+    fn drop(&mut self) {
+        lock(&self.inner.acks).remove(&self.command);
+    }
 }
 
 /// Cloneable handle to the running link tasks.
 #[derive(Clone)]
 pub struct Link {
-    _private: (),
+    inner: Arc<Inner>,
 }
 
 impl Link {
@@ -80,31 +304,97 @@ impl Link {
         offboard: &OffboardConfig,
         shutdown: watch::Receiver<bool>,
     ) -> Result<Link, LinkError> {
-        let _ = (cfg, offboard, shutdown);
-        todo!("link::Link::start")
+        if cfg.sysid == cfg.autopilot_sysid && cfg.compid == cfg.autopilot_compid {
+            return Err(LinkError::BadConfig(format!(
+                "sysid {} compid {} is the autopilot's own identity; PX4 drops commands from it (use compid 191)",
+                cfg.sysid, cfg.compid
+            )));
+        }
+        let mut opened = connection::open(&cfg.address).await?;
+        if cfg.signing.enabled {
+            connection::enable_signing(&mut opened.conn, &cfg.signing)?;
+        }
+        let conn = Arc::new(Conn::new(
+            opened.conn,
+            (cfg.sysid, cfg.compid),
+            (cfg.autopilot_sysid, cfg.autopilot_compid),
+        ));
+        let (telemetry_tx, telemetry_rx) = watch::channel(Telemetry::default());
+        let (events_tx, _) = broadcast::channel(256);
+        let (timesync_tx, _) = watch::channel(TimesyncState::default());
+        let timeout = Duration::from_secs_f64(cfg.link_timeout_s.max(0.01));
+        let inner = Arc::new(Inner {
+            conn: conn.clone(),
+            cfg: cfg.clone(),
+            telemetry_tx,
+            events_tx,
+            timesync_tx,
+            monitor: Mutex::new(HeartbeatMonitor::new(timeout)),
+            estimator: Mutex::new(OffsetEstimator::new()),
+            acks: Mutex::new(HashMap::new()),
+            param_waiters: Mutex::new(Vec::new()),
+            texts: Mutex::new(VecDeque::new()),
+            command_lock: tokio::sync::Mutex::new(()),
+            param_lock: tokio::sync::Mutex::new(()),
+            offboard: Offboard::new(telemetry_rx, offboard),
+            local_addr: opened.local_addr,
+        });
+        tokio::spawn(connection::run_reader(
+            conn.clone(),
+            inner.clone(),
+            shutdown.clone(),
+        ));
+        tokio::spawn(run_heartbeat(inner.clone(), shutdown.clone()));
+        tokio::spawn(run_timesync(inner.clone(), shutdown.clone()));
+        tokio::spawn(offboard::run_streamer(
+            inner.offboard.shared(),
+            conn,
+            offboard.clone(),
+            shutdown,
+        ));
+        tracing::info!(address = %cfg.address, "link: started");
+        Ok(Link { inner })
     }
 
     /// Waits until the autopilot's heartbeat has been seen.
     pub async fn wait_connected(&self, timeout: Duration) -> Result<(), LinkError> {
-        let _ = timeout;
-        todo!()
+        let mut rx = self.inner.telemetry_tx.subscribe();
+        let r = tokio::time::timeout(timeout, async {
+            rx.wait_for(|t| t.connected).await.is_ok()
+        })
+        .await;
+        match r {
+            Ok(true) => Ok(()),
+            Ok(false) => Err(LinkError::Stopped),
+            Err(_) => Err(LinkError::NoHeartbeat(timeout)),
+        }
     }
 
     /// Latest-value telemetry.
     pub fn telemetry(&self) -> watch::Receiver<Telemetry> {
-        todo!()
+        self.inner.telemetry_tx.subscribe()
     }
 
     pub fn events(&self) -> broadcast::Receiver<LinkEvent> {
-        todo!()
+        self.inner.events_tx.subscribe()
     }
 
     pub fn stats(&self) -> LinkStats {
-        todo!()
+        self.inner.conn.stats.snapshot()
     }
 
     pub fn timesync(&self) -> watch::Receiver<TimesyncState> {
-        todo!()
+        self.inner.timesync_tx.subscribe()
+    }
+
+    /// The bound local address when the link listens on UDP (`udpin:`), e.g. for port 0.
+    pub fn local_addr(&self) -> Option<SocketAddr> {
+        self.inner.local_addr
+    }
+
+    /// Sends any message with our identity (used by the VIO forwarder).
+    pub async fn send_message(&self, msg: &MavMessage) -> Result<(), LinkError> {
+        self.inner.conn.send(msg).await.map_err(LinkError::Send)
     }
 
     /// COMMAND_LONG to the autopilot with ACK wait and retries (confirmation counter bumped on
@@ -114,49 +404,194 @@ impl Link {
         command: mavlink::dialects::common::MavCmd,
         params: [f32; 7],
     ) -> Result<(), CommandError> {
-        let _ = (command, params);
-        todo!()
+        let inner = &*self.inner;
+        let timeout = Duration::from_secs_f64(inner.cfg.command_timeout_s.max(0.01));
+        let mut attempts = CommandAttempts::new(command, inner.cfg.command_attempts, timeout);
+        if !inner.telemetry_tx.borrow().connected {
+            return Err(CommandError::LinkDown {
+                command: attempts.name().to_string(),
+            });
+        }
+        let _serial = inner.command_lock.lock().await;
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        lock(&inner.acks).insert(command as u32, tx);
+        let _guard = AckGuard {
+            inner,
+            command: command as u32,
+        };
+        let first_sent = Instant::now();
+        let mut step = attempts.start();
+        let mut deadline;
+        loop {
+            match step {
+                Step::Done(r) => return r,
+                Step::Send { confirmation } => {
+                    let msg = COMMAND_LONG_DATA {
+                        param1: params[0],
+                        param2: params[1],
+                        param3: params[2],
+                        param4: params[3],
+                        param5: params[4],
+                        param6: params[5],
+                        param7: params[6],
+                        command,
+                        target_system: inner.cfg.autopilot_sysid,
+                        target_component: inner.cfg.autopilot_compid,
+                        confirmation,
+                    };
+                    if let Err(message) = inner.conn.send(&MavMessage::COMMAND_LONG(msg)).await {
+                        return Err(CommandError::Send {
+                            command: attempts.name().to_string(),
+                            message,
+                        });
+                    }
+                    deadline = tokio::time::Instant::now() + timeout;
+                }
+                Step::Wait => deadline = tokio::time::Instant::now() + timeout,
+            }
+            step = match tokio::time::timeout_at(deadline, rx.recv()).await {
+                Err(_) => attempts.on_timeout(),
+                Ok(None) => {
+                    return Err(CommandError::LinkDown {
+                        command: attempts.name().to_string(),
+                    })
+                }
+                Ok(Some(result)) => {
+                    let reason = if CommandAttempts::is_denial(result) {
+                        match inner.reason_since(first_sent) {
+                            Some(r) => Some(r),
+                            None => {
+                                tokio::time::sleep(REASON_GRACE).await;
+                                inner.reason_since(first_sent)
+                            }
+                        }
+                    } else {
+                        None
+                    };
+                    attempts.on_ack(result, reason)
+                }
+            };
+        }
     }
 
     pub async fn arm(&self, force: bool) -> Result<(), CommandError> {
-        let _ = force;
-        todo!()
+        let p2 = if force { command::ARM_FORCE_MAGIC } else { 0.0 };
+        self.command_long(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [1.0, p2, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )
+        .await
     }
 
     pub async fn disarm(&self, force: bool) -> Result<(), CommandError> {
-        let _ = force;
-        todo!()
+        let p2 = if force { command::ARM_FORCE_MAGIC } else { 0.0 };
+        self.command_long(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [0.0, p2, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )
+        .await
     }
 
     /// DO_SET_MODE in PX4's form (param1 base_mode with CUSTOM_MODE_ENABLED, param2 main, param3 sub).
     pub async fn set_mode(&self, mode: Px4Mode) -> Result<(), CommandError> {
-        let _ = mode;
-        todo!()
+        self.command_long(MavCmd::MAV_CMD_DO_SET_MODE, mode.do_set_mode_params())
+            .await
     }
 
     /// NAV_LAND (AUTO.LAND).
     pub async fn land(&self) -> Result<(), CommandError> {
-        todo!()
+        // NaN yaw/lat/lon/alt: "use the current", as PX4 reads them.
+        let nan = f32::NAN;
+        self.command_long(
+            MavCmd::MAV_CMD_NAV_LAND,
+            [0.0, 0.0, 0.0, nan, nan, nan, nan],
+        )
+        .await
     }
 
     /// AUTO.LOITER.
     pub async fn hold(&self) -> Result<(), CommandError> {
-        todo!()
+        self.set_mode(Px4Mode::AutoLoiter).await
+    }
+
+    /// Sends `msg` and waits for a PARAM_VALUE named `name`, retrying on timeout.
+    async fn param_exchange(&self, name: &str, msg: MavMessage) -> Result<ParamValue, ParamError> {
+        let inner = &*self.inner;
+        if !inner.telemetry_tx.borrow().connected {
+            return Err(ParamError::LinkDown {
+                name: name.to_string(),
+            });
+        }
+        let timeout = Duration::from_secs_f64(inner.cfg.param_timeout_s.max(0.01));
+        let attempts = inner.cfg.param_attempts.max(1);
+        let _serial = inner.param_lock.lock().await;
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        lock(&inner.param_waiters).push((name.to_string(), tx));
+        struct Remove<'a>(&'a Inner, String);
+        impl Drop for Remove<'_> {
+            fn drop(&mut self) {
+                lock(&self.0.param_waiters).retain(|(n, _)| *n != self.1);
+            }
+        }
+        let _guard = Remove(inner, name.to_string());
+        for _ in 0..attempts {
+            if inner.conn.send(&msg).await.is_err() {
+                return Err(ParamError::LinkDown {
+                    name: name.to_string(),
+                });
+            }
+            match tokio::time::timeout(timeout, rx.recv()).await {
+                Ok(Some(v)) => return Ok(v),
+                Ok(None) => {
+                    return Err(ParamError::LinkDown {
+                        name: name.to_string(),
+                    })
+                }
+                Err(_) => {}
+            }
+        }
+        Err(ParamError::Timeout {
+            name: name.to_string(),
+            attempts,
+            timeout,
+        })
     }
 
     pub async fn param_get(&self, name: &str) -> Result<ParamValue, ParamError> {
-        let _ = name;
-        todo!()
+        let id = params::encode_name(name)?;
+        let msg = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+            param_index: -1,
+            target_system: self.inner.cfg.autopilot_sysid,
+            target_component: self.inner.cfg.autopilot_compid,
+            param_id: id.into(),
+        });
+        self.param_exchange(name, msg).await
     }
 
     /// Sets and waits for the PARAM_VALUE echo; returns the echoed value.
     pub async fn param_set(&self, name: &str, value: ParamValue) -> Result<ParamValue, ParamError> {
-        let _ = (name, value);
-        todo!()
+        let id = params::encode_name(name)?;
+        let (param_value, param_type) = value.to_wire();
+        let msg = MavMessage::PARAM_SET(PARAM_SET_DATA {
+            param_value,
+            target_system: self.inner.cfg.autopilot_sysid,
+            target_component: self.inner.cfg.autopilot_compid,
+            param_id: id.into(),
+            param_type,
+        });
+        let got = self.param_exchange(name, msg).await?;
+        if !got.matches(value) {
+            return Err(ParamError::Mismatch {
+                name: name.to_string(),
+                wanted: value,
+                got,
+            });
+        }
+        Ok(got)
     }
 
     /// The offboard setpoint streamer.
     pub fn offboard(&self) -> &Offboard {
-        todo!()
+        &self.inner.offboard
     }
 }

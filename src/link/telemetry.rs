@@ -1,7 +1,11 @@
 //! Latest-value telemetry from the autopilot.
+//!
+//! [`apply`] is the sans-IO decoder: one message in, the [`Telemetry`] snapshot updated. The link's
+//! reader calls it and publishes the result on a watch channel.
 
 use std::time::Instant;
 
+use mavlink::dialects::common::{MavLandedState, MavMessage, MavModeFlag};
 use nalgebra::{UnitQuaternion, Vector3};
 
 use super::Px4Mode;
@@ -14,6 +18,18 @@ pub enum LandedState {
     InAir,
     Takeoff,
     Landing,
+}
+
+impl From<MavLandedState> for LandedState {
+    fn from(s: MavLandedState) -> Self {
+        match s {
+            MavLandedState::MAV_LANDED_STATE_ON_GROUND => LandedState::OnGround,
+            MavLandedState::MAV_LANDED_STATE_IN_AIR => LandedState::InAir,
+            MavLandedState::MAV_LANDED_STATE_TAKEOFF => LandedState::Takeoff,
+            MavLandedState::MAV_LANDED_STATE_LANDING => LandedState::Landing,
+            _ => LandedState::Unknown,
+        }
+    }
 }
 
 /// What the autopilot last said. `None` = never received (or invalid, for the position).
@@ -40,4 +56,177 @@ pub struct Telemetry {
     pub estimator_flags: Option<u16>,
     pub battery_voltage_v: Option<f64>,
     pub battery_remaining_pct: Option<i8>,
+}
+
+impl Telemetry {
+    /// Heading (yaw about down, rad) of the latest attitude.
+    pub fn yaw_rad(&self) -> Option<f64> {
+        self.attitude_rpy_rad.map(|rpy| rpy.z)
+    }
+}
+
+fn finite3(x: f32, y: f32, z: f32) -> Option<Vector3<f64>> {
+    (x.is_finite() && y.is_finite() && z.is_finite())
+        .then(|| Vector3::new(x as f64, y as f64, z as f64))
+}
+
+/// Updates `t` from one autopilot message; returns whether anything changed (so the caller only
+/// wakes watchers when it matters). The link state (`connected`) is the heartbeat monitor's job.
+pub fn apply(t: &mut Telemetry, msg: &MavMessage, now: Instant) -> bool {
+    match msg {
+        MavMessage::HEARTBEAT(hb) => {
+            t.last_heartbeat = Some(now);
+            t.armed = hb
+                .base_mode
+                .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+            t.custom_mode = hb.custom_mode;
+            t.mode = hb
+                .base_mode
+                .contains(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+                .then(|| Px4Mode::from_custom_mode(hb.custom_mode));
+            t.system_status = hb.system_status as u8;
+        }
+        MavMessage::EXTENDED_SYS_STATE(s) => t.landed_state = s.landed_state.into(),
+        MavMessage::ATTITUDE(a) => {
+            let Some(rpy) = finite3(a.roll, a.pitch, a.yaw) else {
+                return false;
+            };
+            t.attitude_rpy_rad = Some(rpy);
+            t.q_body_to_ned = Some(UnitQuaternion::from_euler_angles(rpy.x, rpy.y, rpy.z));
+        }
+        MavMessage::ATTITUDE_QUATERNION(a) => {
+            let Some(q) = crate::frames::quat_from_wxyz([a.q1, a.q2, a.q3, a.q4]) else {
+                return false;
+            };
+            let (r, p, y) = q.euler_angles();
+            t.q_body_to_ned = Some(q);
+            t.attitude_rpy_rad = Some(Vector3::new(r, p, y));
+        }
+        MavMessage::LOCAL_POSITION_NED(p) => {
+            t.p_ned_m = finite3(p.x, p.y, p.z);
+            t.v_ned_mps = finite3(p.vx, p.vy, p.vz);
+            t.position_time_boot_ms = Some(p.time_boot_ms);
+            t.position_received_at = Some(now);
+        }
+        MavMessage::DISTANCE_SENSOR(d) => {
+            // cm on the wire; outside [min, max] the reading means "nothing measured".
+            let in_range = d.current_distance >= d.min_distance
+                && (d.max_distance == 0 || d.current_distance <= d.max_distance);
+            t.distance_m = in_range.then(|| d.current_distance as f64 / 100.0);
+        }
+        MavMessage::ESTIMATOR_STATUS(e) => t.estimator_flags = Some(e.flags.bits()),
+        MavMessage::SYS_STATUS(s) => {
+            t.battery_voltage_v = (s.voltage_battery != u16::MAX && s.voltage_battery != 0)
+                .then(|| s.voltage_battery as f64 / 1000.0);
+            t.battery_remaining_pct = (s.battery_remaining >= 0).then_some(s.battery_remaining);
+        }
+        MavMessage::BATTERY_STATUS(b) => {
+            let mv: u32 = b
+                .voltages
+                .iter()
+                .filter(|&&c| c != u16::MAX)
+                .map(|&c| c as u32)
+                .sum();
+            if mv > 0 {
+                t.battery_voltage_v = Some(mv as f64 / 1000.0);
+            }
+            if b.battery_remaining >= 0 {
+                t.battery_remaining_pct = Some(b.battery_remaining);
+            }
+        }
+        _ => return false,
+    }
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::common::*;
+
+    #[test]
+    fn heartbeat_sets_armed_and_mode() {
+        let mut t = Telemetry::default();
+        let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0x0006_0000,
+            mavtype: MavType::MAV_TYPE_HEXAROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                | MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        });
+        assert!(apply(&mut t, &hb, Instant::now()));
+        assert!(t.armed);
+        assert_eq!(t.mode, Some(Px4Mode::Offboard));
+        assert_eq!(t.custom_mode, 393_216);
+        assert_eq!(t.system_status, 4);
+    }
+
+    #[test]
+    fn position_distance_landed() {
+        let mut t = Telemetry::default();
+        let now = Instant::now();
+        apply(
+            &mut t,
+            &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+                time_boot_ms: 77,
+                x: 1.0,
+                y: 2.0,
+                z: -3.0,
+                vx: 0.1,
+                vy: 0.2,
+                vz: f32::NAN,
+            }),
+            now,
+        );
+        assert_eq!(t.p_ned_m, Some(Vector3::new(1.0, 2.0, -3.0)));
+        assert_eq!(t.v_ned_mps, None, "a NaN velocity is not a velocity");
+        assert_eq!(t.position_time_boot_ms, Some(77));
+        apply(
+            &mut t,
+            &MavMessage::DISTANCE_SENSOR(DISTANCE_SENSOR_DATA {
+                min_distance: 10,
+                max_distance: 1200,
+                current_distance: 153,
+                ..Default::default()
+            }),
+            now,
+        );
+        assert_eq!(t.distance_m, Some(1.53));
+        apply(
+            &mut t,
+            &MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+                vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,
+                landed_state: MavLandedState::MAV_LANDED_STATE_IN_AIR,
+            }),
+            now,
+        );
+        assert_eq!(t.landed_state, LandedState::InAir);
+    }
+
+    #[test]
+    fn attitude_quaternion() {
+        let mut t = Telemetry::default();
+        let q = UnitQuaternion::from_euler_angles(0.1, -0.2, 1.0);
+        let w = crate::frames::quat_to_wxyz(&q);
+        apply(
+            &mut t,
+            &MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+                q1: w[0],
+                q2: w[1],
+                q3: w[2],
+                q4: w[3],
+                ..Default::default()
+            }),
+            Instant::now(),
+        );
+        assert!((t.yaw_rad().unwrap() - 1.0).abs() < 1e-5);
+        // A zero quaternion is ignored, not normalised into garbage.
+        assert!(!apply(
+            &mut t,
+            &MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA::default()),
+            Instant::now()
+        ));
+    }
 }

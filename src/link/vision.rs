@@ -1,1 +1,1 @@
-//! (link author fills this)
+//! VIO in, aiding out (filled in below).
