@@ -1,1 +1,685 @@
-//! VIO in, aiding out (filled in below).
+//! VIO in, aiding out: receives the VIO's ODOMETRY on its own MAVLink connection, rotates it into
+//! PX4's frames (through `crate::frames`), attaches covariances and reset counters, stamps it in
+//! the autopilot's clock once timesync has converged, and forwards it to PX4 as ODOMETRY
+//! (estimator_type VIO) or VISION_POSITION_ESTIMATE. It also watches the VIO's rate and age
+//! (EKF2 silently stops fusing at ≤ 5 Hz) and feeds the delay estimator.
+//!
+//! [`VioConverter`] is the sans-IO core; [`spawn`] is the async shell. The forwarding happens in
+//! the receive task itself, so the VIO-in → aiding-out path is one decode, one conversion, one send.
+
+use std::collections::VecDeque;
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::common::{
+    MavEstimatorType, MavFrame, MavMessage, ODOMETRY_DATA, VISION_POSITION_ESTIMATE_DATA,
+};
+use mavlink::AsyncMavConnection;
+use nalgebra::{UnitQuaternion, Vector3};
+use tokio::sync::watch;
+
+use super::{timesync, Link, LinkError};
+use crate::config::{VioConfig, VioInputFrame, VioOutput};
+use crate::estimation::{DelayEstimate, DelayEstimator, DelayEstimatorConfig};
+use crate::frames;
+
+/// What the VIO forwarder reports (for status and the mission's preflight).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct VioStatus {
+    /// Arrival rate over the last 2 s.
+    pub rate_hz: f64,
+    /// Time since the last pose arrived; `None` before the first.
+    pub last_age_s: Option<f64>,
+    /// Samples sent to the autopilot.
+    pub forwarded: u64,
+    /// Resets signalled to PX4 (input reset_counter changes and position jumps).
+    pub resets: u32,
+    pub stale: bool,
+    pub delay: Option<DelayEstimate>,
+    pub delay_problem: Option<String>,
+    /// Samples dropped as unusable (non-finite position or attitude).
+    pub rejected: u64,
+}
+
+pub struct VioHandle {
+    status: watch::Receiver<VioStatus>,
+    local_addr: Option<SocketAddr>,
+}
+
+impl VioHandle {
+    pub fn status(&self) -> watch::Receiver<VioStatus> {
+        self.status.clone()
+    }
+    /// The bound local address when listening on UDP (for `udpin:...:0`).
+    pub fn local_addr(&self) -> Option<SocketAddr> {
+        self.local_addr
+    }
+}
+
+/// Why an input sample was not forwarded.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum VioInputError {
+    #[error("vio: position is not finite ({0:?})")]
+    Position([f32; 3]),
+    #[error("vio: attitude quaternion is zero or not finite ({0:?})")]
+    Attitude([f32; 4]),
+}
+
+/// A VIO sample in PX4's frames.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NedSample {
+    pub p_ned_m: Vector3<f64>,
+    pub q_frd_to_ned: UnitQuaternion<f64>,
+    /// Body FRD velocity (NaN = none).
+    pub v_frd_mps: Vector3<f64>,
+    pub omega_frd_rad_s: Vector3<f64>,
+}
+
+const POS_DIAG: [usize; 3] = [0, 6, 11];
+const ROT_DIAG: [usize; 3] = [15, 18, 20];
+
+fn no_covariance(c: &[f32; 21]) -> bool {
+    c[0].is_nan() || c.iter().all(|&x| x == 0.0)
+}
+
+/// The sans-IO converter: frames, covariance, reset counter, output message.
+#[derive(Debug, Clone)]
+pub struct VioConverter {
+    cfg: VioConfig,
+    last_input_reset: Option<u8>,
+    last_p_ned: Option<Vector3<f64>>,
+    reset_counter: u8,
+    resets: u32,
+}
+
+impl VioConverter {
+    pub fn new(cfg: &VioConfig) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            last_input_reset: None,
+            last_p_ned: None,
+            reset_counter: 0,
+            resets: 0,
+        }
+    }
+
+    pub fn resets(&self) -> u32 {
+        self.resets
+    }
+
+    /// Rotates one input ODOMETRY into NED/FRD.
+    pub fn to_ned(&self, o: &ODOMETRY_DATA) -> Result<NedSample, VioInputError> {
+        let p = Vector3::new(o.x as f64, o.y as f64, o.z as f64);
+        if !p.iter().all(|x| x.is_finite()) {
+            return Err(VioInputError::Position([o.x, o.y, o.z]));
+        }
+        let q_in = frames::quat_from_wxyz(o.q).ok_or(VioInputError::Attitude(o.q))?;
+        let v_in = Vector3::new(o.vx as f64, o.vy as f64, o.vz as f64);
+        let w_in = Vector3::new(o.rollspeed as f64, o.pitchspeed as f64, o.yawspeed as f64);
+        // A world-frame child frame means the twist is in world axes; otherwise body axes.
+        let v_in_world = matches!(
+            o.child_frame_id,
+            MavFrame::MAV_FRAME_LOCAL_ENU
+                | MavFrame::MAV_FRAME_LOCAL_NED
+                | MavFrame::MAV_FRAME_LOCAL_FLU
+                | MavFrame::MAV_FRAME_LOCAL_FRD
+        );
+        let (p_ned_m, q_frd_to_ned, v_body_or_world, omega_frd_rad_s) = match self.cfg.input_frame {
+            VioInputFrame::EnuFlu => {
+                let q = frames::q_flu_to_enu_to_q_frd_to_ned(&q_in);
+                let v = if v_in_world {
+                    frames::enu_to_ned(&v_in)
+                } else {
+                    frames::flu_to_frd(&v_in)
+                };
+                (frames::enu_to_ned(&p), q, v, frames::flu_to_frd(&w_in))
+            }
+            VioInputFrame::NedFrd => (p, q_in, v_in, w_in),
+        };
+        let v_frd_mps = if v_in_world {
+            q_frd_to_ned.inverse() * v_body_or_world
+        } else {
+            v_body_or_world
+        };
+        Ok(NedSample {
+            p_ned_m,
+            q_frd_to_ned,
+            v_frd_mps,
+            omega_frd_rad_s,
+        })
+    }
+
+    /// Pose covariance (upper triangle of 6×6, PX4's layout) for PX4: the input's, with the
+    /// position axes permuted to NED, or the configured variances when the input has none.
+    /// Off-diagonal terms are dropped when converting frames (a swap of axes would move them).
+    fn pose_covariance(&self, input: &[f32; 21]) -> [f32; 21] {
+        let mut out = [0.0f32; 21];
+        if no_covariance(input) {
+            for i in POS_DIAG {
+                out[i] = self.cfg.position_variance_m2 as f32;
+            }
+            for i in ROT_DIAG {
+                out[i] = self.cfg.orientation_variance_rad2 as f32;
+            }
+            return out;
+        }
+        let pos = [input[0], input[6], input[11]];
+        let pos = match self.cfg.input_frame {
+            VioInputFrame::EnuFlu => [pos[1], pos[0], pos[2]],
+            VioInputFrame::NedFrd => pos,
+        };
+        for (k, i) in POS_DIAG.into_iter().enumerate() {
+            out[i] = pos[k];
+        }
+        for i in ROT_DIAG {
+            out[i] = input[i];
+        }
+        out
+    }
+
+    /// Bumps our reset counter on an input reset or a jump; returns the counter to send.
+    fn track_reset(&mut self, input_reset: u8, p_ned: &Vector3<f64>) -> u8 {
+        let input_changed = self.last_input_reset.is_some_and(|r| r != input_reset);
+        let jumped = self
+            .last_p_ned
+            .is_some_and(|last| (p_ned - last).norm() > self.cfg.reset_jump_m);
+        if input_changed || jumped {
+            self.reset_counter = self.reset_counter.wrapping_add(1);
+            self.resets += 1;
+            tracing::warn!(
+                input_reset_changed = input_changed,
+                jumped,
+                "vio: reset, signalling reset_counter {}",
+                self.reset_counter
+            );
+        }
+        self.last_input_reset = Some(input_reset);
+        self.last_p_ned = Some(*p_ned);
+        self.reset_counter
+    }
+
+    /// One input sample → the message for PX4 and the NED sample. `time_usec` is already in the
+    /// autopilot's clock (0 = let PX4 use the arrival time).
+    pub fn convert(
+        &mut self,
+        o: &ODOMETRY_DATA,
+        time_usec: u64,
+    ) -> Result<(MavMessage, NedSample), VioInputError> {
+        let s = self.to_ned(o)?;
+        let reset_counter = self.track_reset(o.reset_counter, &s.p_ned_m);
+        let pose_covariance = self.pose_covariance(&o.pose_covariance);
+        let (roll, pitch, yaw) = s.q_frd_to_ned.euler_angles();
+        let msg = match self.cfg.output {
+            VioOutput::Odometry => {
+                let north_aligned = !matches!(
+                    o.frame_id,
+                    MavFrame::MAV_FRAME_LOCAL_FRD | MavFrame::MAV_FRAME_LOCAL_FLU
+                );
+                let mut velocity_covariance = [0.0f32; 21];
+                velocity_covariance[0] = f32::NAN; // unknown: PX4 uses EKF2_EVV_NOISE
+                MavMessage::ODOMETRY(ODOMETRY_DATA {
+                    time_usec,
+                    x: s.p_ned_m.x as f32,
+                    y: s.p_ned_m.y as f32,
+                    z: s.p_ned_m.z as f32,
+                    q: frames::quat_to_wxyz(&s.q_frd_to_ned),
+                    vx: s.v_frd_mps.x as f32,
+                    vy: s.v_frd_mps.y as f32,
+                    vz: s.v_frd_mps.z as f32,
+                    rollspeed: s.omega_frd_rad_s.x as f32,
+                    pitchspeed: s.omega_frd_rad_s.y as f32,
+                    yawspeed: s.omega_frd_rad_s.z as f32,
+                    pose_covariance,
+                    velocity_covariance,
+                    frame_id: if north_aligned {
+                        MavFrame::MAV_FRAME_LOCAL_NED
+                    } else {
+                        MavFrame::MAV_FRAME_LOCAL_FRD
+                    },
+                    child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
+                    reset_counter,
+                    estimator_type: MavEstimatorType::MAV_ESTIMATOR_TYPE_VIO,
+                    quality: o.quality,
+                })
+            }
+            VioOutput::VisionPositionEstimate => {
+                MavMessage::VISION_POSITION_ESTIMATE(VISION_POSITION_ESTIMATE_DATA {
+                    usec: time_usec,
+                    x: s.p_ned_m.x as f32,
+                    y: s.p_ned_m.y as f32,
+                    z: s.p_ned_m.z as f32,
+                    roll: roll as f32,
+                    pitch: pitch as f32,
+                    yaw: yaw as f32,
+                    covariance: pose_covariance,
+                    reset_counter,
+                })
+            }
+        };
+        Ok((msg, s))
+    }
+}
+
+/// Arrival-rate meter over a sliding window.
+#[derive(Debug, Clone, Default)]
+pub struct RateMeter {
+    arrivals: VecDeque<Instant>,
+}
+
+impl RateMeter {
+    const WINDOW: Duration = Duration::from_secs(2);
+
+    pub fn push(&mut self, t: Instant) {
+        self.arrivals.push_back(t);
+        self.trim(t);
+    }
+
+    fn trim(&mut self, now: Instant) {
+        while self
+            .arrivals
+            .front()
+            .is_some_and(|&a| now.saturating_duration_since(a) > Self::WINDOW)
+        {
+            self.arrivals.pop_front();
+        }
+    }
+
+    /// Samples per second over the window ending `now` (0 with fewer than 2).
+    pub fn rate_hz(&mut self, now: Instant) -> f64 {
+        self.trim(now);
+        match (self.arrivals.front(), self.arrivals.back()) {
+            (Some(&first), Some(_)) if self.arrivals.len() >= 2 => {
+                // Span to `now`, so a stream that stopped decays instead of freezing.
+                let span = now.saturating_duration_since(first).as_secs_f64().max(1e-3);
+                (self.arrivals.len() - 1) as f64 / span
+            }
+            _ => 0.0,
+        }
+    }
+}
+
+struct Shared {
+    converter: VioConverter,
+    rate: RateMeter,
+    last_arrival: Option<Instant>,
+    forwarded: u64,
+    rejected: u64,
+    delay: DelayEstimator,
+}
+
+/// Opens the VIO address and starts forwarding. Returns once the socket is bound.
+pub async fn spawn(
+    cfg: &VioConfig,
+    link: Link,
+    shutdown: watch::Receiver<bool>,
+) -> Result<VioHandle, LinkError> {
+    let opened = super::connection::open(&cfg.address).await?;
+    let conn = Arc::new(opened.conn);
+    let epoch = Instant::now();
+    let shared = Arc::new(Mutex::new(Shared {
+        converter: VioConverter::new(cfg),
+        rate: RateMeter::default(),
+        last_arrival: None,
+        forwarded: 0,
+        rejected: 0,
+        delay: DelayEstimator::new(DelayEstimatorConfig::default()),
+    }));
+    let (status_tx, status_rx) = watch::channel(VioStatus::default());
+    tokio::spawn(receive(
+        conn,
+        link.clone(),
+        shared.clone(),
+        epoch,
+        shutdown.clone(),
+    ));
+    tokio::spawn(monitor(
+        cfg.clone(),
+        link,
+        shared,
+        status_tx,
+        epoch,
+        shutdown,
+    ));
+    tracing::info!(address = %cfg.address, "vio: listening");
+    Ok(VioHandle {
+        status: status_rx,
+        local_addr: opened.local_addr,
+    })
+}
+
+fn lock(m: &Mutex<Shared>) -> std::sync::MutexGuard<'_, Shared> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+async fn receive(
+    conn: Arc<mavlink::AsyncConnection<MavMessage>>,
+    link: Link,
+    shared: Arc<Mutex<Shared>>,
+    epoch: Instant,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    let timesync = link.timesync();
+    loop {
+        let r = tokio::select! {
+            r = conn.try_recv() => r,
+            c = shutdown.changed() => {
+                if c.is_err() || *shutdown.borrow() { return; }
+                continue;
+            }
+        };
+        let odo = match r {
+            Ok((_, MavMessage::ODOMETRY(o))) => o,
+            Ok(_) => continue,
+            Err(mavlink::error::MessageReadError::Parse(e)) => {
+                tracing::debug!("vio: malformed frame skipped: {e}");
+                continue;
+            }
+            Err(mavlink::error::MessageReadError::Io(e)) => {
+                tracing::warn!("vio: read error: {e}");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+                continue;
+            }
+        };
+        let arrival = Instant::now();
+        let stamp = timesync.borrow().to_autopilot_us(timesync::mono_ns());
+        let converted = {
+            let mut s = lock(&shared);
+            s.rate.push(arrival);
+            s.last_arrival = Some(arrival);
+            match s.converter.convert(&odo, stamp) {
+                Ok((msg, sample)) => {
+                    let t_s = arrival.duration_since(epoch).as_secs_f64();
+                    s.delay.push_vio_position(t_s, sample.p_ned_m);
+                    Some(msg)
+                }
+                Err(e) => {
+                    s.rejected += 1;
+                    if s.rejected == 1 || s.rejected % 100 == 0 {
+                        tracing::warn!("{e} ({} rejected so far)", s.rejected);
+                    }
+                    None
+                }
+            }
+        };
+        let Some(msg) = converted else { continue };
+        match link.send_message(&msg).await {
+            Ok(()) => lock(&shared).forwarded += 1,
+            Err(e) => tracing::debug!("vio: not forwarded: {e}"),
+        }
+    }
+}
+
+async fn monitor(
+    cfg: VioConfig,
+    link: Link,
+    shared: Arc<Mutex<Shared>>,
+    status_tx: watch::Sender<VioStatus>,
+    epoch: Instant,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    let mut telemetry = link.telemetry();
+    let mut ticker = tokio::time::interval(Duration::from_millis(100));
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut last_ref: Option<Instant> = None;
+    let mut last_estimate = Instant::now();
+    let mut delay: Option<DelayEstimate> = None;
+    let mut delay_problem: Option<String> = None;
+    let mut warned_rate = false;
+    let mut was_stale = false;
+    let mut last_resets = 0u32;
+    loop {
+        tokio::select! {
+            _ = ticker.tick() => {}
+            c = telemetry.changed() => {
+                if c.is_err() { return; }
+                let (at, v) = {
+                    let t = telemetry.borrow_and_update();
+                    (t.position_received_at, t.v_ned_mps)
+                };
+                if let (Some(at), Some(v)) = (at, v) {
+                    if last_ref != Some(at) {
+                        last_ref = Some(at);
+                        let t_s = at.saturating_duration_since(epoch).as_secs_f64();
+                        lock(&shared).delay.push_reference_velocity(t_s, v);
+                    }
+                }
+                continue;
+            }
+            c = shutdown.changed() => {
+                if c.is_err() || *shutdown.borrow() { return; }
+                continue;
+            }
+        }
+        let now = Instant::now();
+        let run_estimate = now.duration_since(last_estimate) >= Duration::from_secs(2);
+        let (rate_hz, last_arrival, forwarded, rejected, resets, estimate) = {
+            let mut s = lock(&shared);
+            let resets = s.converter.resets();
+            if resets != last_resets {
+                // The positions jumped: the old history would correlate a step, not the delay.
+                s.delay.clear();
+            }
+            let estimate = run_estimate.then(|| s.delay.estimate());
+            (
+                s.rate.rate_hz(now),
+                s.last_arrival,
+                s.forwarded,
+                s.rejected,
+                resets,
+                estimate,
+            )
+        };
+        last_resets = resets;
+        if let Some(e) = estimate {
+            last_estimate = now;
+            match e {
+                Ok(d) => {
+                    delay = Some(d);
+                    delay_problem = None;
+                }
+                Err(e) => delay_problem = Some(e.to_string()),
+            }
+        }
+        let last_age_s = last_arrival.map(|a| now.duration_since(a).as_secs_f64());
+        let stale = last_age_s.is_some_and(|a| a > cfg.stale_after_s);
+        if stale && !was_stale {
+            tracing::warn!("vio: stale, no pose for {:.2} s", last_age_s.unwrap_or(0.0));
+        }
+        was_stale = stale;
+        let low = last_arrival.is_some() && rate_hz < cfg.min_rate_hz;
+        if low && !warned_rate {
+            tracing::warn!(
+                "vio: rate {rate_hz:.1} Hz is below {:.1} Hz; EKF2 stops fusing vision at 5 Hz or less",
+                cfg.min_rate_hz
+            );
+        }
+        warned_rate = low;
+        let status = VioStatus {
+            rate_hz,
+            last_age_s,
+            forwarded,
+            resets,
+            stale,
+            delay,
+            delay_problem: delay_problem.clone(),
+            rejected,
+        };
+        status_tx.send_if_modified(|s| {
+            let changed = *s != status;
+            *s = status;
+            changed
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(input_frame: VioInputFrame, output: VioOutput) -> VioConfig {
+        VioConfig {
+            address: "udpin:127.0.0.1:0".into(),
+            input_frame,
+            output,
+            position_variance_m2: 0.0025,
+            orientation_variance_rad2: 0.0036,
+            min_rate_hz: 5.0,
+            stale_after_s: 0.5,
+            reset_jump_m: 0.5,
+        }
+    }
+
+    fn odo(p: [f32; 3], q: [f32; 4]) -> ODOMETRY_DATA {
+        let mut nan_cov = [0.0f32; 21];
+        nan_cov[0] = f32::NAN;
+        ODOMETRY_DATA {
+            x: p[0],
+            y: p[1],
+            z: p[2],
+            q,
+            vx: 0.5,
+            vy: 0.0,
+            vz: 0.0,
+            pose_covariance: nan_cov,
+            velocity_covariance: nan_cov,
+            frame_id: MavFrame::MAV_FRAME_LOCAL_ENU,
+            child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn enu_position_rotated_and_tagged() {
+        let mut c = VioConverter::new(&cfg(VioInputFrame::EnuFlu, VioOutput::Odometry));
+        let (msg, s) = c
+            .convert(&odo([1.0, 2.0, 3.0], [1.0, 0.0, 0.0, 0.0]), 1234)
+            .unwrap();
+        assert_eq!(s.p_ned_m, Vector3::new(2.0, 1.0, -3.0));
+        let MavMessage::ODOMETRY(o) = msg else {
+            panic!()
+        };
+        assert_eq!((o.x, o.y, o.z), (2.0, 1.0, -3.0));
+        assert_eq!(o.time_usec, 1234);
+        assert_eq!(o.estimator_type, MavEstimatorType::MAV_ESTIMATOR_TYPE_VIO);
+        assert_eq!(o.frame_id, MavFrame::MAV_FRAME_LOCAL_NED);
+        assert_eq!(o.child_frame_id, MavFrame::MAV_FRAME_BODY_FRD);
+        // Identity ENU attitude = facing east = NED yaw +90°.
+        let q = frames::quat_from_wxyz(o.q).unwrap();
+        assert!((frames::yaw_ned_rad(&q) - std::f64::consts::FRAC_PI_2).abs() < 1e-6);
+        // Body FLU forward velocity stays forward in FRD.
+        assert!((o.vx - 0.5).abs() < 1e-6 && o.vy.abs() < 1e-6);
+        // Config covariance attached on the diagonal.
+        assert_eq!(o.pose_covariance[0], 0.0025);
+        assert_eq!(o.pose_covariance[11], 0.0025);
+        assert_eq!(o.pose_covariance[20], 0.0036);
+        assert_eq!(o.pose_covariance[1], 0.0);
+    }
+
+    #[test]
+    fn input_covariance_is_permuted() {
+        let mut c = VioConverter::new(&cfg(VioInputFrame::EnuFlu, VioOutput::Odometry));
+        let mut o = odo([0.0; 3], [1.0, 0.0, 0.0, 0.0]);
+        o.pose_covariance = [0.0; 21];
+        o.pose_covariance[0] = 0.01; // east
+        o.pose_covariance[6] = 0.04; // north
+        o.pose_covariance[11] = 0.09;
+        let (MavMessage::ODOMETRY(out), _) = c.convert(&o, 0).unwrap() else {
+            panic!()
+        };
+        assert_eq!(
+            [
+                out.pose_covariance[0],
+                out.pose_covariance[6],
+                out.pose_covariance[11]
+            ],
+            [0.04, 0.01, 0.09]
+        );
+    }
+
+    #[test]
+    fn world_velocity_goes_to_body() {
+        let mut c = VioConverter::new(&cfg(VioInputFrame::EnuFlu, VioOutput::Odometry));
+        let mut o = odo([0.0; 3], [1.0, 0.0, 0.0, 0.0]);
+        // Moving north (ENU y) while facing east: in body FRD that is to the left = −y.
+        o.child_frame_id = MavFrame::MAV_FRAME_LOCAL_ENU;
+        o.vx = 0.0;
+        o.vy = 1.0;
+        let (_, s) = c.convert(&o, 0).unwrap();
+        assert!(
+            (s.v_frd_mps - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-6,
+            "{}",
+            s.v_frd_mps
+        );
+    }
+
+    #[test]
+    fn resets_on_counter_change_or_jump() {
+        let mut c = VioConverter::new(&cfg(
+            VioInputFrame::NedFrd,
+            VioOutput::VisionPositionEstimate,
+        ));
+        let q = [1.0, 0.0, 0.0, 0.0];
+        let rc = |m: MavMessage| match m {
+            MavMessage::VISION_POSITION_ESTIMATE(v) => v.reset_counter,
+            _ => panic!(),
+        };
+        assert_eq!(rc(c.convert(&odo([0.0, 0.0, 0.0], q), 0).unwrap().0), 0);
+        assert_eq!(rc(c.convert(&odo([0.1, 0.0, 0.0], q), 0).unwrap().0), 0);
+        assert_eq!(
+            rc(c.convert(&odo([1.0, 0.0, 0.0], q), 0).unwrap().0),
+            1,
+            "0.9 m jump"
+        );
+        let mut o = odo([1.0, 0.0, 0.0], q);
+        o.reset_counter = 7;
+        assert_eq!(rc(c.convert(&o, 0).unwrap().0), 2, "input counter changed");
+        assert_eq!(rc(c.convert(&o, 0).unwrap().0), 2);
+        assert_eq!(c.resets(), 2);
+    }
+
+    #[test]
+    fn vision_position_estimate_has_ned_euler() {
+        let mut c = VioConverter::new(&cfg(
+            VioInputFrame::EnuFlu,
+            VioOutput::VisionPositionEstimate,
+        ));
+        let (msg, _) = c
+            .convert(&odo([1.0, 2.0, 3.0], [1.0, 0.0, 0.0, 0.0]), 5)
+            .unwrap();
+        let MavMessage::VISION_POSITION_ESTIMATE(v) = msg else {
+            panic!()
+        };
+        assert_eq!((v.x, v.y, v.z, v.usec), (2.0, 1.0, -3.0, 5));
+        assert!((v.yaw as f64 - std::f64::consts::FRAC_PI_2).abs() < 1e-6);
+        assert_eq!(v.covariance[0], 0.0025);
+    }
+
+    #[test]
+    fn bad_input_is_rejected() {
+        let c = VioConverter::new(&cfg(VioInputFrame::EnuFlu, VioOutput::Odometry));
+        assert!(matches!(
+            c.to_ned(&odo([f32::NAN, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])),
+            Err(VioInputError::Position(_))
+        ));
+        assert!(matches!(
+            c.to_ned(&odo([0.0; 3], [0.0; 4])),
+            Err(VioInputError::Attitude(_))
+        ));
+    }
+
+    #[test]
+    fn rate_meter() {
+        let mut m = RateMeter::default();
+        let t0 = Instant::now();
+        assert_eq!(m.rate_hz(t0), 0.0);
+        for k in 0..=20 {
+            m.push(t0 + Duration::from_millis(50 * k));
+        }
+        let r = m.rate_hz(t0 + Duration::from_millis(1000));
+        assert!((r - 20.0).abs() < 0.5, "{r}");
+        // Stopped: decays, then empty.
+        assert!(m.rate_hz(t0 + Duration::from_millis(1900)) < 12.0);
+        assert_eq!(m.rate_hz(t0 + Duration::from_secs(10)), 0.0);
+    }
+}

@@ -1,0 +1,406 @@
+//! VIO delay by velocity cross-correlation (the paper's method).
+//!
+//! The VIO positions are differentiated into velocity (central differences, which add no lag),
+//! both the VIO velocity and the autopilot's own velocity estimate are resampled on one uniform
+//! grid over their common span, and the normalised cross-correlation over the three axes is
+//! searched for its peak over candidate lags. The peak is refined below the grid step by a
+//! parabola through it and its neighbours. The lag is how much later the VIO shows a motion than
+//! the autopilot does, i.e. what EKF2_EV_DELAY must cover when both are stamped on arrival.
+//!
+//! Time is passed in (seconds on any one monotonic clock); nothing here reads a clock.
+
+use std::collections::VecDeque;
+
+use nalgebra::Vector3;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DelayEstimatorConfig {
+    /// Sliding window kept and correlated, s.
+    pub window_s: f64,
+    /// Resampling grid step, s.
+    pub grid_dt_s: f64,
+    /// Lags searched: [min_lag_s, max_lag_s].
+    pub min_lag_s: f64,
+    pub max_lag_s: f64,
+    /// Below this reference-velocity variance (summed over axes, m²/s²) the vehicle is "still".
+    pub min_velocity_variance: f64,
+    /// A peak correlation below this is no estimate.
+    pub min_confidence: f64,
+    /// The common span must be at least this long, s.
+    pub min_span_s: f64,
+}
+
+impl Default for DelayEstimatorConfig {
+    fn default() -> Self {
+        Self {
+            window_s: 15.0,
+            grid_dt_s: 0.01,
+            min_lag_s: -0.1,
+            max_lag_s: 0.4,
+            min_velocity_variance: 0.01,
+            min_confidence: 0.5,
+            min_span_s: 4.0,
+        }
+    }
+}
+
+/// A delay estimate.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct DelayEstimate {
+    /// VIO lag behind the autopilot's velocity, ms (positive = VIO later).
+    pub lag_ms: f64,
+    /// The normalised cross-correlation at the peak, in [0, 1].
+    pub confidence: f64,
+    /// Grid samples that went into the correlation.
+    pub samples: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DelayError {
+    #[error("delay estimate: not enough data ({span_s:.1} s of overlap, need {need_s:.1} s)")]
+    NotEnoughData { span_s: f64, need_s: f64 },
+    #[error(
+        "delay estimate: not enough motion (velocity variance {variance:.4} m²/s², need {need:.4})"
+    )]
+    NotEnoughMotion { variance: f64, need: f64 },
+    #[error("delay estimate: VIO and autopilot velocity do not correlate (peak {peak:.2}, need {need:.2})")]
+    Uncorrelated { peak: f64, need: f64 },
+    #[error("delay estimate: peak at the edge of the searched lags ({lag_ms:.0} ms); the true lag is outside [{min_ms:.0}, {max_ms:.0}] ms")]
+    OutOfRange {
+        lag_ms: f64,
+        min_ms: f64,
+        max_ms: f64,
+    },
+}
+
+/// The sans-IO delay estimator.
+#[derive(Debug, Clone)]
+pub struct DelayEstimator {
+    cfg: DelayEstimatorConfig,
+    vio: VecDeque<(f64, Vector3<f64>)>,
+    reference: VecDeque<(f64, Vector3<f64>)>,
+}
+
+fn trim(q: &mut VecDeque<(f64, Vector3<f64>)>, keep_from: f64) {
+    while q.front().is_some_and(|(t, _)| *t < keep_from) {
+        q.pop_front();
+    }
+}
+
+fn push(q: &mut VecDeque<(f64, Vector3<f64>)>, t_s: f64, v: Vector3<f64>) -> bool {
+    if !t_s.is_finite() || !v.iter().all(|x| x.is_finite()) {
+        return false;
+    }
+    if q.back().is_some_and(|(last, _)| t_s <= *last) {
+        return false;
+    }
+    q.push_back((t_s, v));
+    true
+}
+
+/// Linear interpolation of a time-sorted series at `t` (within its span).
+fn interp(series: &[(f64, Vector3<f64>)], t: f64, hint: &mut usize) -> Option<Vector3<f64>> {
+    if series.len() < 2 || t < series[0].0 || t > series[series.len() - 1].0 {
+        return None;
+    }
+    while *hint + 1 < series.len() && series[*hint + 1].0 < t {
+        *hint += 1;
+    }
+    let (t0, a) = series[*hint];
+    let (t1, b) = series[(*hint + 1).min(series.len() - 1)];
+    if t1 <= t0 {
+        return Some(a);
+    }
+    let w = (t - t0) / (t1 - t0);
+    Some(a + (b - a) * w)
+}
+
+impl DelayEstimator {
+    pub fn new(cfg: DelayEstimatorConfig) -> Self {
+        Self {
+            cfg,
+            vio: VecDeque::new(),
+            reference: VecDeque::new(),
+        }
+    }
+
+    pub fn config(&self) -> &DelayEstimatorConfig {
+        &self.cfg
+    }
+
+    /// A VIO position (NED, m) at its arrival time. Out-of-order or non-finite samples are dropped.
+    pub fn push_vio_position(&mut self, t_s: f64, p_ned: Vector3<f64>) {
+        if push(&mut self.vio, t_s, p_ned) {
+            // Keep the lag margin too, so the whole window can be shifted by max_lag.
+            trim(
+                &mut self.vio,
+                t_s - self.cfg.window_s - self.cfg.max_lag_s.abs() - 1.0,
+            );
+        }
+    }
+
+    /// The autopilot's velocity (NED, m/s) at its arrival time.
+    pub fn push_reference_velocity(&mut self, t_s: f64, v_ned: Vector3<f64>) {
+        if push(&mut self.reference, t_s, v_ned) {
+            trim(
+                &mut self.reference,
+                t_s - self.cfg.window_s - self.cfg.max_lag_s.abs() - 1.0,
+            );
+        }
+    }
+
+    /// Forgets everything (after a VIO reset, the positions jump).
+    pub fn clear(&mut self) {
+        self.vio.clear();
+        self.reference.clear();
+    }
+
+    /// VIO velocity by central differences at the interior samples.
+    fn vio_velocity(&self) -> Vec<(f64, Vector3<f64>)> {
+        let p: Vec<_> = self.vio.iter().copied().collect();
+        (1..p.len().saturating_sub(1))
+            .filter_map(|i| {
+                let dt = p[i + 1].0 - p[i - 1].0;
+                (dt > 0.0).then(|| (p[i].0, (p[i + 1].1 - p[i - 1].1) / dt))
+            })
+            .collect()
+    }
+
+    pub fn estimate(&self) -> Result<DelayEstimate, DelayError> {
+        let c = &self.cfg;
+        let vio_v = self.vio_velocity();
+        let reference: Vec<_> = self.reference.iter().copied().collect();
+        let span = |s: &[(f64, Vector3<f64>)]| s.first().zip(s.last()).map(|(a, b)| (a.0, b.0));
+        let (Some((v0, v1)), Some((r0, r1))) = (span(&vio_v), span(&reference)) else {
+            return Err(DelayError::NotEnoughData {
+                span_s: 0.0,
+                need_s: c.min_span_s,
+            });
+        };
+        // The VIO window: the newest window_s of VIO velocity whose lag-shifted reference exists.
+        let end = v1.min(r1 + c.min_lag_s.min(0.0));
+        let start = v0.max(r0 + c.max_lag_s).max(end - c.window_s);
+        let span_s = end - start;
+        if span_s < c.min_span_s {
+            return Err(DelayError::NotEnoughData {
+                span_s: span_s.max(0.0),
+                need_s: c.min_span_s,
+            });
+        }
+        let n = (span_s / c.grid_dt_s).floor() as usize + 1;
+        let mut hint = 0;
+        let a: Vec<Vector3<f64>> = (0..n)
+            .filter_map(|k| interp(&vio_v, start + k as f64 * c.grid_dt_s, &mut hint))
+            .collect();
+        if a.len() < n {
+            return Err(DelayError::NotEnoughData {
+                span_s,
+                need_s: c.min_span_s,
+            });
+        }
+        // Motion check on the reference over the same span.
+        let mut hint = 0;
+        let ref_span: Vec<Vector3<f64>> = (0..n)
+            .filter_map(|k| interp(&reference, start + k as f64 * c.grid_dt_s, &mut hint))
+            .collect();
+        let variance = total_variance(&ref_span);
+        if variance < c.min_velocity_variance {
+            return Err(DelayError::NotEnoughMotion {
+                variance,
+                need: c.min_velocity_variance,
+            });
+        }
+        let k_min = (c.min_lag_s / c.grid_dt_s).round() as i64;
+        let k_max = (c.max_lag_s / c.grid_dt_s).round() as i64;
+        let mut scores = Vec::with_capacity((k_max - k_min + 1) as usize);
+        for k in k_min..=k_max {
+            let lag = k as f64 * c.grid_dt_s;
+            let mut hint = 0;
+            let b: Vec<Vector3<f64>> = (0..n)
+                .filter_map(|i| interp(&reference, start + i as f64 * c.grid_dt_s - lag, &mut hint))
+                .collect();
+            scores.push(if b.len() == n {
+                normalized_correlation(&a, &b)
+            } else {
+                f64::NAN
+            });
+        }
+        let (best, peak) = scores
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| s.is_finite())
+            .max_by(|x, y| x.1.total_cmp(y.1))
+            .map(|(i, s)| (i, *s))
+            .ok_or(DelayError::NotEnoughData {
+                span_s,
+                need_s: c.min_span_s,
+            })?;
+        let lag_at = |i: f64| (k_min as f64 + i) * c.grid_dt_s * 1000.0;
+        if peak < c.min_confidence {
+            return Err(DelayError::Uncorrelated {
+                peak,
+                need: c.min_confidence,
+            });
+        }
+        if best == 0 || best + 1 == scores.len() {
+            return Err(DelayError::OutOfRange {
+                lag_ms: lag_at(best as f64),
+                min_ms: c.min_lag_s * 1000.0,
+                max_ms: c.max_lag_s * 1000.0,
+            });
+        }
+        let (l, m, r) = (scores[best - 1], scores[best], scores[best + 1]);
+        let denom = l - 2.0 * m + r;
+        let delta = if denom.abs() > 1e-12 {
+            (0.5 * (l - r) / denom).clamp(-0.5, 0.5)
+        } else {
+            0.0
+        };
+        Ok(DelayEstimate {
+            lag_ms: lag_at(best as f64 + delta),
+            confidence: peak.clamp(0.0, 1.0),
+            samples: n,
+        })
+    }
+}
+
+fn mean(v: &[Vector3<f64>]) -> Vector3<f64> {
+    v.iter().fold(Vector3::zeros(), |s, x| s + x) / v.len().max(1) as f64
+}
+
+fn total_variance(v: &[Vector3<f64>]) -> f64 {
+    let m = mean(v);
+    v.iter().map(|x| (x - m).norm_squared()).sum::<f64>() / v.len().max(1) as f64
+}
+
+/// Pearson correlation with the three axes pooled (each axis centred on its own mean).
+fn normalized_correlation(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
+    let (ma, mb) = (mean(a), mean(b));
+    let (mut ab, mut aa, mut bb) = (0.0, 0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        let (dx, dy) = (x - ma, y - mb);
+        ab += dx.dot(&dy);
+        aa += dx.norm_squared();
+        bb += dy.norm_squared();
+    }
+    if aa <= 0.0 || bb <= 0.0 {
+        return 0.0;
+    }
+    ab / (aa * bb).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A vehicle flying a smooth, non-periodic-looking pattern: velocity and its integral.
+    fn velocity(t: f64) -> Vector3<f64> {
+        Vector3::new(
+            0.6 * (0.9 * t).sin() + 0.3 * (2.3 * t + 0.4).sin(),
+            0.5 * (0.5 * t + 1.0).cos() + 0.2 * (3.1 * t).sin(),
+            0.2 * (1.3 * t + 0.2).sin(),
+        )
+    }
+    fn position(t: f64) -> Vector3<f64> {
+        Vector3::new(
+            -0.6 / 0.9 * (0.9 * t).cos() - 0.3 / 2.3 * (2.3 * t + 0.4).cos(),
+            0.5 / 0.5 * (0.5 * t + 1.0).sin() - 0.2 / 3.1 * (3.1 * t).cos(),
+            -0.2 / 1.3 * (1.3 * t + 0.2).cos(),
+        )
+    }
+
+    /// VIO at `vio_hz` arriving `lag_s` late, autopilot velocity at 30 Hz, small noise.
+    fn run(lag_s: f64, vio_hz: f64, seconds: f64) -> Result<DelayEstimate, DelayError> {
+        let mut est = DelayEstimator::new(DelayEstimatorConfig::default());
+        let mut seed = 12345u64;
+        let mut noise = move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 0.004
+        };
+        let steps = (seconds * 300.0) as usize;
+        let (vio_every, ref_every) = ((300.0 / vio_hz) as usize, 10);
+        for k in 0..steps {
+            let t = 100.0 + k as f64 / 300.0;
+            if k % ref_every == 0 {
+                est.push_reference_velocity(t, velocity(t));
+            }
+            if k % vio_every == 0 {
+                let p = position(t - lag_s) + Vector3::new(noise(), noise(), noise());
+                est.push_vio_position(t, p);
+            }
+        }
+        est.estimate()
+    }
+
+    #[test]
+    fn recovers_known_lags() {
+        for lag_ms in [60.0, 140.0, 200.0] {
+            let e = run(lag_ms / 1000.0, 30.0, 20.0).unwrap();
+            assert!((e.lag_ms - lag_ms).abs() < 5.0, "lag {lag_ms}: got {e:?}");
+            assert!(e.confidence > 0.9, "{e:?}");
+        }
+    }
+
+    #[test]
+    fn recovers_lag_from_10hz_vio() {
+        // The SITL's VIO stand-in: 10 Hz, ~140 ms.
+        let e = run(0.14, 10.0, 20.0).unwrap();
+        assert!((e.lag_ms - 140.0).abs() < 5.0, "{e:?}");
+    }
+
+    #[test]
+    fn still_vehicle_is_not_enough_motion() {
+        let mut est = DelayEstimator::new(DelayEstimatorConfig::default());
+        for k in 0..600 {
+            let t = k as f64 / 30.0;
+            est.push_reference_velocity(t, Vector3::new(0.001, 0.0, -0.001));
+            est.push_vio_position(t, Vector3::new(1.0, 2.0, -1.5));
+        }
+        assert!(
+            matches!(est.estimate(), Err(DelayError::NotEnoughMotion { .. })),
+            "{:?}",
+            est.estimate()
+        );
+    }
+
+    #[test]
+    fn short_history_is_not_enough_data() {
+        let mut est = DelayEstimator::new(DelayEstimatorConfig::default());
+        for k in 0..30 {
+            let t = k as f64 / 30.0;
+            est.push_reference_velocity(t, velocity(t));
+            est.push_vio_position(t, position(t));
+        }
+        assert!(matches!(
+            est.estimate(),
+            Err(DelayError::NotEnoughData { .. })
+        ));
+        assert!(matches!(
+            DelayEstimator::new(Default::default()).estimate(),
+            Err(DelayError::NotEnoughData { .. })
+        ));
+    }
+
+    #[test]
+    fn lag_beyond_range_is_reported() {
+        let e = run(0.6, 30.0, 20.0);
+        assert!(
+            matches!(
+                e,
+                Err(DelayError::OutOfRange { .. }) | Err(DelayError::Uncorrelated { .. })
+            ),
+            "{e:?}"
+        );
+    }
+
+    #[test]
+    fn bad_samples_are_dropped() {
+        let mut est = DelayEstimator::new(DelayEstimatorConfig::default());
+        est.push_vio_position(1.0, Vector3::zeros());
+        est.push_vio_position(0.5, Vector3::zeros());
+        est.push_vio_position(2.0, Vector3::new(f64::NAN, 0.0, 0.0));
+        assert_eq!(est.vio.len(), 1);
+    }
+}
