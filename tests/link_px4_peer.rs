@@ -1,0 +1,532 @@
+//! The link against a real pymavlink process playing PX4 (`tests/peers/px4_peer.py`), over real
+//! UDP sockets on OS-assigned ports. Each test starts its own link and its own peer.
+//!
+//! The peer needs Python with pymavlink: `$AEROGRASP_PYTHON`, else `<repo>/.venv/bin/python`.
+//! With neither, each test prints why and passes without running (nothing to test against).
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use aerograsp::config::{
+    LinkConfig, OffboardConfig, SigningConfig, VioConfig, VioInputFrame, VioOutput,
+};
+use aerograsp::link::{self, CommandError, Link, ParamValue, Setpoint};
+use nalgebra::Vector3;
+use serde_json::Value;
+use tokio::sync::{mpsc, watch};
+
+fn python() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("AEROGRASP_PYTHON") {
+        return Some(PathBuf::from(p));
+    }
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    p.exists().then_some(p)
+}
+
+/// The peer process; killed and reaped on drop, whatever the test did.
+struct Peer {
+    child: Child,
+    rx: mpsc::UnboundedReceiver<Value>,
+    seen: Vec<Value>,
+}
+
+impl Drop for Peer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Peer {
+    async fn start(link_port: u16, extra: &[&str]) -> Option<Peer> {
+        let Some(py) = python() else {
+            eprintln!("SKIP: no python with pymavlink (set AEROGRASP_PYTHON or create .venv)");
+            return None;
+        };
+        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/peers/px4_peer.py");
+        let mut child = Command::new(py)
+            .arg(script)
+            .arg("--target")
+            .arg(format!("127.0.0.1:{link_port}"))
+            .arg("--duration")
+            .arg("45")
+            .args(extra)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("start the peer");
+        let stdout = child.stdout.take().expect("peer stdout");
+        let (tx, rx) = mpsc::unbounded_channel();
+        std::thread::spawn(move || {
+            use std::io::BufRead;
+            for line in std::io::BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if let Ok(v) = serde_json::from_str::<Value>(&line) {
+                    if tx.send(v).is_err() {
+                        break;
+                    }
+                }
+            }
+        });
+        let mut peer = Peer {
+            child,
+            rx,
+            seen: Vec::new(),
+        };
+        peer.wait_for(|v| v["ev"] == "ready", Duration::from_secs(20))
+            .await
+            .expect("peer ready within 20 s");
+        Some(peer)
+    }
+
+    /// The next event matching `pred` within `timeout` (events before it are kept in `seen`).
+    async fn wait_for(
+        &mut self,
+        pred: impl Fn(&Value) -> bool,
+        timeout: Duration,
+    ) -> Option<Value> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            match tokio::time::timeout_at(deadline, self.rx.recv()).await {
+                Ok(Some(v)) => {
+                    self.seen.push(v.clone());
+                    if pred(&v) {
+                        return Some(v);
+                    }
+                }
+                _ => return None,
+            }
+        }
+    }
+
+    /// Every event for `dur`.
+    async fn collect(&mut self, dur: Duration) -> Vec<Value> {
+        let deadline = tokio::time::Instant::now() + dur;
+        let mut out = Vec::new();
+        while let Ok(Some(v)) = tokio::time::timeout_at(deadline, self.rx.recv()).await {
+            self.seen.push(v.clone());
+            out.push(v);
+        }
+        out
+    }
+}
+
+fn link_cfg() -> LinkConfig {
+    LinkConfig {
+        address: "udpin:127.0.0.1:0".into(),
+        sysid: 1,
+        compid: 191,
+        autopilot_sysid: 1,
+        autopilot_compid: 1,
+        heartbeat_hz: 1.0,
+        link_timeout_s: 3.0,
+        command_timeout_s: 0.4,
+        command_attempts: 3,
+        param_timeout_s: 0.4,
+        param_attempts: 3,
+        timesync_hz: 10.0,
+        signing: SigningConfig {
+            enabled: false,
+            key_file: String::new(),
+            link_id: 0,
+        },
+    }
+}
+
+fn offboard_cfg() -> OffboardConfig {
+    OffboardConfig {
+        rate_hz: 50.0,
+        prestream_s: 1.0,
+        pos_kp_xy: 0.95,
+        pos_ki_xy: 0.0,
+        pos_kd_xy: 0.0,
+        pos_kp_z: 1.0,
+        pos_ki_z: 0.0,
+        pos_kd_z: 0.0,
+        max_vel_xy_mps: 1.0,
+        max_vel_up_mps: 0.7,
+        max_vel_down_mps: 0.5,
+    }
+}
+
+struct Rig {
+    link: Link,
+    peer: Peer,
+    _shutdown: watch::Sender<bool>,
+}
+
+async fn rig(extra: &[&str]) -> Option<Rig> {
+    let (shutdown, rx) = watch::channel(false);
+    let link = Link::start(&link_cfg(), &offboard_cfg(), rx)
+        .await
+        .expect("link starts");
+    let port = link.local_addr().expect("udpin reports its port").port();
+    let peer = Peer::start(port, extra).await?;
+    link.wait_connected(Duration::from_secs(10))
+        .await
+        .expect("autopilot heartbeat");
+    Some(Rig {
+        link,
+        peer,
+        _shutdown: shutdown,
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn heartbeat_identity_and_telemetry() {
+    let Some(mut r) = rig(&[]).await else { return };
+    let hb = r
+        .peer
+        .wait_for(|v| v["ev"] == "heartbeat", Duration::from_secs(5))
+        .await
+        .expect("our heartbeat reaches the peer");
+    assert_eq!(hb["sysid"], 1);
+    assert_eq!(hb["compid"], 191);
+    assert_eq!(hb["type"], 18, "MAV_TYPE_ONBOARD_CONTROLLER");
+    assert_eq!(hb["autopilot"], 8, "MAV_AUTOPILOT_INVALID");
+    let mut t = r.link.telemetry();
+    let t = t
+        .wait_for(|t| t.p_ned_m.is_some())
+        .await
+        .expect("telemetry")
+        .clone();
+    assert!(t.connected);
+    assert_eq!(t.mode, Some(link::Px4Mode::Posctl));
+    assert!(!t.armed);
+    assert_eq!(t.p_ned_m, Some(Vector3::new(1.0, 2.0, -3.0)));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dropped_ack_is_retried_with_confirmation() {
+    let Some(mut r) = rig(&["--drop-first-command"]).await else {
+        return;
+    };
+    r.link.arm(false).await.expect("arm accepted on the retry");
+    let cmds: Vec<_> = r
+        .peer
+        .seen
+        .iter()
+        .filter(|v| v["ev"] == "command")
+        .cloned()
+        .collect();
+    let mut cmds = cmds;
+    while cmds.len() < 2 {
+        let v = r
+            .peer
+            .wait_for(|v| v["ev"] == "command", Duration::from_secs(2))
+            .await
+            .expect("both sends seen");
+        cmds.push(v);
+    }
+    assert_eq!(cmds[0]["confirmation"], 0);
+    assert_eq!(cmds[1]["confirmation"], 1);
+    assert_eq!(cmds[1]["command"], 400);
+    assert_eq!(cmds[1]["params"][0], 1.0);
+    assert_eq!(cmds[1]["target"], serde_json::json!([1, 1]));
+    assert_eq!(
+        (cmds[1]["sysid"].clone(), cmds[1]["compid"].clone()),
+        (1.into(), 191.into())
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn denial_carries_statustext_reason() {
+    let reason = "Arming denied: no valid position estimate";
+    let Some(r) = rig(&["--deny-arm", reason]).await else {
+        return;
+    };
+    let mut events = r.link.events();
+    match r.link.arm(false).await {
+        Err(CommandError::Denied {
+            result,
+            reason: Some(got),
+            ..
+        }) => {
+            assert_eq!(result, "MAV_RESULT_TEMPORARILY_REJECTED");
+            assert_eq!(got, reason);
+        }
+        other => panic!("expected a denial with reason, got {other:?}"),
+    }
+    // The STATUSTEXT is also an event.
+    let ev = tokio::time::timeout(Duration::from_secs(2), async {
+        loop {
+            if let Ok(link::LinkEvent::StatusText { text, .. }) = events.recv().await {
+                return text;
+            }
+        }
+    })
+    .await
+    .expect("statustext event");
+    assert_eq!(ev, reason);
+    // Mode, land and hold go through too (accepted by this peer); DO_SET_MODE in PX4's form.
+    r.link
+        .set_mode(link::Px4Mode::Offboard)
+        .await
+        .expect("set_mode");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn set_mode_sends_main_and_sub() {
+    let Some(mut r) = rig(&[]).await else { return };
+    r.link
+        .set_mode(link::Px4Mode::AutoLand)
+        .await
+        .expect("set_mode");
+    let c = r
+        .peer
+        .seen
+        .iter()
+        .chain(std::iter::empty())
+        .find(|v| v["ev"] == "command")
+        .cloned();
+    let c = match c {
+        Some(c) => c,
+        None => r
+            .peer
+            .wait_for(|v| v["ev"] == "command", Duration::from_secs(2))
+            .await
+            .unwrap(),
+    };
+    assert_eq!(c["command"], 176);
+    assert_eq!(c["params"], serde_json::json!([1.0, 4.0, 6.0]));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn timesync_answered_and_offset_converges() {
+    let Some(mut r) = rig(&[]).await else { return };
+    let reply = r
+        .peer
+        .wait_for(|v| v["ev"] == "timesync_reply", Duration::from_secs(5))
+        .await
+        .expect("our answer to the peer's TIMESYNC");
+    assert!(reply["tc1"].as_i64().unwrap() > 0);
+    assert_eq!(reply["ours"], true, "ts1 echoed unchanged");
+    let mut ts = r.link.timesync();
+    let s = tokio::time::timeout(Duration::from_secs(10), ts.wait_for(|s| s.converged))
+        .await
+        .expect("converges within 10 s")
+        .expect("timesync channel")
+        .clone();
+    assert!(s.samples >= aerograsp::link::timesync::CONVERGENCE_SAMPLES);
+    assert!(s.rtt_ns.unwrap() < 10_000_000);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn setpoint_stream_rate_and_mask() {
+    let Some(mut r) = rig(&[]).await else { return };
+    let mut t = r.link.telemetry();
+    t.wait_for(|t| t.p_ned_m.is_some())
+        .await
+        .expect("position telemetry");
+    let off = r.link.offboard();
+    assert!(!off.is_streaming());
+    // No setpoint set: start() holds the current position.
+    off.start();
+    let first = r
+        .peer
+        .wait_for(|v| v["ev"] == "setpoint", Duration::from_secs(3))
+        .await
+        .expect("setpoints arrive");
+    assert_eq!(first["type_mask"], 2552);
+    assert_eq!(first["frame"], 1);
+    assert_eq!(first["target"], serde_json::json!([1, 1]));
+    assert_eq!(
+        (first["x"].as_f64(), first["z"].as_f64()),
+        (Some(1.0), Some(-3.0))
+    );
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert!(off.streaming_for() > Duration::from_millis(200));
+    let events = r.peer.collect(Duration::from_secs(10)).await;
+    let times: Vec<f64> = events
+        .iter()
+        .filter(|v| v["ev"] == "setpoint")
+        .map(|v| v["t"].as_f64().unwrap())
+        .collect();
+    let rate = (times.len() - 1) as f64 / (times[times.len() - 1] - times[0]);
+    assert!(
+        (rate - 50.0).abs() <= 2.5,
+        "rate {rate:.2} Hz over {} setpoints",
+        times.len()
+    );
+    // Velocity setpoints carry the other mask.
+    off.set(Setpoint::Velocity {
+        v_ned_mps: Vector3::new(0.0, 0.0, -0.5),
+        yaw_rad: 0.0,
+    });
+    let v = r
+        .peer
+        .wait_for(
+            |v| v["ev"] == "setpoint" && v["type_mask"] == 2503,
+            Duration::from_secs(2),
+        )
+        .await
+        .expect("velocity setpoint");
+    assert_eq!(v["vz"], -0.5);
+    // The companion loop: target 1 m north of the peer's (1, 2, -3) → vx = kp·1 = 0.95.
+    off.set(Setpoint::CompanionPosition {
+        p_ned_m: Vector3::new(2.0, 2.0, -3.0),
+        yaw_rad: 0.0,
+    });
+    let v = r
+        .peer
+        .wait_for(
+            |v| v["ev"] == "setpoint" && (v["vx"].as_f64().unwrap_or(0.0) - 0.95).abs() < 1e-3,
+            Duration::from_secs(2),
+        )
+        .await
+        .expect("companion PID velocity");
+    assert_eq!(v["type_mask"], 2503);
+    off.stop();
+    assert_eq!(off.streaming_for(), Duration::ZERO);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn aiding_forwarded_rotated_to_ned() {
+    let (shutdown, rx) = watch::channel(false);
+    let link = Link::start(&link_cfg(), &offboard_cfg(), rx.clone())
+        .await
+        .expect("link");
+    let vio_cfg = VioConfig {
+        address: "udpin:127.0.0.1:0".into(),
+        input_frame: VioInputFrame::EnuFlu,
+        output: VioOutput::Odometry,
+        position_variance_m2: 0.0025,
+        orientation_variance_rad2: 0.0025,
+        min_rate_hz: 5.0,
+        stale_after_s: 0.5,
+        reset_jump_m: 0.5,
+    };
+    let vio = link::vision::spawn(&vio_cfg, link.clone(), rx)
+        .await
+        .expect("vio");
+    let vio_port = vio.local_addr().expect("vio port").port();
+    let port = link.local_addr().unwrap().port();
+    let vio_target = format!("127.0.0.1:{vio_port}");
+    let Some(mut peer) = Peer::start(port, &["--vio-target", &vio_target]).await else {
+        return;
+    };
+    link.wait_connected(Duration::from_secs(10))
+        .await
+        .expect("heartbeat");
+    let o = peer
+        .wait_for(|v| v["ev"] == "odometry", Duration::from_secs(5))
+        .await
+        .expect("aiding forwarded");
+    assert_eq!(
+        (o["x"].as_f64(), o["y"].as_f64(), o["z"].as_f64()),
+        (Some(2.0), Some(1.0), Some(-3.0))
+    );
+    assert_eq!(o["frame_id"], 1, "MAV_FRAME_LOCAL_NED");
+    assert_eq!(o["child_frame_id"], 12, "MAV_FRAME_BODY_FRD");
+    assert_eq!(o["estimator_type"], 3, "MAV_ESTIMATOR_TYPE_VIO");
+    assert!((o["cov"][0].as_f64().unwrap() - 0.0025).abs() < 1e-6);
+    let mut status = vio.status();
+    let s = tokio::time::timeout(
+        Duration::from_secs(5),
+        status.wait_for(|s| s.forwarded > 20 && s.rate_hz > 20.0),
+    )
+    .await
+    .expect("vio status")
+    .unwrap()
+    .clone();
+    assert!(!s.stale);
+    assert_eq!(s.resets, 0);
+    drop(shutdown);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn params_bytewise_and_ekf2_preflight() {
+    let Some(mut r) = rig(&[]).await else { return };
+    let echoed = r
+        .link
+        .param_set("EKF2_EV_CTRL", ParamValue::Int32(3))
+        .await
+        .expect("set");
+    assert_eq!(echoed, ParamValue::Int32(3));
+    let ev = r
+        .peer
+        .wait_for(|v| v["ev"] == "param_set", Duration::from_secs(2))
+        .await
+        .expect("param_set seen");
+    assert_eq!(ev["name"], "EKF2_EV_CTRL");
+    assert_eq!(ev["bits"], 3, "INT32 is bit-copied, not converted to 3.0");
+    assert_eq!(ev["type"], 6);
+    assert_eq!(
+        r.link.param_get("EKF2_EV_CTRL").await.unwrap(),
+        ParamValue::Int32(3)
+    );
+    assert_eq!(
+        r.link.param_get("COM_OF_LOSS_T").await.unwrap(),
+        ParamValue::Real32(1.0)
+    );
+    assert!(matches!(
+        r.link.param_get("NO_SUCH_PARAM").await,
+        Err(aerograsp::link::ParamError::Timeout { attempts: 3, .. })
+    ));
+    let mut cfg = aerograsp::config::Ekf2Config {
+        apply: false,
+        ev_ctrl: 1,
+        hgt_ref: 2,
+        ev_delay_ms: 140.0,
+        of_loss_t_s: 1.0,
+        obl_rc_act: 4,
+    };
+    let e = link::params::ekf2_preflight(&r.link, &cfg)
+        .await
+        .unwrap_err();
+    let link::params::PreflightError::Mismatches(m) = e else {
+        panic!("{e}")
+    };
+    let names: Vec<_> = m.iter().map(|m| m.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "EKF2_EV_CTRL",
+            "EKF2_HGT_REF",
+            "EKF2_EV_DELAY",
+            "COM_OBL_RC_ACT"
+        ]
+    );
+    cfg.apply = true;
+    let applied = link::params::ekf2_preflight(&r.link, &cfg)
+        .await
+        .expect("applied");
+    assert_eq!(applied.len(), 4);
+    assert!(applied
+        .iter()
+        .any(|a| a.name == "EKF2_EV_DELAY" && a.reboot_required));
+    assert!(
+        link::params::ekf2_preflight(&r.link, &cfg)
+            .await
+            .unwrap()
+            .is_empty(),
+        "now matching"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_bytes_counted_and_skipped() {
+    let Some(mut r) = rig(&["--garbage-at", "1.5"]).await else {
+        return;
+    };
+    r.peer
+        .wait_for(|v| v["ev"] == "garbage_sent", Duration::from_secs(5))
+        .await
+        .expect("garbage sent");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let before = r.link.stats();
+    assert!(before.malformed >= 1, "{before:?}");
+    assert!(before.foreign >= 1, "{before:?}");
+    // The reader survived: frames keep coming and commands still work.
+    r.link
+        .arm(false)
+        .await
+        .expect("link still works after garbage");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let after = r.link.stats();
+    assert!(after.frames_received > before.frames_received);
+    assert!(after.frames_sent > 0);
+    assert!(r.link.telemetry().borrow().connected);
+}
