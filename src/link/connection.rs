@@ -19,7 +19,6 @@ use mavlink::{AsyncConnectable, AsyncConnection, AsyncMavConnection, MavHeader};
 use tokio::sync::watch;
 
 use super::{LinkError, LinkStats};
-use crate::config::SigningConfig;
 
 /// A freshly opened connection.
 pub struct Opened {
@@ -98,18 +97,8 @@ pub fn load_signing_key(path: &str) -> Result<[u8; 32], LinkError> {
 }
 
 /// Turns on MAVLink 2 signing: outgoing frames signed, unsigned incoming frames rejected.
-pub fn enable_signing(
-    conn: &mut AsyncConnection<MavMessage>,
-    cfg: &SigningConfig,
-) -> Result<(), LinkError> {
-    let key = load_signing_key(&cfg.key_file)?;
-    conn.setup_signing(Some(mavlink::SigningConfig::new(
-        key,
-        cfg.link_id,
-        true,
-        false,
-    )));
-    Ok(())
+pub fn enable_signing(conn: &mut AsyncConnection<MavMessage>, key: [u8; 32], link_id: u8) {
+    conn.setup_signing(Some(mavlink::SigningConfig::new(key, link_id, true, false)));
 }
 
 #[derive(Debug, Default)]

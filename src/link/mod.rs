@@ -310,9 +310,15 @@ impl Link {
                 cfg.sysid, cfg.compid
             )));
         }
+        // The key is checked before anything is opened, so a bad key never leaves a socket behind.
+        let key = if cfg.signing.enabled {
+            Some(connection::load_signing_key(&cfg.signing.key_file)?)
+        } else {
+            None
+        };
         let mut opened = connection::open(&cfg.address).await?;
-        if cfg.signing.enabled {
-            connection::enable_signing(&mut opened.conn, &cfg.signing)?;
+        if let Some(key) = key {
+            connection::enable_signing(&mut opened.conn, key, cfg.signing.link_id);
         }
         let conn = Arc::new(Conn::new(
             opened.conn,

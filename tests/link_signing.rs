@@ -1,0 +1,149 @@
+//! MAVLink 2 signing on the link, against an in-process rust-mavlink peer on real UDP sockets:
+//! a signed autopilot is heard, an unsigned one is not, and a key file with loose permissions
+//! or the wrong size is refused before anything is opened.
+
+use std::io::Write;
+use std::os::unix::fs::PermissionsExt;
+use std::time::Duration;
+
+use aerograsp::config::{LinkConfig, OffboardConfig, SigningConfig};
+use aerograsp::link::{Link, LinkError};
+use mavlink::dialects::common::*;
+use mavlink::{AsyncMavConnection, MavHeader};
+use tokio::sync::watch;
+
+fn cfg(key_file: &str) -> LinkConfig {
+    LinkConfig {
+        address: "udpin:127.0.0.1:0".into(),
+        sysid: 1,
+        compid: 191,
+        autopilot_sysid: 1,
+        autopilot_compid: 1,
+        heartbeat_hz: 1.0,
+        link_timeout_s: 2.0,
+        command_timeout_s: 0.3,
+        command_attempts: 2,
+        param_timeout_s: 0.3,
+        param_attempts: 2,
+        timesync_hz: 10.0,
+        signing: SigningConfig {
+            enabled: true,
+            key_file: key_file.into(),
+            link_id: 3,
+        },
+    }
+}
+
+fn off() -> OffboardConfig {
+    OffboardConfig {
+        rate_hz: 20.0,
+        prestream_s: 1.0,
+        pos_kp_xy: 1.0,
+        pos_ki_xy: 0.0,
+        pos_kd_xy: 0.0,
+        pos_kp_z: 1.0,
+        pos_ki_z: 0.0,
+        pos_kd_z: 0.0,
+        max_vel_xy_mps: 1.0,
+        max_vel_up_mps: 0.5,
+        max_vel_down_mps: 0.5,
+    }
+}
+
+fn key_file(dir: &tempfile::TempDir, key: &[u8], mode: u32) -> String {
+    let p = dir.path().join("mavlink.key");
+    std::fs::File::create(&p).unwrap().write_all(key).unwrap();
+    std::fs::set_permissions(&p, std::fs::Permissions::from_mode(mode)).unwrap();
+    p.to_str().unwrap().to_string()
+}
+
+fn heartbeat() -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_HEXAROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        system_status: MavState::MAV_STATE_STANDBY,
+        mavlink_version: 3,
+    })
+}
+
+/// Sends heartbeats (signed with `key` if given) to `port` until `stop`, and reports whether
+/// it heard a signed heartbeat back from the link.
+async fn autopilot(port: u16, key: Option<[u8; 32]>, dur: Duration) -> bool {
+    let mut conn = mavlink::connect_async::<MavMessage>(&format!("udpout:127.0.0.1:{port}"))
+        .await
+        .unwrap();
+    if let Some(k) = key {
+        conn.setup_signing(Some(mavlink::SigningConfig::new(k, 1, true, false)));
+    }
+    let hdr = MavHeader {
+        system_id: 1,
+        component_id: 1,
+        sequence: 0,
+    };
+    let deadline = tokio::time::Instant::now() + dur;
+    let mut heard = false;
+    while tokio::time::Instant::now() < deadline {
+        conn.send(&hdr, &heartbeat()).await.unwrap();
+        if let Ok(Ok((h, MavMessage::HEARTBEAT(_)))) =
+            tokio::time::timeout(Duration::from_millis(200), conn.recv()).await
+        {
+            heard |= h.component_id == 191;
+        }
+    }
+    heard
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn signed_peer_is_heard_unsigned_is_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = [0x5au8; 32];
+    let path = key_file(&dir, &key, 0o600);
+    let (_stop, rx) = watch::channel(false);
+
+    let link = Link::start(&cfg(&path), &off(), rx.clone())
+        .await
+        .expect("link with signing");
+    let port = link.local_addr().unwrap().port();
+    let heard = autopilot(port, Some(key), Duration::from_millis(1500)).await;
+    link.wait_connected(Duration::from_millis(100))
+        .await
+        .expect("signed autopilot heard");
+    assert!(
+        heard,
+        "the link's own heartbeat is signed and verifies with the key"
+    );
+
+    let link2 = Link::start(&cfg(&path), &off(), rx)
+        .await
+        .expect("second link");
+    let port2 = link2.local_addr().unwrap().port();
+    autopilot(port2, None, Duration::from_millis(1200)).await;
+    assert!(
+        link2
+            .wait_connected(Duration::from_millis(100))
+            .await
+            .is_err(),
+        "unsigned heartbeats must be rejected"
+    );
+}
+
+#[tokio::test]
+async fn loose_or_short_key_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_stop, rx) = watch::channel(false);
+    let path = key_file(&dir, &[1u8; 32], 0o644);
+    match Link::start(&cfg(&path), &off(), rx.clone()).await {
+        Err(e @ LinkError::SigningKey { .. }) => {
+            assert!(e.to_string().contains("must be 0600"), "{e}")
+        }
+        Err(e) => panic!("wrong error: {e}"),
+        Ok(_) => panic!("a 0644 key was accepted"),
+    }
+    let path = key_file(&dir, &[1u8; 16], 0o600);
+    match Link::start(&cfg(&path), &off(), rx).await {
+        Err(e) => assert!(e.to_string().contains("exactly 32"), "{e}"),
+        Ok(_) => panic!("a 16-byte key was accepted"),
+    }
+}
