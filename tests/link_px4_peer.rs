@@ -158,8 +158,12 @@ struct Rig {
 }
 
 async fn rig(extra: &[&str]) -> Option<Rig> {
+    rig_with(link_cfg(), extra).await
+}
+
+async fn rig_with(cfg: LinkConfig, extra: &[&str]) -> Option<Rig> {
     let (shutdown, rx) = watch::channel(false);
-    let link = Link::start(&link_cfg(), &offboard_cfg(), rx)
+    let link = Link::start(&cfg, &offboard_cfg(), rx)
         .await
         .expect("link starts");
     let port = link.local_addr().expect("udpin reports its port").port();
@@ -529,4 +533,50 @@ async fn malformed_bytes_counted_and_skipped() {
     assert!(after.frames_received > before.frames_received);
     assert!(after.frames_sent > 0);
     assert!(r.link.telemetry().borrow().connected);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn heartbeat_loss_and_regain() {
+    let cfg = LinkConfig {
+        link_timeout_s: 1.5,
+        ..link_cfg()
+    };
+    let Some(r) = rig_with(cfg, &["--silent-at", "0.5", "--silent-for", "3.0"]).await else {
+        return;
+    };
+    let mut events = r.link.events();
+    assert_eq!(
+        next_link_event(&mut events).await,
+        Some(link::LinkEvent::Lost)
+    );
+    assert!(!r.link.telemetry().borrow().connected);
+    assert!(matches!(
+        r.link.arm(false).await,
+        Err(CommandError::LinkDown { .. })
+    ));
+    assert_eq!(
+        next_link_event(&mut events).await,
+        Some(link::LinkEvent::Regained)
+    );
+    assert!(r.link.telemetry().borrow().connected);
+}
+
+/// The next link-state event (STATUSTEXTs skipped), within 6 s.
+async fn next_link_event(
+    events: &mut tokio::sync::broadcast::Receiver<link::LinkEvent>,
+) -> Option<link::LinkEvent> {
+    let fut = async {
+        loop {
+            match events.recv().await {
+                Ok(link::LinkEvent::StatusText { .. }) => continue,
+                Ok(e) => return Some(e),
+                Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(_) => return None,
+            }
+        }
+    };
+    tokio::time::timeout(Duration::from_secs(6), fut)
+        .await
+        .ok()
+        .flatten()
 }

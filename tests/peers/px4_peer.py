@@ -55,6 +55,8 @@ def main():
     ap.add_argument("--drop-first-command", action="store_true")
     ap.add_argument("--deny-arm", help="deny arming with this STATUSTEXT")
     ap.add_argument("--garbage-at", type=float, help="send malformed bytes at this time (s)")
+    ap.add_argument("--silent-at", type=float, help="stop heartbeats at this time (s)")
+    ap.add_argument("--silent-for", type=float, default=0.0, help="... for this long (s)")
     ap.add_argument("--duration", type=float, default=60.0)
     a = ap.parse_args()
 
@@ -79,7 +81,8 @@ def main():
             break
         if select.select([sys.stdin], [], [], 0)[0] and not sys.stdin.readline():
             break  # the test closed our stdin: it is done
-        if now >= next_hb:
+        silent = a.silent_at is not None and a.silent_at <= now - t0 < a.silent_at + a.silent_for
+        if now >= next_hb and not silent:
             next_hb = now + 1.0
             conn.mav.heartbeat_send(
                 mav.MAV_TYPE_HEXAROTOR,
