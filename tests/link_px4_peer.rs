@@ -311,8 +311,8 @@ async fn timesync_answered_and_offset_converges() {
     let s = tokio::time::timeout(Duration::from_secs(10), ts.wait_for(|s| s.converged))
         .await
         .expect("converges within 10 s")
-        .expect("timesync channel")
-        .clone();
+        .expect("timesync channel");
+    let s = *s;
     assert!(s.samples >= aerograsp::link::timesync::CONVERGENCE_SAMPLES);
     assert!(s.rtt_ns.unwrap() < 10_000_000);
 }

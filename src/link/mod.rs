@@ -157,6 +157,12 @@ impl Inner {
             .send(LinkEvent::StatusText { severity, text });
     }
 
+    /// Target fields of 0 mean "everyone" (and are what older PX4 sends).
+    fn addressed_to_us(&self, target_system: u8, target_component: u8) -> bool {
+        (target_system == 0 || target_system == self.cfg.sysid)
+            && (target_component == 0 || target_component == self.cfg.compid)
+    }
+
     fn reason_since(&self, since: Instant) -> Option<String> {
         let texts: Vec<_> = lock(&self.texts).iter().cloned().collect();
         command::pick_reason(&texts, since)
@@ -178,6 +184,9 @@ impl Dispatch for Inner {
                 return None;
             }
             MavMessage::TIMESYNC(ts) => {
+                if !self.addressed_to_us(ts.target_system, ts.target_component) {
+                    return None;
+                }
                 let our_now = timesync::mono_ns();
                 if let Some(reply) = timesync::answer(ts, our_now, self.conn.target()) {
                     return Some(MavMessage::TIMESYNC(reply));
@@ -195,6 +204,10 @@ impl Dispatch for Inner {
                 return None;
             }
             MavMessage::COMMAND_ACK(ack) => {
+                // PX4 addresses ACKs to the command's sender; one for a GCS is not ours.
+                if !self.addressed_to_us(ack.target_system, ack.target_component) {
+                    return None;
+                }
                 if let Some(tx) = lock(&self.acks).get(&(ack.command as u32)) {
                     let _ = tx.send(ack.result);
                 }
@@ -258,7 +271,7 @@ async fn run_heartbeat(inner: Arc<Inner>, mut shutdown: watch::Receiver<bool>) {
 }
 
 async fn run_timesync(inner: Arc<Inner>, mut shutdown: watch::Receiver<bool>) {
-    if !(inner.cfg.timesync_hz > 0.0) {
+    if inner.cfg.timesync_hz.is_nan() || inner.cfg.timesync_hz <= 0.0 {
         return;
     }
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(1.0 / inner.cfg.timesync_hz));

@@ -315,9 +315,12 @@ impl Offboard {
         s.generation += 1;
     }
     /// Stops streaming (PX4 then holds for COM_FAIL_ACT_T and applies COM_OBL_RC_ACT if in offboard).
+    /// The setpoint is forgotten too, so a later `start()` holds where the vehicle is then
+    /// instead of resuming an old target.
     pub fn stop(&self) {
         let mut s = self.lock();
         s.streaming = false;
+        s.setpoint = None;
         s.since = None;
         s.generation += 1;
     }
@@ -560,6 +563,33 @@ mod tests {
                 p_ned_m: Vector3::new(1.0, 2.0, -1.0),
                 yaw_rad: 0.7
             }
+        );
+    }
+
+    #[test]
+    fn stop_forgets_the_setpoint() {
+        let t = Telemetry {
+            p_ned_m: Some(Vector3::new(0.0, 0.0, -0.2)),
+            ..Default::default()
+        };
+        let (_tx, rx) = watch::channel(t);
+        let off = Offboard::new(rx, &cfg());
+        off.set(Setpoint::Position {
+            p_ned_m: Vector3::new(0.0, 0.0, -1.5),
+            yaw_rad: 0.0,
+        });
+        off.start();
+        assert!(off.is_streaming());
+        assert_eq!(off.streaming_for(), Duration::ZERO, "nothing sent yet");
+        off.stop();
+        assert_eq!(off.setpoint(), None);
+        off.start();
+        assert_eq!(
+            off.setpoint(),
+            Some(Setpoint::Position {
+                p_ned_m: Vector3::new(0.0, 0.0, -0.2),
+                yaw_rad: 0.0
+            })
         );
     }
 }
