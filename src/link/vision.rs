@@ -299,9 +299,13 @@ impl RateMeter {
     }
 }
 
+/// The rate meter needs its whole window before a low rate means anything.
+const RATE_WARMUP: Duration = Duration::from_secs(2);
+
 struct Shared {
     converter: VioConverter,
     rate: RateMeter,
+    first_arrival: Option<Instant>,
     last_arrival: Option<Instant>,
     forwarded: u64,
     rejected: u64,
@@ -320,6 +324,7 @@ pub async fn spawn(
     let shared = Arc::new(Mutex::new(Shared {
         converter: VioConverter::new(cfg),
         rate: RateMeter::default(),
+        first_arrival: None,
         last_arrival: None,
         forwarded: 0,
         rejected: 0,
@@ -387,6 +392,7 @@ async fn receive(
             let mut s = lock(&shared);
             s.rate.push(arrival);
             s.last_arrival = Some(arrival);
+            s.first_arrival.get_or_insert(arrival);
             match s.converter.convert(&odo, stamp) {
                 Ok((msg, sample)) => {
                     let t_s = arrival.duration_since(epoch).as_secs_f64();
@@ -453,7 +459,7 @@ async fn monitor(
         }
         let now = Instant::now();
         let run_estimate = now.duration_since(last_estimate) >= Duration::from_secs(2);
-        let (rate_hz, last_arrival, forwarded, rejected, resets, estimate) = {
+        let (rate_hz, first_arrival, last_arrival, forwarded, rejected, resets, estimate) = {
             let mut s = lock(&shared);
             let resets = s.converter.resets();
             if resets != last_resets {
@@ -463,6 +469,7 @@ async fn monitor(
             let estimate = run_estimate.then(|| s.delay.estimate());
             (
                 s.rate.rate_hz(now),
+                s.first_arrival,
                 s.last_arrival,
                 s.forwarded,
                 s.rejected,
@@ -487,7 +494,9 @@ async fn monitor(
             tracing::warn!("vio: stale, no pose for {:.2} s", last_age_s.unwrap_or(0.0));
         }
         was_stale = stale;
-        let low = last_arrival.is_some() && rate_hz < cfg.min_rate_hz;
+        // Judge the rate only once the meter's window has filled.
+        let warmed_up = first_arrival.is_some_and(|f| now.duration_since(f) >= RATE_WARMUP);
+        let low = warmed_up && rate_hz < cfg.min_rate_hz;
         if low && !warned_rate {
             tracing::warn!(
                 "vio: rate {rate_hz:.1} Hz is below {:.1} Hz; EKF2 stops fusing vision at 5 Hz or less",
