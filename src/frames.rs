@@ -7,7 +7,7 @@
 //! ENU→NED swaps x/y and flips z (180° about the (1,1,0)/√2 axis), FLU→FRD flips y and z (180°
 //! about x). Each is its own inverse.
 
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 /// The rotation taking ENU coordinates to NED coordinates (also NED → ENU: it is an involution).
 pub fn rot_enu_to_ned() -> Rotation3<f64> {
@@ -60,6 +60,22 @@ pub fn q_frd_to_ned_to_q_flu_to_enu(q_frd_to_ned: &UnitQuaternion<f64>) -> UnitQ
     let r_ned_to_enu = UnitQuaternion::from_rotation_matrix(&rot_enu_to_ned());
     let r_flu_to_frd = UnitQuaternion::from_rotation_matrix(&rot_flu_to_frd());
     r_ned_to_enu * q_frd_to_ned * r_flu_to_frd
+}
+
+/// A pose (body FLU in world ENU, as ROS and the VIO give it) as PX4's (body FRD in world NED).
+pub fn pose_enu_flu_to_ned_frd(pose: &Isometry3<f64>) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::from(enu_to_ned(&pose.translation.vector)),
+        q_flu_to_enu_to_q_frd_to_ned(&pose.rotation),
+    )
+}
+
+/// The inverse of [`pose_enu_flu_to_ned_frd`].
+pub fn pose_ned_frd_to_enu_flu(pose: &Isometry3<f64>) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::from(ned_to_enu(&pose.translation.vector)),
+        q_frd_to_ned_to_q_flu_to_enu(&pose.rotation),
+    )
 }
 
 /// MAVLink order (w, x, y, z) → nalgebra, normalised. `None` for a zero, NaN or infinite quaternion
@@ -177,5 +193,29 @@ mod tests {
         let q = UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3);
         let back = quat_from_wxyz(quat_to_wxyz(&q)).unwrap();
         assert!(back.angle_to(&q) < 1e-6);
+    }
+
+    #[test]
+    fn poses_convert_points_consistently() {
+        let pose_enu = Isometry3::from_parts(
+            Translation3::new(1.0, 2.0, 3.0),
+            UnitQuaternion::from_euler_angles(0.1, -0.2, 0.8),
+        );
+        let pose_ned = pose_enu_flu_to_ned_frd(&pose_enu);
+        assert!(close(
+            &pose_ned.translation.vector,
+            &Vector3::new(2.0, 1.0, -3.0)
+        ));
+        // A point on the body (e.g. the gripper, given in FLU) lands on the same world point.
+        let b_flu = Vector3::new(0.3, -0.1, -0.2);
+        let w_enu = pose_enu.transform_point(&b_flu.into()).coords;
+        let w_ned = pose_ned.transform_point(&flu_to_frd(&b_flu).into()).coords;
+        assert!(close(&enu_to_ned(&w_enu), &w_ned));
+        let back = pose_ned_frd_to_enu_flu(&pose_ned);
+        assert!(close(
+            &back.translation.vector,
+            &pose_enu.translation.vector
+        ));
+        assert!(back.rotation.angle_to(&pose_enu.rotation) < 1e-9);
     }
 }

@@ -7,6 +7,11 @@
 //!
 //! `udpin:` addresses are bound here with a std socket and handed to the crate, so port 0 works
 //! and the bound address is known ([`Opened::local_addr`]) — the tests rely on that.
+//!
+//! Transport notes: `tcpin:` waits in `open` until one client connects (rust-mavlink accepts a
+//! single stream); a TCP peer that goes away is not reconnected (the reader logs the EOF and keeps
+//! polling). `udpin:` answers whoever spoke last, so nothing is sent before the autopilot's first
+//! packet — PX4 SITL speaks first on its onboard port, as it does here.
 
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicU64, Ordering};
