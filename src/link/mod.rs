@@ -614,3 +614,81 @@ impl Link {
         &self.inner.offboard
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::SigningConfig;
+
+    fn cfg() -> LinkConfig {
+        LinkConfig {
+            address: "udpin:127.0.0.1:0".into(),
+            sysid: 1,
+            compid: 191,
+            autopilot_sysid: 1,
+            autopilot_compid: 1,
+            heartbeat_hz: 1.0,
+            link_timeout_s: 1.5,
+            command_timeout_s: 0.1,
+            command_attempts: 2,
+            param_timeout_s: 0.1,
+            param_attempts: 2,
+            timesync_hz: 10.0,
+            signing: SigningConfig {
+                enabled: false,
+                key_file: String::new(),
+                link_id: 0,
+            },
+        }
+    }
+
+    fn off() -> OffboardConfig {
+        OffboardConfig {
+            rate_hz: 50.0,
+            prestream_s: 1.0,
+            pos_kp_xy: 1.0,
+            pos_ki_xy: 0.0,
+            pos_kd_xy: 0.0,
+            pos_kp_z: 1.0,
+            pos_ki_z: 0.0,
+            pos_kd_z: 0.0,
+            max_vel_xy_mps: 1.0,
+            max_vel_up_mps: 0.5,
+            max_vel_down_mps: 0.5,
+        }
+    }
+
+    #[tokio::test]
+    async fn refuses_the_autopilots_own_identity() {
+        let (_tx, rx) = watch::channel(false);
+        let bad = LinkConfig { compid: 1, ..cfg() };
+        match Link::start(&bad, &off(), rx).await {
+            Err(e @ LinkError::BadConfig(_)) => assert!(e.to_string().contains("compid 1"), "{e}"),
+            Err(e) => panic!("wrong error: {e}"),
+            Ok(_) => panic!("started as the autopilot"),
+        }
+    }
+
+    #[tokio::test]
+    async fn nothing_goes_out_before_the_autopilot_is_heard() {
+        let (_tx, rx) = watch::channel(false);
+        let link = Link::start(&cfg(), &off(), rx).await.unwrap();
+        assert!(matches!(
+            link.arm(false).await,
+            Err(CommandError::LinkDown { .. })
+        ));
+        assert!(matches!(
+            link.param_get("EKF2_EV_CTRL").await,
+            Err(ParamError::LinkDown { .. })
+        ));
+        assert!(matches!(
+            link.param_get("A_NAME_LONGER_THAN_16").await,
+            Err(ParamError::NameTooLong { .. })
+        ));
+        assert!(matches!(
+            link.wait_connected(Duration::from_millis(50)).await,
+            Err(LinkError::NoHeartbeat(_))
+        ));
+        assert!(!link.telemetry().borrow().connected);
+    }
+}
