@@ -580,3 +580,45 @@ async fn next_link_event(
         .ok()
         .flatten()
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_vio_rate_measured_and_stale_detected() {
+    let (shutdown, rx) = watch::channel(false);
+    let link = Link::start(&link_cfg(), &offboard_cfg(), rx.clone())
+        .await
+        .expect("link");
+    let vio_cfg = VioConfig {
+        address: "udpin:127.0.0.1:0".into(),
+        input_frame: VioInputFrame::EnuFlu,
+        output: VioOutput::VisionPositionEstimate,
+        position_variance_m2: 0.0025,
+        orientation_variance_rad2: 0.0025,
+        min_rate_hz: 5.0,
+        stale_after_s: 0.5,
+        reset_jump_m: 0.5,
+    };
+    let vio = link::vision::spawn(&vio_cfg, link.clone(), rx)
+        .await
+        .expect("vio");
+    let vio_target = format!("127.0.0.1:{}", vio.local_addr().unwrap().port());
+    let port = link.local_addr().unwrap().port();
+    let Some(peer) = Peer::start(port, &["--vio-target", &vio_target, "--vio-rate", "4"]).await
+    else {
+        return;
+    };
+    let mut status = vio.status();
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let s = status.borrow_and_update().clone();
+    assert!((s.rate_hz - 4.0).abs() < 1.0, "rate {:.2} Hz", s.rate_hz);
+    assert!(!s.stale);
+    assert!(s.forwarded >= 8, "{s:?}");
+    // The VIO (the peer) goes away: the status turns stale.
+    drop(peer);
+    let s = tokio::time::timeout(Duration::from_secs(3), status.wait_for(|s| s.stale))
+        .await
+        .expect("stale within 3 s")
+        .unwrap()
+        .clone();
+    assert!(s.last_age_s.unwrap() > 0.5);
+    drop(shutdown);
+}
