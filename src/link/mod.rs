@@ -58,7 +58,10 @@ pub enum LinkEvent {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct LinkStats {
     pub frames_received: u64,
-    /// Frames that failed to parse (bad CRC, unknown id, truncated): skipped, never fatal.
+    /// CRC-valid frames whose payload failed to decode (e.g. an enum value out of range):
+    /// skipped, never fatal. Frames with a bad CRC, an unknown message id or a bad signature are
+    /// dropped inside rust-mavlink 0.21's frame decoder before the reader sees them, so they are
+    /// skipped but not counted here.
     pub malformed: u64,
     /// Well-formed messages from a system/component we do not talk to: ignored.
     pub foreign: u64,
