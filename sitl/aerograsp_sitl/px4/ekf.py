@@ -45,12 +45,15 @@ class EvSample:
 
 
 class _Entry:
-    __slots__ = ("t", "p", "v", "p00", "p01", "p11", "a", "dt")
+    """The state after the prediction to `t` and the measurements fused at `t` (kept to replay)."""
+
+    __slots__ = ("t", "p", "v", "p00", "p01", "p11", "a", "dt", "meas")
 
     def __init__(self, t, p, v, p00, p01, p11, a, dt):
         self.t, self.p, self.v = t, p, v
         self.p00, self.p01, self.p11 = p00, p01, p11
         self.a, self.dt = a, dt
+        self.meas: list[tuple] = []
 
 
 class Ekf:
@@ -103,8 +106,7 @@ class Ekf:
         if not self.horizontal_aided(t_s):
             # EKF2 fuses a fake position at the last known one while nothing aids the horizontal.
             for axis in (0, 1):
-                self._update_pos(axis, self.fake_pos_xy[axis], FAKE_POS_VAR_M2, gate=None)
-            self._write_back()
+                self._apply_now(("pos", axis, self.fake_pos_xy[axis], FAKE_POS_VAR_M2, None))
 
     def _propagate(self, a_ned, dt):
         self.p = self.p + self.v * dt + 0.5 * a_ned * dt * dt
@@ -115,10 +117,37 @@ class Ekf:
         self.p01 = p01 + dt * p11 + q * dt ** 3 / 2
         self.p11 = p11 + q * dt * dt + q * dt * 0.05  # a little extra: no bias states
 
-    def _write_back(self):
-        e = self.hist[-1]
+    def _save(self, e: _Entry) -> None:
         e.p, e.v = self.p.copy(), self.v.copy()
         e.p00, e.p01, e.p11 = self.p00.copy(), self.p01.copy(), self.p11.copy()
+
+    def _apply(self, m: tuple):
+        """One measurement: ("pos"|"vel", axis, z, var, gate) or ("reset", axis, z, var, None)."""
+        kind, axis, z, var, gate = m
+        if kind == "reset":
+            self.p[axis] = z
+            self.p00[axis] = var
+            self.p01[axis] = 0.0
+            return 0.0, True
+        if kind == "posxy":
+            # EKF2 gates the horizontal position as one: either axis failing rejects both
+            ratio = max((z[a] - self.p[a]) ** 2 / (gate * gate * (self.p00[a] + var[a])) for a in (0, 1))
+            if ratio > 1.0:
+                return ratio, False
+            for a in (0, 1):
+                self._update_pos(a, z[a], var[a], None)
+            return ratio, True
+        if kind == "pos":
+            return self._update_pos(axis, z, var, gate)
+        return self._update_vel(axis, z, var, gate)
+
+    def _apply_now(self, m: tuple):
+        """Fuse at the newest state, and remember it so a later rewind replays it."""
+        r = self._apply(m)
+        e = self.hist[-1]
+        e.meas.append(m)
+        self._save(e)
+        return r
 
     # ---- delayed fusion ---------------------------------------------------------------------
     def _rewind(self, t_m: float) -> int | None:
@@ -133,13 +162,22 @@ class Ekf:
         self.p00, self.p01, self.p11 = e.p00.copy(), e.p01.copy(), e.p11.copy()
         return k
 
-    def _replay(self, k: int) -> None:
-        self.hist[k].p, self.hist[k].v = self.p.copy(), self.v.copy()
-        self.hist[k].p00, self.hist[k].p01, self.hist[k].p11 = self.p00.copy(), self.p01.copy(), self.p11.copy()
+    def _fuse_at(self, t_m: float, meas: list[tuple]):
+        """Fuse measurements taken at t_m against the state the filter had then, then propagate
+        forward again, re-fusing everything fused since; per-measurement (ratio, ok), or None if
+        t_m is older than the buffer."""
+        k = self._rewind(min(t_m, self.t))
+        if k is None:
+            return None
+        results = [self._apply(m) for m in meas]
+        self.hist[k].meas.extend(meas)
+        self._save(self.hist[k])
         for e in self.hist[k + 1:]:
             self._propagate(e.a, e.dt)
-            e.p, e.v = self.p.copy(), self.v.copy()
-            e.p00, e.p01, e.p11 = self.p00.copy(), self.p01.copy(), self.p11.copy()
+            for m in e.meas:
+                self._apply(m)
+            self._save(e)
+        return results
 
     def _update_pos(self, axis, z, var, gate):
         s = self.p00[axis] + var
@@ -189,11 +227,6 @@ class Ekf:
             self.ev_fusing = False
             return False
         t_m = sample.time_s - self.ev_delay_s
-        k = self._rewind(min(t_m, self.t))
-        if k is None:
-            self.ev_samples_rejected += 1
-            self._rewind(self.t)
-            return False
         noise_md = int(self.params.get("EKF2_EV_NOISE_MD"))
         evp = max(self.params.get("EKF2_EVP_NOISE"), 0.01)
         evv = max(self.params.get("EKF2_EVV_NOISE"), 0.01)
@@ -210,49 +243,35 @@ class Ekf:
         starting = not self.ev_fusing and (self.ev_last_fused_s is None
                                            or arrival_s - self.ev_last_fused_s > EV_STOP_AFTER_S)
         reset = starting or (self.ev_reset_counter is not None and sample.reset_counter != self.ev_reset_counter)
-        self.ev_reset_counter = sample.reset_counter
-        axes = []
-        if ev_ctrl & 1:
-            axes += [0, 1]
-        if ev_ctrl & 2 or self.hgt_ref == 3:
-            axes.append(2)
-        fused = False
         gate = max(self.params.get("EKF2_EVP_GATE"), 1.0)
-        if not reset and 0 in axes:
-            # EKF2 gates the horizontal position as one: either axis failing rejects both
-            ratios = [(sample.p_ned[a] - self.p[a]) ** 2 / (gate * gate * (self.p00[a] + pos_var[a]))
-                      for a in (0, 1) if math.isfinite(sample.p_ned[a])]
-            if ratios and max(ratios) > 1.0:
-                self.pos_test_ratio = max(ratios)
-                axes = [a for a in axes if a == 2]
-        for axis in axes:
-            z = sample.p_ned[axis]
-            if not math.isfinite(z):
-                continue
+        p = sample.p_ned
+        meas = []
+        if ev_ctrl & 1 and math.isfinite(p[0]) and math.isfinite(p[1]):
             if reset:
-                self.p[axis] = z
-                self.p00[axis] = pos_var[axis]
-                self.p01[axis] = 0.0
-                fused = True
-                continue
-            ratio, ok = self._update_pos(axis, z, pos_var[axis], gate)
-            self.pos_test_ratio = ratio
-            fused = fused or ok
-        if reset and fused:
-            self.pos_resets += 1
+                meas += [("reset", 0, p[0], pos_var[0], None), ("reset", 1, p[1], pos_var[1], None)]
+            else:
+                meas.append(("posxy", None, (p[0], p[1]), (pos_var[0], pos_var[1]), gate))
+        if (ev_ctrl & 2 or self.hgt_ref == 3) and math.isfinite(p[2]):
+            meas.append(("reset" if reset else "pos", 2, p[2], pos_var[2], gate))
         if ev_ctrl & 4 and sample.v_ned is not None:
             vel_var = var_of(sample.vel_var, evv)
             vgate = max(self.params.get("EKF2_EVV_GATE"), 1.0)
-            for axis in range(3):
-                z = sample.v_ned[axis]
-                if math.isfinite(z):
-                    _, ok = self._update_vel(axis, z, vel_var[axis], vgate)
-                    fused = fused or ok
-        self._replay(k)
+            meas += [("vel", a, sample.v_ned[a], vel_var[a], vgate) for a in range(3) if math.isfinite(sample.v_ned[a])]
+        results = self._fuse_at(t_m, meas) if meas else []
+        if results is None:
+            self.ev_samples_rejected += 1
+            return False
+        self.ev_reset_counter = sample.reset_counter
+        for m, (ratio, _) in zip(meas, results):
+            if m[0] == "posxy":
+                self.pos_test_ratio = ratio
+        fused = any(ok for _, ok in results)
+        if reset and fused:
+            self.pos_resets += 1
         if fused:
             self.ev_fusing = True
             self.ev_samples_fused += 1
-            if ev_ctrl & 1:
+            if ev_ctrl & 1 and any(ok for m, (_, ok) in zip(meas, results) if m[1] in (0, 1, None)):
                 self.ev_last_fused_s = arrival_s
         else:
             self.ev_samples_rejected += 1
@@ -278,16 +297,14 @@ class Ekf:
             vmax = self.params.get("EKF2_RNG_A_VMAX")
             if height > hmax or float(np.hypot(self.v[0], self.v[1])) > vmax:
                 return False
-        k = self._rewind(min(t_s - self.rng_delay_s, self.t))
-        if k is None:
-            self._rewind(self.t)
-            return False
         noise = max(self.params.get("EKF2_RNG_NOISE"), 0.01)
         var = noise ** 2 + (0.01 * height) ** 2
         gate = max(self.params.get("EKF2_RNG_GATE"), 1.0)
-        ratio, ok = self._update_pos(2, self.rng_origin_m - height, var, gate)
+        results = self._fuse_at(t_s - self.rng_delay_s, [("pos", 2, self.rng_origin_m - height, var, gate)])
+        if results is None:
+            return False
+        ratio, ok = results[0]
         self.hgt_test_ratio = ratio
-        self._replay(k)
         if ok:
             self.rng_last_fused_s = t_s
         return ok
@@ -301,8 +318,7 @@ class Ekf:
         if (self.hgt_ref == 2 and rng_fresh) or ev_hgt:
             return False
         noise = max(self.params.get("EKF2_BARO_NOISE"), 0.01)
-        ratio, ok = self._update_pos(2, -alt_m, noise ** 2, gate=5.0)
-        self._write_back()
+        _, ok = self._apply_now(("pos", 2, -alt_m, noise ** 2, 5.0))
         if ok:
             self.baro_last_fused_s = t_s
         return ok
