@@ -1,1 +1,466 @@
-//! (daemon author fills this)
+//! `aerograsp run`: the daemon. It wires the tasks — the PX4 link, the VIO forwarder, the control
+//! socket, the link-event forwarder, a mission when one is started — and owns their lifetime:
+//! one shutdown signal (`watch<bool>`) that every task watches, and a tracker that waits until
+//! all have stopped (mini-redis style). It also speaks systemd's notify protocol: READY=1 once
+//! the autopilot's heartbeat has been seen, STATUS= lines, WATCHDOG=1 from the main loop.
+//!
+//! Safe state on shutdown: the link stops the offboard stream (PX4 holds, then applies
+//! COM_OBL_RC_ACT), a running mission ends as aborted, the socket file is removed.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde_json::{json, Map, Value};
+use tokio::sync::{broadcast, mpsc, watch};
+
+use crate::config::{self, Config, LogConfig};
+use crate::control::{wait_true, Command, ControlError, ControlSocket, Event, Reply, Request};
+use crate::link::{Link, LinkError, LinkEvent, ParamValue, Telemetry};
+use crate::mission::runner::{spawn_hover, MissionHandle, MissionState};
+use crate::mission::KINDS;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Config file (default: ./config.toml, then /etc/aerograsp/config.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum DaemonError {
+    #[error(transparent)]
+    Control(#[from] ControlError),
+    #[error(transparent)]
+    Link(#[from] LinkError),
+}
+
+pub fn run(args: RunArgs) -> ExitCode {
+    let cfg = match config::find(args.config.as_deref()).and_then(|p| config::load(&p)) {
+        Ok(cfg) => cfg,
+        Err(e) => {
+            eprint!("{}", e.report());
+            return ExitCode::FAILURE;
+        }
+    };
+    init_tracing(&cfg.log);
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt,
+        Err(e) => {
+            tracing::error!("daemon: cannot start the tokio runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let result = runtime.block_on(async {
+        let (shutdown_tx, shutdown_rx) = watch::channel(false);
+        tokio::spawn(async move {
+            wait_for_signal().await;
+            tracing::info!("daemon: shutdown requested");
+            let _ = shutdown_tx.send(true);
+        });
+        serve(cfg, shutdown_rx).await
+    });
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e}");
+            let _ = sd_notify::notify(false, &[sd_notify::NotifyState::Status(&e.to_string())]);
+            ExitCode::FAILURE
+        }
+    }
+}
+
+async fn wait_for_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    match (
+        signal(SignalKind::terminate()),
+        signal(SignalKind::interrupt()),
+    ) {
+        (Ok(mut term), Ok(mut int)) => {
+            tokio::select! {
+                _ = term.recv() => {}
+                _ = int.recv() => {}
+            }
+        }
+        _ => {
+            tracing::warn!("daemon: cannot install signal handlers; ctrl-c only");
+            let _ = tokio::signal::ctrl_c().await;
+        }
+    }
+}
+
+/// Logging: journald under systemd (`log.target = auto` and JOURNAL_STREAM set) or when asked
+/// for, stderr otherwise. RUST_LOG overrides `log.level`.
+pub fn init_tracing(cfg: &LogConfig) {
+    use tracing_subscriber::prelude::*;
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env()
+        .or_else(|_| EnvFilter::builder().parse(&cfg.level))
+        .unwrap_or_else(|_| EnvFilter::new("info"));
+    let want_journald = match cfg.target.as_str() {
+        "journald" => true,
+        "auto" => std::env::var_os("JOURNAL_STREAM").is_some(),
+        _ => false,
+    };
+    let journald = if want_journald {
+        match tracing_journald::layer() {
+            Ok(layer) => Some(layer.with_syslog_identifier("aerograsp".into())),
+            Err(e) => {
+                eprintln!("aerograsp: journald unavailable ({e}); logging to stderr");
+                None
+            }
+        }
+    } else {
+        None
+    };
+    let stderr = journald
+        .is_none()
+        .then(|| tracing_subscriber::fmt::layer().with_writer(std::io::stderr));
+    let _ = tracing_subscriber::registry()
+        .with(filter)
+        .with(journald)
+        .with(stderr)
+        .try_init();
+}
+
+/// Waits until every task holding a token has dropped it.
+struct Tracker {
+    token: Option<mpsc::Sender<()>>,
+    done: mpsc::Receiver<()>,
+}
+
+impl Tracker {
+    fn new() -> Self {
+        let (token, done) = mpsc::channel(1);
+        Tracker {
+            token: Some(token),
+            done,
+        }
+    }
+    fn token(&self) -> mpsc::Sender<()> {
+        self.token
+            .clone()
+            .expect("tracker tokens are handed out before wait")
+    }
+    /// True when all stopped within `timeout`.
+    async fn wait(mut self, timeout: Duration) -> bool {
+        self.token = None;
+        tokio::time::timeout(timeout, self.done.recv())
+            .await
+            .is_ok()
+    }
+}
+
+fn notify(states: &[sd_notify::NotifyState]) {
+    if let Err(e) = sd_notify::notify(false, states) {
+        tracing::debug!("daemon: sd_notify failed: {e}");
+    }
+}
+
+/// Runs the daemon until `shutdown` turns true. Binds the control socket first, so a second
+/// daemon is refused before it touches the link.
+pub async fn serve(cfg: Config, mut shutdown: watch::Receiver<bool>) -> Result<(), DaemonError> {
+    let cfg = Arc::new(cfg);
+    let started = Instant::now();
+    let socket = ControlSocket::bind(
+        &config::socket_path(&cfg.control),
+        &cfg.control.allowed_group,
+    )?;
+    tracing::info!(socket = %socket.path().display(), "daemon: control socket ready");
+    notify(&[sd_notify::NotifyState::Status(&format!(
+        "waiting for the autopilot on {}",
+        cfg.link.address
+    ))]);
+    let link = Link::start(&cfg.link, &cfg.offboard, shutdown.clone()).await?;
+
+    let (events_tx, _) = broadcast::channel::<Event>(256);
+    let (requests_tx, mut requests) = mpsc::channel::<Request>(16);
+    let tracker = Tracker::new();
+
+    {
+        let (token, events, shutdown) = (tracker.token(), events_tx.clone(), shutdown.clone());
+        let max_line = cfg.control.max_line_bytes;
+        tokio::spawn(async move {
+            socket.serve(max_line, requests_tx, events, shutdown).await;
+            drop(token);
+        });
+    }
+    {
+        let (token, events, link, shutdown) = (
+            tracker.token(),
+            events_tx.clone(),
+            link.clone(),
+            shutdown.clone(),
+        );
+        tokio::spawn(async move {
+            forward_link_events(link, events, shutdown).await;
+            drop(token);
+        });
+    }
+    {
+        let (token, link, address, mut shutdown) = (
+            tracker.token(),
+            link.clone(),
+            cfg.link.address.clone(),
+            shutdown.clone(),
+        );
+        tokio::spawn(async move {
+            tokio::select! {
+                _ = announce_ready(&link, &address) => {}
+                _ = wait_true(&mut shutdown) => {}
+            }
+            drop(token);
+        });
+    }
+    // TODO(daemon, after the link merge): start link::vision::spawn(&cfg.vio, link.clone(), shutdown).
+
+    let mut watchdog_usec = 0u64;
+    let watchdog_period = sd_notify::watchdog_enabled(false, &mut watchdog_usec)
+        .then(|| Duration::from_micros(watchdog_usec / 2).max(Duration::from_millis(10)));
+    let mut watchdog = tokio::time::interval(watchdog_period.unwrap_or(Duration::from_secs(3600)));
+    let mut core = Core {
+        cfg: cfg.clone(),
+        link: link.clone(),
+        events: events_tx.clone(),
+        shutdown: shutdown.clone(),
+        mission: None,
+        started,
+    };
+    loop {
+        tokio::select! {
+            Some(request) = requests.recv() => core.handle(request),
+            _ = watchdog.tick(), if watchdog_period.is_some() => notify(&[sd_notify::NotifyState::Watchdog]),
+            _ = wait_true(&mut shutdown) => break,
+        }
+    }
+
+    notify(&[
+        sd_notify::NotifyState::Stopping,
+        sd_notify::NotifyState::Status("shutting down"),
+    ]);
+    link.offboard().stop();
+    if let Some(mission) = core.mission.take() {
+        let _ = tokio::time::timeout(Duration::from_secs(2), mission.join()).await;
+    }
+    drop(core);
+    if !tracker.wait(Duration::from_secs(3)).await {
+        tracing::warn!("daemon: some tasks did not stop within 3 s");
+    }
+    tracing::info!("daemon: stopped");
+    Ok(())
+}
+
+async fn announce_ready(link: &Link, address: &str) {
+    loop {
+        match link.wait_connected(Duration::from_secs(5)).await {
+            Ok(()) => break,
+            Err(LinkError::Stopped) => return,
+            Err(_) => {
+                tracing::info!(
+                    address,
+                    "daemon: still waiting for the autopilot's heartbeat"
+                );
+            }
+        }
+    }
+    tracing::info!(address, "daemon: autopilot heartbeat seen; ready");
+    notify(&[
+        sd_notify::NotifyState::Ready,
+        sd_notify::NotifyState::Status(&format!("link up on {address}")),
+    ]);
+}
+
+async fn forward_link_events(
+    link: Link,
+    events: broadcast::Sender<Event>,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    let mut rx = link.events();
+    loop {
+        let ev = tokio::select! {
+            ev = rx.recv() => ev,
+            _ = wait_true(&mut shutdown) => return,
+        };
+        let out = match ev {
+            Ok(LinkEvent::Connected) => Event::Link {
+                state: "connected".into(),
+            },
+            Ok(LinkEvent::Lost) => {
+                notify(&[sd_notify::NotifyState::Status("autopilot link lost")]);
+                Event::Link {
+                    state: "lost".into(),
+                }
+            }
+            Ok(LinkEvent::Regained) => {
+                notify(&[sd_notify::NotifyState::Status("link up (regained)")]);
+                Event::Link {
+                    state: "regained".into(),
+                }
+            }
+            Ok(LinkEvent::StatusText { severity, text }) => Event::Statustext { severity, text },
+            Err(broadcast::error::RecvError::Lagged(n)) => {
+                tracing::warn!("daemon: missed {n} link events");
+                continue;
+            }
+            Err(broadcast::error::RecvError::Closed) => return,
+        };
+        let _ = events.send(out);
+    }
+}
+
+/// The request handler: owns the mission slot.
+struct Core {
+    cfg: Arc<Config>,
+    link: Link,
+    events: broadcast::Sender<Event>,
+    shutdown: watch::Receiver<bool>,
+    mission: Option<MissionHandle>,
+    started: Instant,
+}
+
+impl Core {
+    fn handle(&mut self, request: Request) {
+        let Request { command, reply } = request;
+        let answer: Reply = match command {
+            Command::Status => Ok(self.status()),
+            Command::MissionStart { kind } => self.start_mission(&kind),
+            Command::MissionAbort => match &self.mission {
+                Some(m) if m.is_running() && m.abort("requested over the control socket") => {
+                    Ok(fields(json!({"aborting": true, "phase": m.state().phase})))
+                }
+                _ => Err("mission: no mission is running".into()),
+            },
+            Command::EvDelay { apply } => {
+                // Writing a parameter waits for PX4's echo; answer from a task to keep the loop free.
+                let link = self.link.clone();
+                let busy = self.mission.as_ref().is_some_and(|m| m.is_running());
+                tokio::spawn(async move {
+                    let _ = reply.send(ev_delay(&link, apply, busy).await);
+                });
+                return;
+            }
+        };
+        let _ = reply.send(answer);
+    }
+
+    fn start_mission(&mut self, kind: &str) -> Reply {
+        if !KINDS.contains(&kind) {
+            return Err(format!(
+                "mission: unknown kind '{kind}' (known: {})",
+                KINDS.join(", ")
+            ));
+        }
+        if let Some(m) = &self.mission {
+            if m.is_running() {
+                let phase = m.state().phase.map(|p| p.name()).unwrap_or("starting");
+                return Err(format!(
+                    "mission: a {} mission is already running (phase {phase})",
+                    m.state().kind
+                ));
+            }
+        }
+        if !self.link.telemetry().borrow().connected {
+            return Err(format!(
+                "mission: no autopilot heartbeat on {}; not starting",
+                self.cfg.link.address
+            ));
+        }
+        let handle = spawn_hover(
+            self.link.clone(),
+            self.cfg.clone(),
+            self.events.clone(),
+            self.shutdown.clone(),
+        );
+        self.mission = Some(handle);
+        tracing::info!(kind, "mission: started");
+        Ok(fields(json!({"started": true, "kind": kind})))
+    }
+
+    fn status(&self) -> Map<String, Value> {
+        let telemetry = self.link.telemetry().borrow().clone();
+        let mission: Option<MissionState> = self.mission.as_ref().map(|m| m.state());
+        fields(json!({
+            "daemon": {
+                "version": env!("CARGO_PKG_VERSION"),
+                "uptime_s": self.started.elapsed().as_secs_f64(),
+            },
+            "link": {
+                "address": self.cfg.link.address,
+                "connected": telemetry.connected,
+                "stats": self.link.stats(),
+            },
+            "telemetry": telemetry_summary(&telemetry),
+            "timesync": *self.link.timesync().borrow(),
+            "offboard": {
+                "streaming": self.link.offboard().is_streaming(),
+                "streaming_for_s": self.link.offboard().streaming_for().as_secs_f64(),
+            },
+            // TODO(daemon, after the link merge): VioStatus and its delay estimate.
+            "vio": Value::Null,
+            "delay": Value::Null,
+            "mission": mission,
+        }))
+    }
+}
+
+fn fields(v: Value) -> Map<String, Value> {
+    match v {
+        Value::Object(m) => m,
+        _ => Map::new(),
+    }
+}
+
+fn telemetry_summary(t: &Telemetry) -> Value {
+    let now = Instant::now();
+    let v3 = |v: Option<nalgebra::Vector3<f64>>| v.map(|v| [v.x, v.y, v.z]);
+    json!({
+        "armed": t.armed,
+        "mode": t.mode,
+        "landed_state": t.landed_state,
+        "system_status": t.system_status,
+        "heartbeat_age_s": t.last_heartbeat.map(|at| now.saturating_duration_since(at).as_secs_f64()),
+        "p_ned_m": v3(t.p_ned_m),
+        "v_ned_mps": v3(t.v_ned_mps),
+        "position_age_s": t.position_received_at.map(|at| now.saturating_duration_since(at).as_secs_f64()),
+        "attitude_rpy_rad": v3(t.attitude_rpy_rad),
+        "distance_m": t.distance_m,
+        "estimator_flags": t.estimator_flags,
+        "battery_voltage_v": t.battery_voltage_v,
+        "battery_remaining_pct": t.battery_remaining_pct,
+    })
+}
+
+/// `ev_delay`: reports the VIO delay estimate; with `apply`, writes it to EKF2_EV_DELAY, only
+/// while disarmed and no mission runs (PX4 reads it at boot; a write in flight does nothing
+/// useful and a reboot in flight is not an option).
+async fn ev_delay(link: &Link, apply: bool, mission_running: bool) -> Reply {
+    // TODO(daemon, after the link merge): take the estimate from VioStatus::delay.
+    let estimate_ms: Option<f64> = None;
+    let Some(lag_ms) = estimate_ms else {
+        return Err(
+            "ev_delay: no delay estimate yet (the VIO forwarder has not produced one)".into(),
+        );
+    };
+    if !apply {
+        return Ok(fields(json!({"lag_ms": lag_ms, "applied": false})));
+    }
+    if link.telemetry().borrow().armed {
+        return Err(
+            "ev_delay: refusing to write EKF2_EV_DELAY while armed; land and disarm first".into(),
+        );
+    }
+    if mission_running {
+        return Err("ev_delay: refusing to write EKF2_EV_DELAY while a mission runs".into());
+    }
+    let echoed = link
+        .param_set("EKF2_EV_DELAY", ParamValue::Real32(lag_ms as f32))
+        .await
+        .map_err(|e| format!("ev_delay: {e}"))?;
+    Ok(fields(
+        json!({"lag_ms": lag_ms, "applied": true, "echoed": echoed, "reboot_required": true}),
+    ))
+}

@@ -1,1 +1,53 @@
-fn main() {}
+//! The `aerograsp` binary: parses the command line and dispatches to the subcommand modules of
+//! the library (each has a clap `Args` struct and `run(args) -> ExitCode`). Nothing else lives here.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "aerograsp",
+    version,
+    about = "Onboard software of a rotation-aware aerial manipulator"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Run the daemon (PX4 link, VIO forwarding, control socket, missions).
+    Run(aerograsp::daemon::RunArgs),
+    /// Start, abort or inspect a mission through the daemon's control socket.
+    Mission(aerograsp::mission::cli::MissionArgs),
+    /// Check a config file and print every problem with its line.
+    CheckConfig(aerograsp::config::check::CheckConfigArgs),
+    // TODO(lead): enable once the vision author's `vision::cli` lands.
+    // /// Run the oriented-box detector on image files.
+    // Detect(aerograsp::vision::cli::DetectArgs),
+    /// Benchmarks that print latency figures.
+    #[command(subcommand)]
+    Bench(BenchCmd),
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCmd {
+    /// MAVLink link figures (round trips, codec throughput).
+    Link(aerograsp::link::bench::BenchLinkArgs),
+    // TODO(lead): enable once the vision author's `vision::bench` lands.
+    // /// Detector inference latency.
+    // Detect(aerograsp::vision::bench::BenchDetectArgs),
+}
+
+fn main() -> ExitCode {
+    match Cli::parse().command {
+        Cmd::Run(args) => aerograsp::daemon::run(args),
+        Cmd::Mission(args) => aerograsp::mission::cli::run(args),
+        Cmd::CheckConfig(args) => aerograsp::config::check::run(args),
+        // Cmd::Detect(args) => aerograsp::vision::cli::run(args),
+        Cmd::Bench(BenchCmd::Link(args)) => aerograsp::link::bench::run(args),
+        // Cmd::Bench(BenchCmd::Detect(args)) => aerograsp::vision::bench::run(args),
+    }
+}

@@ -1,4 +1,385 @@
-//! Configuration: typed sections (`types`), loading with line-numbered errors (daemon author).
+//! Configuration: the typed sections (`types`, shared with the link author), and loading a TOML
+//! file into them with every problem reported at once, each with its line and dotted key.
+//!
+//! Loading works key by key against the default `config.toml` (embedded at build time, and the
+//! schema's documentation): a key the default lacks is unknown, a key the user lacks is missing,
+//! and each user value is tried in place of the default one, so one bad value never hides the
+//! next. What survives is deserialized into [`Config`] and range-checked ([`validate`]).
 
+mod address;
+pub mod check;
+mod lines;
 mod types;
+mod validate;
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+pub use address::{parse_address, Address};
+pub use lines::KeyLines;
 pub use types::*;
+pub use validate::{validate, Violation};
+
+/// The default configuration (the repository's `config.toml`), which documents every key.
+pub const DEFAULT_TOML: &str = include_str!("../../config.toml");
+
+/// Where `run` and `check-config` look when no file is given, in order.
+pub const SEARCH_PATHS: [&str; 2] = ["config.toml", "/etc/aerograsp/config.toml"];
+
+/// One thing wrong with a config file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Problem {
+    /// 1-based line, when the problem has a place in the file.
+    pub line: Option<usize>,
+    /// Dotted key path (`link.compid`), when the problem is about one key.
+    pub field: Option<String>,
+    pub message: String,
+}
+
+impl fmt::Display for Problem {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if let Some(line) = self.line {
+            write!(f, "line {line}: ")?;
+        }
+        if let Some(field) = &self.field {
+            write!(f, "{field}: ")?;
+        }
+        f.write_str(&self.message)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("config: no config file found (looked at {looked})")]
+    NotFound { looked: String },
+    #[error("config: cannot read '{}': {source}", path.display())]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("config: '{}' has {} problem(s)", path.display(), problems.len())]
+    Invalid {
+        path: PathBuf,
+        problems: Vec<Problem>,
+    },
+}
+
+impl ConfigError {
+    /// Every problem on its own line, as `FILE:LINE: FIELD: message` (the form editors jump to).
+    pub fn report(&self) -> String {
+        match self {
+            ConfigError::Invalid { path, problems } => {
+                let mut out = String::new();
+                for p in problems {
+                    out.push_str(&path.display().to_string());
+                    if let Some(line) = p.line {
+                        out.push_str(&format!(":{line}"));
+                    }
+                    out.push_str(": ");
+                    if let Some(field) = &p.field {
+                        out.push_str(field);
+                        out.push_str(": ");
+                    }
+                    out.push_str(&p.message);
+                    out.push('\n');
+                }
+                out
+            }
+            other => format!("{other}\n"),
+        }
+    }
+}
+
+/// Picks the file to load: `explicit` if given (it must exist), else the first of
+/// [`SEARCH_PATHS`] that exists.
+pub fn find(explicit: Option<&Path>) -> Result<PathBuf, ConfigError> {
+    if let Some(path) = explicit {
+        if path.exists() {
+            return Ok(path.to_path_buf());
+        }
+        return Err(ConfigError::NotFound {
+            looked: path.display().to_string(),
+        });
+    }
+    for candidate in SEARCH_PATHS {
+        let path = Path::new(candidate);
+        if path.exists() {
+            return Ok(path.to_path_buf());
+        }
+    }
+    let cwd = std::env::current_dir()
+        .map(|d| d.display().to_string())
+        .unwrap_or_default();
+    Err(ConfigError::NotFound {
+        looked: format!("{cwd}/{}, {}", SEARCH_PATHS[0], SEARCH_PATHS[1]),
+    })
+}
+
+/// Reads and checks one file.
+pub fn load(path: &Path) -> Result<Config, ConfigError> {
+    let source = match std::fs::read_to_string(path) {
+        Ok(s) => s,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(ConfigError::NotFound {
+                looked: path.display().to_string(),
+            })
+        }
+        Err(source) => {
+            return Err(ConfigError::Read {
+                path: path.to_path_buf(),
+                source,
+            })
+        }
+    };
+    parse(&source).map_err(|problems| ConfigError::Invalid {
+        path: path.to_path_buf(),
+        problems,
+    })
+}
+
+/// Parses and checks a config document; on failure, every problem found, in line order.
+pub fn parse(source: &str) -> Result<Config, Vec<Problem>> {
+    let user: toml::Table = match source.parse() {
+        Ok(t) => t,
+        Err(e) => {
+            let e: toml::de::Error = e;
+            let line = e.span().map(|s| line_of_offset(source, s.start));
+            return Err(vec![Problem {
+                line,
+                field: None,
+                message: e.message().to_string(),
+            }]);
+        }
+    };
+    let defaults: toml::Table = match DEFAULT_TOML.parse() {
+        Ok(t) => t,
+        Err(e) => {
+            let e: toml::de::Error = e;
+            return Err(vec![Problem {
+                line: None,
+                field: None,
+                message: format!("built-in default config does not parse: {}", e.message()),
+            }]);
+        }
+    };
+    let lines = KeyLines::scan(source);
+    let mut walk = Walk {
+        lines: &lines,
+        accepted: defaults.clone(),
+        problems: Vec::new(),
+        reported: Vec::new(),
+    };
+    walk.table(&defaults, &user, &mut Vec::new());
+    let Walk {
+        accepted,
+        mut problems,
+        reported,
+        ..
+    } = walk;
+
+    match toml::Value::Table(accepted).try_into::<Config>() {
+        Ok(cfg) => {
+            for v in validate(&cfg) {
+                if reported.contains(&v.path) {
+                    continue;
+                }
+                problems.push(Problem {
+                    line: lines.line_of(&v.path),
+                    field: Some(v.path),
+                    message: v.message,
+                });
+            }
+            if problems.is_empty() {
+                return Ok(cfg);
+            }
+        }
+        Err(e) => problems.push(Problem {
+            line: None,
+            field: None,
+            message: e.message().to_string(),
+        }),
+    }
+    problems.sort_by_key(|p| p.line.unwrap_or(0));
+    Err(problems)
+}
+
+struct Walk<'a> {
+    lines: &'a KeyLines,
+    /// The defaults with every user value that passed substituted in.
+    accepted: toml::Table,
+    problems: Vec<Problem>,
+    /// Paths already reported (their default stays in `accepted`), not validated again.
+    reported: Vec<String>,
+}
+
+impl Walk<'_> {
+    fn table(&mut self, schema: &toml::Table, user: &toml::Table, path: &mut Vec<String>) {
+        for (key, value) in user {
+            path.push(key.clone());
+            let dotted = path.join(".");
+            match (schema.get(key), value) {
+                (None, _) => {
+                    let known: Vec<&str> = schema.keys().map(String::as_str).collect();
+                    let place = if path.len() > 1 {
+                        format!("in [{}]", path[..path.len() - 1].join("."))
+                    } else {
+                        "at the top level".to_string()
+                    };
+                    self.problem(
+                        &dotted,
+                        format!("unknown key '{key}' {place} (known: {})", known.join(", ")),
+                    );
+                }
+                (Some(toml::Value::Table(sub_schema)), toml::Value::Table(sub_user)) => {
+                    self.table(sub_schema, sub_user, path);
+                }
+                (Some(_), value) => self.leaf(path, &dotted, value),
+            }
+            path.pop();
+        }
+        for (key, default) in schema {
+            if user.contains_key(key) {
+                continue;
+            }
+            path.push(key.clone());
+            let dotted = path.join(".");
+            let message = match default {
+                toml::Value::Table(_) => format!("missing table [{dotted}]"),
+                other => format!("missing key (every key must be set; the default is {other})"),
+            };
+            self.problem(&dotted, message);
+            path.pop();
+        }
+    }
+
+    /// Tries the user's value in place of the default; keeps it if `Config` still deserializes.
+    fn leaf(&mut self, path: &[String], dotted: &str, value: &toml::Value) {
+        // The error names the type or variant wanted and the value given.
+        let mut candidate = self.accepted.clone();
+        set_path(&mut candidate, path, value.clone());
+        match toml::Value::Table(candidate.clone()).try_into::<Config>() {
+            Ok(_) => self.accepted = candidate,
+            Err(e) => self.problem(dotted, e.message().to_string()),
+        }
+    }
+
+    fn problem(&mut self, dotted: &str, message: String) {
+        self.problems.push(Problem {
+            line: self.lines.line_of(dotted),
+            field: Some(dotted.to_string()),
+            message,
+        });
+        self.reported.push(dotted.to_string());
+    }
+}
+
+fn set_path(table: &mut toml::Table, path: &[String], value: toml::Value) {
+    let Some((last, parents)) = path.split_last() else {
+        return;
+    };
+    let mut current = table;
+    for key in parents {
+        let entry = current
+            .entry(key.clone())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        if !entry.is_table() {
+            *entry = toml::Value::Table(toml::Table::new());
+        }
+        let toml::Value::Table(next) = entry else {
+            return;
+        };
+        current = next;
+    }
+    current.insert(last.clone(), value);
+}
+
+fn line_of_offset(source: &str, offset: usize) -> usize {
+    let end = offset.min(source.len());
+    source.as_bytes()[..end]
+        .iter()
+        .filter(|b| **b == b'\n')
+        .count()
+        + 1
+}
+
+/// The control socket path: `control.socket_path`, else `$XDG_RUNTIME_DIR/aerograsp.sock`, else
+/// `/run/aerograsp/control.sock` (systemd's RuntimeDirectory).
+pub fn socket_path(cfg: &ControlConfig) -> PathBuf {
+    if !cfg.socket_path.is_empty() {
+        return PathBuf::from(&cfg.socket_path);
+    }
+    match std::env::var_os("XDG_RUNTIME_DIR") {
+        Some(dir) if !dir.is_empty() => Path::new(&dir).join("aerograsp.sock"),
+        _ => PathBuf::from("/run/aerograsp/control.sock"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_default_config_passes() {
+        let cfg = parse(DEFAULT_TOML).unwrap_or_else(|p| panic!("{p:?}"));
+        assert_eq!(cfg.link.compid, 191);
+    }
+
+    #[test]
+    fn reports_every_problem_with_line_and_field() {
+        let src = DEFAULT_TOML
+            .replace("compid = 191", "compid = 1")
+            .replace("heartbeat_hz = 1.0", "heartbeat_hz = \"fast\"")
+            .replace(
+                "input_frame = \"enu_flu\"",
+                "input_frame = \"enu\"\nbogus = 3",
+            )
+            .replace("rate_hz = 50.0", "rate_hz = 0.0");
+        let problems = parse(&src).unwrap_err();
+        let find = |field: &str| {
+            problems
+                .iter()
+                .find(|p| p.field.as_deref() == Some(field))
+                .unwrap_or_else(|| panic!("no problem for {field} in {problems:?}"))
+        };
+        let line_of = |needle: &str| src.lines().position(|l| l.starts_with(needle)).unwrap() + 1;
+        assert_eq!(find("link.compid").line, Some(line_of("compid = 1")));
+        assert!(find("link.compid").message.contains("must not be 1"));
+        assert_eq!(
+            find("link.heartbeat_hz").line,
+            Some(line_of("heartbeat_hz"))
+        );
+        assert!(find("link.heartbeat_hz").message.contains("fast"));
+        assert_eq!(find("vio.input_frame").line, Some(line_of("input_frame")));
+        assert_eq!(find("vio.bogus").line, Some(line_of("bogus")));
+        assert!(find("vio.bogus").message.contains("unknown key 'bogus'"));
+        assert_eq!(
+            find("offboard.rate_hz").line,
+            Some(line_of("rate_hz = 0.0"))
+        );
+        assert_eq!(problems.len(), 5, "{problems:#?}");
+    }
+
+    #[test]
+    fn missing_keys_point_at_their_table() {
+        let src = DEFAULT_TOML.replace("hover_s = 20.0\n", "");
+        let problems = parse(&src).unwrap_err();
+        assert_eq!(problems.len(), 1, "{problems:?}");
+        assert_eq!(problems[0].field.as_deref(), Some("mission.hover_s"));
+        let header = src.lines().position(|l| l == "[mission]").unwrap() + 1;
+        assert_eq!(problems[0].line, Some(header));
+    }
+
+    #[test]
+    fn syntax_errors_have_a_line() {
+        let src = "[link]\naddress = \"udpin:0.0.0.0:1\"\nsysid = = 3\n";
+        let problems = parse(src).unwrap_err();
+        assert_eq!(problems[0].line, Some(3), "{problems:?}");
+    }
+
+    #[test]
+    fn signing_needs_a_key_file() {
+        let src = DEFAULT_TOML.replace("enabled = false", "enabled = true");
+        let problems = parse(&src).unwrap_err();
+        assert_eq!(problems[0].field.as_deref(), Some("link.signing.key_file"));
+    }
+}

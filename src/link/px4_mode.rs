@@ -15,5 +15,8 @@ pub enum Px4Mode {
     Offboard,
     Stabilized,
     /// Anything else, kept as decoded.
-    Other { main: u8, sub: u8 },
+    Other {
+        main: u8,
+        sub: u8,
+    },
 }

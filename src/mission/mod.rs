@@ -1,1 +1,66 @@
-//! Missions (daemon author fills this).
+//! Missions: sans-IO state machines (`hover`) that turn telemetry and time into actions, a thin
+//! async runner (`runner`) that executes those actions on the [`crate::link::Link`] and
+//! publishes phase events, and the `aerograsp mission` CLI client (`cli`).
+
+pub mod cli;
+pub mod hover;
+pub mod runner;
+
+use serde::Serialize;
+
+/// Phases of a mission, in the order a hover mission goes through them (docs/CONTRACTS.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    Preflight,
+    Prestream,
+    Arming,
+    Offboard,
+    Takeoff,
+    Hover,
+    Land,
+    Landed,
+}
+
+impl Phase {
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Preflight => "preflight",
+            Phase::Prestream => "prestream",
+            Phase::Arming => "arming",
+            Phase::Offboard => "offboard",
+            Phase::Takeoff => "takeoff",
+            Phase::Hover => "hover",
+            Phase::Land => "land",
+            Phase::Landed => "landed",
+        }
+    }
+}
+
+impl std::fmt::Display for Phase {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// How a mission ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    Success,
+    Failed,
+    Aborted,
+}
+
+impl Outcome {
+    pub fn name(self) -> &'static str {
+        match self {
+            Outcome::Success => "success",
+            Outcome::Failed => "failed",
+            Outcome::Aborted => "aborted",
+        }
+    }
+}
+
+/// The mission kinds `mission_start` accepts.
+pub const KINDS: &[&str] = &["hover"];

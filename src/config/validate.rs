@@ -1,0 +1,208 @@
+//! Range and consistency checks on a [`Config`] that deserialized: what serde's types cannot say
+//! (a rate must be positive, compid must not be 1, an address must have a known form). Every
+//! rule reports the dotted key it is about, so the loader can add the line.
+
+use super::address::parse_address;
+use super::Config;
+
+/// One failed rule: the dotted key path and what is wrong with its value.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Violation {
+    pub path: String,
+    pub message: String,
+}
+
+struct Rules(Vec<Violation>);
+
+impl Rules {
+    fn fail(&mut self, path: &str, message: impl Into<String>) {
+        self.0.push(Violation {
+            path: path.to_string(),
+            message: message.into(),
+        });
+    }
+    fn positive(&mut self, path: &str, value: f64) {
+        if !(value.is_finite() && value > 0.0) {
+            self.fail(path, format!("must be a finite number > 0, got {value}"));
+        }
+    }
+    fn non_negative(&mut self, path: &str, value: f64) {
+        if !(value.is_finite() && value >= 0.0) {
+            self.fail(path, format!("must be a finite number >= 0, got {value}"));
+        }
+    }
+    fn at_least_one(&mut self, path: &str, value: u32) {
+        if value < 1 {
+            self.fail(path, format!("must be at least 1, got {value}"));
+        }
+    }
+    fn address(&mut self, path: &str, value: &str) {
+        if let Err(message) = parse_address(value) {
+            self.fail(path, message);
+        }
+    }
+}
+
+pub fn validate(cfg: &Config) -> Vec<Violation> {
+    let mut r = Rules(Vec::new());
+
+    let link = &cfg.link;
+    r.address("link.address", &link.address);
+    if link.sysid == 0 {
+        r.fail("link.sysid", "must be 1..=255 (0 is the broadcast id)");
+    }
+    if link.compid == 0 {
+        r.fail("link.compid", "must be 1..=255 (0 is the broadcast id)");
+    }
+    if link.compid == 1 {
+        r.fail(
+            "link.compid",
+            "must not be 1: PX4 drops commands from its own component id (use 191)",
+        );
+    }
+    if link.autopilot_sysid == 0 {
+        r.fail("link.autopilot_sysid", "must be 1..=255");
+    }
+    if link.compid != 1
+        && link.sysid == link.autopilot_sysid
+        && link.compid == link.autopilot_compid
+    {
+        r.fail(
+            "link.compid",
+            format!(
+                "equals link.autopilot_compid ({}) on the same system",
+                link.autopilot_compid
+            ),
+        );
+    }
+    r.positive("link.heartbeat_hz", link.heartbeat_hz);
+    r.positive("link.link_timeout_s", link.link_timeout_s);
+    if link.heartbeat_hz.is_finite()
+        && link.link_timeout_s.is_finite()
+        && link.heartbeat_hz > 0.0
+        && link.link_timeout_s < 1.0 / link.heartbeat_hz
+    {
+        // PX4 sends its heartbeat at 1 Hz; a shorter timeout than one period flaps.
+        r.fail(
+            "link.link_timeout_s",
+            format!(
+                "{} s is shorter than one heartbeat period ({} s)",
+                link.link_timeout_s,
+                1.0 / link.heartbeat_hz
+            ),
+        );
+    }
+    r.positive("link.command_timeout_s", link.command_timeout_s);
+    r.at_least_one("link.command_attempts", link.command_attempts);
+    r.positive("link.param_timeout_s", link.param_timeout_s);
+    r.at_least_one("link.param_attempts", link.param_attempts);
+    r.positive("link.timesync_hz", link.timesync_hz);
+    if link.signing.enabled && link.signing.key_file.trim().is_empty() {
+        r.fail(
+            "link.signing.key_file",
+            "must be set when link.signing.enabled = true",
+        );
+    }
+
+    let vio = &cfg.vio;
+    r.address("vio.address", &vio.address);
+    r.positive("vio.position_variance_m2", vio.position_variance_m2);
+    r.positive(
+        "vio.orientation_variance_rad2",
+        vio.orientation_variance_rad2,
+    );
+    r.positive("vio.min_rate_hz", vio.min_rate_hz);
+    r.positive("vio.stale_after_s", vio.stale_after_s);
+    r.positive("vio.reset_jump_m", vio.reset_jump_m);
+
+    let ob = &cfg.offboard;
+    r.positive("offboard.rate_hz", ob.rate_hz);
+    if ob.rate_hz.is_finite() && ob.rate_hz > 0.0 && ob.rate_hz < 2.0 {
+        r.fail(
+            "offboard.rate_hz",
+            format!("{} Hz is under PX4's 2 Hz minimum", ob.rate_hz),
+        );
+    }
+    r.non_negative("offboard.prestream_s", ob.prestream_s);
+    for (path, v) in [
+        ("offboard.pos_kp_xy", ob.pos_kp_xy),
+        ("offboard.pos_ki_xy", ob.pos_ki_xy),
+        ("offboard.pos_kd_xy", ob.pos_kd_xy),
+        ("offboard.pos_kp_z", ob.pos_kp_z),
+        ("offboard.pos_ki_z", ob.pos_ki_z),
+        ("offboard.pos_kd_z", ob.pos_kd_z),
+    ] {
+        r.non_negative(path, v);
+    }
+    r.positive("offboard.max_vel_xy_mps", ob.max_vel_xy_mps);
+    r.positive("offboard.max_vel_up_mps", ob.max_vel_up_mps);
+    r.positive("offboard.max_vel_down_mps", ob.max_vel_down_mps);
+
+    let ekf = &cfg.ekf2;
+    if !(0..=15).contains(&ekf.ev_ctrl) {
+        r.fail(
+            "ekf2.ev_ctrl",
+            format!("must be a bitmask in 0..=15, got {}", ekf.ev_ctrl),
+        );
+    }
+    if !(0..=3).contains(&ekf.hgt_ref) {
+        r.fail(
+            "ekf2.hgt_ref",
+            format!(
+                "must be 0 baro, 1 GPS, 2 range or 3 vision, got {}",
+                ekf.hgt_ref
+            ),
+        );
+    }
+    if !(ekf.ev_delay_ms.is_finite() && (0.0..=300.0).contains(&ekf.ev_delay_ms)) {
+        r.fail(
+            "ekf2.ev_delay_ms",
+            format!(
+                "must be in 0..=300 ms (PX4's range), got {}",
+                ekf.ev_delay_ms
+            ),
+        );
+    }
+    r.positive("ekf2.of_loss_t_s", ekf.of_loss_t_s);
+    if !(0..=7).contains(&ekf.obl_rc_act) {
+        r.fail(
+            "ekf2.obl_rc_act",
+            format!("must be in 0..=7, got {}", ekf.obl_rc_act),
+        );
+    }
+
+    let m = &cfg.mission;
+    r.positive("mission.takeoff_alt_m", m.takeoff_alt_m);
+    r.non_negative("mission.hover_s", m.hover_s);
+    r.positive("mission.position_tolerance_m", m.position_tolerance_m);
+    r.positive("mission.phase_timeout_s", m.phase_timeout_s);
+
+    let c = &cfg.control;
+    if c.max_line_bytes < 64 {
+        r.fail(
+            "control.max_line_bytes",
+            format!("must be at least 64, got {}", c.max_line_bytes),
+        );
+    }
+    if c.allowed_group.contains(['\0', ':', '\n']) {
+        r.fail(
+            "control.allowed_group",
+            format!("'{}' is not a group name", c.allowed_group),
+        );
+    }
+
+    let log = &cfg.log;
+    if let Err(e) = tracing_subscriber::EnvFilter::builder().parse(&log.level) {
+        r.fail(
+            "log.level",
+            format!("'{}' is not a tracing filter: {e}", log.level),
+        );
+    }
+    if !matches!(log.target.as_str(), "auto" | "stderr" | "journald") {
+        r.fail(
+            "log.target",
+            format!("'{}' is not one of auto, stderr, journald", log.target),
+        );
+    }
+    r.0
+}
