@@ -5,7 +5,6 @@
 //! daemon, the mission and the control socket build on. Their signatures stay; bodies and private
 //! items are free. Add items as needed.
 
-pub mod bench;
 pub mod command;
 pub mod connection;
 pub mod heartbeat;
@@ -15,6 +14,7 @@ pub mod px4_mode;
 pub mod telemetry;
 pub mod timesync;
 pub mod vision;
+pub mod bench;
 
 use std::time::Duration;
 
@@ -56,10 +56,7 @@ pub struct LinkStats {
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
     #[error("link: cannot open '{address}': {source}")]
-    Open {
-        address: String,
-        source: std::io::Error,
-    },
+    Open { address: String, source: std::io::Error },
     #[error("link: signing key '{path}': {reason}")]
     SigningKey { path: String, reason: String },
     #[error("link: no heartbeat from the autopilot within {0:?}")]

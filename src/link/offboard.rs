@@ -8,10 +8,7 @@ pub enum Setpoint {
     /// PX4 closes the position loop (type mask position + yaw, 2552).
     Position { p_ned_m: Vector3<f64>, yaw_rad: f64 },
     /// Velocity + yaw (type mask 2503).
-    Velocity {
-        v_ned_mps: Vector3<f64>,
-        yaw_rad: f64,
-    },
+    Velocity { v_ned_mps: Vector3<f64>, yaw_rad: f64 },
     /// The paper's split: the companion runs the position PID and sends velocity setpoints
     /// (limited by `[offboard]`), PX4 runs the velocity loop.
     CompanionPosition { p_ned_m: Vector3<f64>, yaw_rad: f64 },

@@ -11,19 +11,11 @@ pub enum ParamValue {
 #[derive(Debug, Clone, thiserror::Error, PartialEq)]
 pub enum ParamError {
     #[error("param {name}: no PARAM_VALUE after {attempts} tries (timeout {timeout:?})")]
-    Timeout {
-        name: String,
-        attempts: u32,
-        timeout: Duration,
-    },
+    Timeout { name: String, attempts: u32, timeout: Duration },
     #[error("param {name}: name longer than 16 bytes")]
     NameTooLong { name: String },
     #[error("param {name}: autopilot answered {got:?}, expected {wanted:?}")]
-    Mismatch {
-        name: String,
-        wanted: ParamValue,
-        got: ParamValue,
-    },
+    Mismatch { name: String, wanted: ParamValue, got: ParamValue },
     #[error("param {name}: link is down")]
     LinkDown { name: String },
 }

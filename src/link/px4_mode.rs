@@ -15,8 +15,5 @@ pub enum Px4Mode {
     Offboard,
     Stabilized,
     /// Anything else, kept as decoded.
-    Other {
-        main: u8,
-        sub: u8,
-    },
+    Other { main: u8, sub: u8 },
 }
