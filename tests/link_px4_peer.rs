@@ -158,8 +158,12 @@ struct Rig {
 }
 
 async fn rig(extra: &[&str]) -> Option<Rig> {
+    rig_with(link_cfg(), extra).await
+}
+
+async fn rig_with(cfg: LinkConfig, extra: &[&str]) -> Option<Rig> {
     let (shutdown, rx) = watch::channel(false);
-    let link = Link::start(&link_cfg(), &offboard_cfg(), rx)
+    let link = Link::start(&cfg, &offboard_cfg(), rx)
         .await
         .expect("link starts");
     let port = link.local_addr().expect("udpin reports its port").port();
@@ -307,8 +311,8 @@ async fn timesync_answered_and_offset_converges() {
     let s = tokio::time::timeout(Duration::from_secs(10), ts.wait_for(|s| s.converged))
         .await
         .expect("converges within 10 s")
-        .expect("timesync channel")
-        .clone();
+        .expect("timesync channel");
+    let s = *s;
     assert!(s.samples >= aerograsp::link::timesync::CONVERGENCE_SAMPLES);
     assert!(s.rtt_ns.unwrap() < 10_000_000);
 }
@@ -529,4 +533,92 @@ async fn malformed_bytes_counted_and_skipped() {
     assert!(after.frames_received > before.frames_received);
     assert!(after.frames_sent > 0);
     assert!(r.link.telemetry().borrow().connected);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn heartbeat_loss_and_regain() {
+    let cfg = LinkConfig {
+        link_timeout_s: 1.5,
+        ..link_cfg()
+    };
+    let Some(r) = rig_with(cfg, &["--silent-at", "0.5", "--silent-for", "3.0"]).await else {
+        return;
+    };
+    let mut events = r.link.events();
+    assert_eq!(
+        next_link_event(&mut events).await,
+        Some(link::LinkEvent::Lost)
+    );
+    assert!(!r.link.telemetry().borrow().connected);
+    assert!(matches!(
+        r.link.arm(false).await,
+        Err(CommandError::LinkDown { .. })
+    ));
+    assert_eq!(
+        next_link_event(&mut events).await,
+        Some(link::LinkEvent::Regained)
+    );
+    assert!(r.link.telemetry().borrow().connected);
+}
+
+/// The next link-state event (STATUSTEXTs skipped), within 6 s.
+async fn next_link_event(
+    events: &mut tokio::sync::broadcast::Receiver<link::LinkEvent>,
+) -> Option<link::LinkEvent> {
+    let fut = async {
+        loop {
+            match events.recv().await {
+                Ok(link::LinkEvent::StatusText { .. }) => continue,
+                Ok(e) => return Some(e),
+                Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(_) => return None,
+            }
+        }
+    };
+    tokio::time::timeout(Duration::from_secs(6), fut)
+        .await
+        .ok()
+        .flatten()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_vio_rate_measured_and_stale_detected() {
+    let (shutdown, rx) = watch::channel(false);
+    let link = Link::start(&link_cfg(), &offboard_cfg(), rx.clone())
+        .await
+        .expect("link");
+    let vio_cfg = VioConfig {
+        address: "udpin:127.0.0.1:0".into(),
+        input_frame: VioInputFrame::EnuFlu,
+        output: VioOutput::VisionPositionEstimate,
+        position_variance_m2: 0.0025,
+        orientation_variance_rad2: 0.0025,
+        min_rate_hz: 5.0,
+        stale_after_s: 0.5,
+        reset_jump_m: 0.5,
+    };
+    let vio = link::vision::spawn(&vio_cfg, link.clone(), rx)
+        .await
+        .expect("vio");
+    let vio_target = format!("127.0.0.1:{}", vio.local_addr().unwrap().port());
+    let port = link.local_addr().unwrap().port();
+    let Some(peer) = Peer::start(port, &["--vio-target", &vio_target, "--vio-rate", "4"]).await
+    else {
+        return;
+    };
+    let mut status = vio.status();
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let s = status.borrow_and_update().clone();
+    assert!((s.rate_hz - 4.0).abs() < 1.0, "rate {:.2} Hz", s.rate_hz);
+    assert!(!s.stale);
+    assert!(s.forwarded >= 8, "{s:?}");
+    // The VIO (the peer) goes away: the status turns stale.
+    drop(peer);
+    let s = tokio::time::timeout(Duration::from_secs(3), status.wait_for(|s| s.stale))
+        .await
+        .expect("stale within 3 s")
+        .unwrap()
+        .clone();
+    assert!(s.last_age_s.unwrap() > 0.5);
+    drop(shutdown);
 }

@@ -7,6 +7,11 @@
 //!
 //! `udpin:` addresses are bound here with a std socket and handed to the crate, so port 0 works
 //! and the bound address is known ([`Opened::local_addr`]) — the tests rely on that.
+//!
+//! Transport notes: `tcpin:` waits in `open` until one client connects (rust-mavlink accepts a
+//! single stream); a TCP peer that goes away is not reconnected (the reader logs the EOF and keeps
+//! polling). `udpin:` answers whoever spoke last, so nothing is sent before the autopilot's first
+//! packet — PX4 SITL speaks first on its onboard port, as it does here.
 
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -19,7 +24,6 @@ use mavlink::{AsyncConnectable, AsyncConnection, AsyncMavConnection, MavHeader};
 use tokio::sync::watch;
 
 use super::{LinkError, LinkStats};
-use crate::config::SigningConfig;
 
 /// A freshly opened connection.
 pub struct Opened {
@@ -98,18 +102,8 @@ pub fn load_signing_key(path: &str) -> Result<[u8; 32], LinkError> {
 }
 
 /// Turns on MAVLink 2 signing: outgoing frames signed, unsigned incoming frames rejected.
-pub fn enable_signing(
-    conn: &mut AsyncConnection<MavMessage>,
-    cfg: &SigningConfig,
-) -> Result<(), LinkError> {
-    let key = load_signing_key(&cfg.key_file)?;
-    conn.setup_signing(Some(mavlink::SigningConfig::new(
-        key,
-        cfg.link_id,
-        true,
-        false,
-    )));
-    Ok(())
+pub fn enable_signing(conn: &mut AsyncConnection<MavMessage>, key: [u8; 32], link_id: u8) {
+    conn.setup_signing(Some(mavlink::SigningConfig::new(key, link_id, true, false)));
 }
 
 #[derive(Debug, Default)]

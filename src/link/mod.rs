@@ -157,6 +157,12 @@ impl Inner {
             .send(LinkEvent::StatusText { severity, text });
     }
 
+    /// Target fields of 0 mean "everyone" (and are what older PX4 sends).
+    fn addressed_to_us(&self, target_system: u8, target_component: u8) -> bool {
+        (target_system == 0 || target_system == self.cfg.sysid)
+            && (target_component == 0 || target_component == self.cfg.compid)
+    }
+
     fn reason_since(&self, since: Instant) -> Option<String> {
         let texts: Vec<_> = lock(&self.texts).iter().cloned().collect();
         command::pick_reason(&texts, since)
@@ -178,6 +184,9 @@ impl Dispatch for Inner {
                 return None;
             }
             MavMessage::TIMESYNC(ts) => {
+                if !self.addressed_to_us(ts.target_system, ts.target_component) {
+                    return None;
+                }
                 let our_now = timesync::mono_ns();
                 if let Some(reply) = timesync::answer(ts, our_now, self.conn.target()) {
                     return Some(MavMessage::TIMESYNC(reply));
@@ -195,6 +204,10 @@ impl Dispatch for Inner {
                 return None;
             }
             MavMessage::COMMAND_ACK(ack) => {
+                // PX4 addresses ACKs to the command's sender; one for a GCS is not ours.
+                if !self.addressed_to_us(ack.target_system, ack.target_component) {
+                    return None;
+                }
                 if let Some(tx) = lock(&self.acks).get(&(ack.command as u32)) {
                     let _ = tx.send(ack.result);
                 }
@@ -258,7 +271,7 @@ async fn run_heartbeat(inner: Arc<Inner>, mut shutdown: watch::Receiver<bool>) {
 }
 
 async fn run_timesync(inner: Arc<Inner>, mut shutdown: watch::Receiver<bool>) {
-    if !(inner.cfg.timesync_hz > 0.0) {
+    if inner.cfg.timesync_hz.is_nan() || inner.cfg.timesync_hz <= 0.0 {
         return;
     }
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(1.0 / inner.cfg.timesync_hz));
@@ -310,9 +323,15 @@ impl Link {
                 cfg.sysid, cfg.compid
             )));
         }
+        // The key is checked before anything is opened, so a bad key never leaves a socket behind.
+        let key = if cfg.signing.enabled {
+            Some(connection::load_signing_key(&cfg.signing.key_file)?)
+        } else {
+            None
+        };
         let mut opened = connection::open(&cfg.address).await?;
-        if cfg.signing.enabled {
-            connection::enable_signing(&mut opened.conn, &cfg.signing)?;
+        if let Some(key) = key {
+            connection::enable_signing(&mut opened.conn, key, cfg.signing.link_id);
         }
         let conn = Arc::new(Conn::new(
             opened.conn,
@@ -593,5 +612,83 @@ impl Link {
     /// The offboard setpoint streamer.
     pub fn offboard(&self) -> &Offboard {
         &self.inner.offboard
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::SigningConfig;
+
+    fn cfg() -> LinkConfig {
+        LinkConfig {
+            address: "udpin:127.0.0.1:0".into(),
+            sysid: 1,
+            compid: 191,
+            autopilot_sysid: 1,
+            autopilot_compid: 1,
+            heartbeat_hz: 1.0,
+            link_timeout_s: 1.5,
+            command_timeout_s: 0.1,
+            command_attempts: 2,
+            param_timeout_s: 0.1,
+            param_attempts: 2,
+            timesync_hz: 10.0,
+            signing: SigningConfig {
+                enabled: false,
+                key_file: String::new(),
+                link_id: 0,
+            },
+        }
+    }
+
+    fn off() -> OffboardConfig {
+        OffboardConfig {
+            rate_hz: 50.0,
+            prestream_s: 1.0,
+            pos_kp_xy: 1.0,
+            pos_ki_xy: 0.0,
+            pos_kd_xy: 0.0,
+            pos_kp_z: 1.0,
+            pos_ki_z: 0.0,
+            pos_kd_z: 0.0,
+            max_vel_xy_mps: 1.0,
+            max_vel_up_mps: 0.5,
+            max_vel_down_mps: 0.5,
+        }
+    }
+
+    #[tokio::test]
+    async fn refuses_the_autopilots_own_identity() {
+        let (_tx, rx) = watch::channel(false);
+        let bad = LinkConfig { compid: 1, ..cfg() };
+        match Link::start(&bad, &off(), rx).await {
+            Err(e @ LinkError::BadConfig(_)) => assert!(e.to_string().contains("compid 1"), "{e}"),
+            Err(e) => panic!("wrong error: {e}"),
+            Ok(_) => panic!("started as the autopilot"),
+        }
+    }
+
+    #[tokio::test]
+    async fn nothing_goes_out_before_the_autopilot_is_heard() {
+        let (_tx, rx) = watch::channel(false);
+        let link = Link::start(&cfg(), &off(), rx).await.unwrap();
+        assert!(matches!(
+            link.arm(false).await,
+            Err(CommandError::LinkDown { .. })
+        ));
+        assert!(matches!(
+            link.param_get("EKF2_EV_CTRL").await,
+            Err(ParamError::LinkDown { .. })
+        ));
+        assert!(matches!(
+            link.param_get("A_NAME_LONGER_THAN_16").await,
+            Err(ParamError::NameTooLong { .. })
+        ));
+        assert!(matches!(
+            link.wait_connected(Duration::from_millis(50)).await,
+            Err(LinkError::NoHeartbeat(_))
+        ));
+        assert!(!link.telemetry().borrow().connected);
     }
 }
