@@ -58,6 +58,8 @@ pub enum Event {
 pub enum ControlError {
     #[error("control: another daemon is already listening on '{}'", .0.display())]
     InUse(PathBuf),
+    #[error("control: '{}' exists and is not a socket; not replacing it", .0.display())]
+    NotASocket(PathBuf),
     #[error("control: socket '{}': {source}", path.display())]
     Io {
         path: PathBuf,
@@ -106,8 +108,19 @@ impl ControlSocket {
         match std::os::unix::net::UnixStream::connect(path) {
             Ok(_) => return Err(ControlError::InUse(path.to_path_buf())),
             Err(e) if e.kind() == ErrorKind::NotFound => {}
-            // Nobody listening: a stale file left by a daemon that did not shut down cleanly.
-            Err(_) => std::fs::remove_file(path).map_err(io)?,
+            // Nobody listening: a stale socket left by a daemon that did not shut down cleanly.
+            // Anything else at that path is not ours to delete.
+            Err(_) => {
+                use std::os::unix::fs::FileTypeExt;
+                let is_socket = std::fs::symlink_metadata(path)
+                    .map_err(io)?
+                    .file_type()
+                    .is_socket();
+                if !is_socket {
+                    return Err(ControlError::NotASocket(path.to_path_buf()));
+                }
+                std::fs::remove_file(path).map_err(io)?
+            }
         }
         // Bind under a private name, set the mode, then rename into place, so the socket is
         // never reachable with the umask's mode.
@@ -146,6 +159,11 @@ impl ControlSocket {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Closes the socket without serving and removes its file (for a startup that fails later).
+    pub fn close(self) {
+        let _ = std::fs::remove_file(&self.path);
     }
 
     /// Accepts connections until `shutdown` turns true, then closes them and removes the socket file.

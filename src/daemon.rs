@@ -17,6 +17,7 @@ use tokio::sync::{broadcast, mpsc, watch};
 
 use crate::config::{self, Config, LogConfig};
 use crate::control::{wait_true, Command, ControlError, ControlSocket, Event, Reply, Request};
+use crate::link::vision::VioStatus;
 use crate::link::{Link, LinkError, LinkEvent, ParamValue, Telemetry};
 use crate::mission::runner::{spawn_hover, MissionHandle, MissionState};
 use crate::mission::KINDS;
@@ -175,7 +176,13 @@ pub async fn serve(cfg: Config, mut shutdown: watch::Receiver<bool>) -> Result<(
         "waiting for the autopilot on {}",
         cfg.link.address
     ))]);
-    let link = Link::start(&cfg.link, &cfg.offboard, shutdown.clone()).await?;
+    let link = match Link::start(&cfg.link, &cfg.offboard, shutdown.clone()).await {
+        Ok(link) => link,
+        Err(e) => {
+            socket.close();
+            return Err(e.into());
+        }
+    };
 
     let (events_tx, _) = broadcast::channel::<Event>(256);
     let (requests_tx, mut requests) = mpsc::channel::<Request>(16);
@@ -202,6 +209,13 @@ pub async fn serve(cfg: Config, mut shutdown: watch::Receiver<bool>) -> Result<(
         });
     }
     {
+        let (token, events, shutdown) = (tracker.token(), events_tx.subscribe(), shutdown.clone());
+        tokio::spawn(async move {
+            mission_status_lines(events, shutdown).await;
+            drop(token);
+        });
+    }
+    {
         let (token, link, address, mut shutdown) = (
             tracker.token(),
             link.clone(),
@@ -216,15 +230,25 @@ pub async fn serve(cfg: Config, mut shutdown: watch::Receiver<bool>) -> Result<(
             drop(token);
         });
     }
-    // TODO(daemon, after the link merge): start link::vision::spawn(&cfg.vio, link.clone(), shutdown).
+    // VIO aiding is not needed for the link itself (PX4 may have GPS or none in a bench test),
+    // so a VIO port that cannot open is reported, not fatal.
+    let vio = match crate::link::vision::spawn(&cfg.vio, link.clone(), shutdown.clone()).await {
+        Ok(handle) => Some(handle),
+        Err(e) => {
+            tracing::error!("daemon: VIO forwarder not started: {e}");
+            None
+        }
+    };
+    let vio_local_addr = vio.as_ref().and_then(|h| h.local_addr());
+    let vio = vio.map(|h| h.status());
 
-    let mut watchdog_usec = 0u64;
-    let watchdog_period = sd_notify::watchdog_enabled(false, &mut watchdog_usec)
-        .then(|| Duration::from_micros(watchdog_usec / 2).max(Duration::from_millis(10)));
+    let watchdog_period = watchdog_period();
     let mut watchdog = tokio::time::interval(watchdog_period.unwrap_or(Duration::from_secs(3600)));
     let mut core = Core {
         cfg: cfg.clone(),
         link: link.clone(),
+        vio,
+        vio_local_addr,
         events: events_tx.clone(),
         shutdown: shutdown.clone(),
         mission: None,
@@ -252,6 +276,18 @@ pub async fn serve(cfg: Config, mut shutdown: watch::Receiver<bool>) -> Result<(
     }
     tracing::info!("daemon: stopped");
     Ok(())
+}
+
+/// Half of WATCHDOG_USEC, as sd_watchdog_enabled(3) reads it: WATCHDOG_PID, when set, must be us
+/// (sd-notify's helper also demands that it is set, which not every supervisor does).
+fn watchdog_period() -> Option<Duration> {
+    let usec: u64 = std::env::var("WATCHDOG_USEC").ok()?.trim().parse().ok()?;
+    if let Ok(pid) = std::env::var("WATCHDOG_PID") {
+        if pid.trim().parse::<u32>().ok() != Some(std::process::id()) {
+            return None;
+        }
+    }
+    (usec > 0).then(|| Duration::from_micros(usec / 2).max(Duration::from_millis(10)))
 }
 
 async fn announce_ready(link: &Link, address: &str) {
@@ -312,10 +348,35 @@ async fn forward_link_events(
     }
 }
 
+/// Keeps systemd's STATUS= line on the mission (`systemctl status aerograsp` shows it).
+async fn mission_status_lines(
+    mut events: broadcast::Receiver<Event>,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    loop {
+        let ev = tokio::select! {
+            ev = events.recv() => ev,
+            _ = wait_true(&mut shutdown) => return,
+        };
+        let line = match ev {
+            Ok(Event::Phase { phase, .. }) => format!("link up; mission phase {phase}"),
+            Ok(Event::MissionEnd { outcome, reason }) => {
+                format!("link up; last mission {}: {reason}", outcome.name())
+            }
+            Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => continue,
+            Err(broadcast::error::RecvError::Closed) => return,
+        };
+        notify(&[sd_notify::NotifyState::Status(&line)]);
+    }
+}
+
 /// The request handler: owns the mission slot.
 struct Core {
     cfg: Arc<Config>,
     link: Link,
+    vio: Option<watch::Receiver<VioStatus>>,
+    /// Where the VIO forwarder listens (for `udpin:...:0`).
+    vio_local_addr: Option<std::net::SocketAddr>,
     events: broadcast::Sender<Event>,
     shutdown: watch::Receiver<bool>,
     mission: Option<MissionHandle>,
@@ -338,8 +399,9 @@ impl Core {
                 // Writing a parameter waits for PX4's echo; answer from a task to keep the loop free.
                 let link = self.link.clone();
                 let busy = self.mission.as_ref().is_some_and(|m| m.is_running());
+                let vio = self.vio.as_ref().map(|v| v.borrow().clone());
                 tokio::spawn(async move {
-                    let _ = reply.send(ev_delay(&link, apply, busy).await);
+                    let _ = reply.send(ev_delay(&link, vio, apply, busy).await);
                 });
                 return;
             }
@@ -383,6 +445,7 @@ impl Core {
     fn status(&self) -> Map<String, Value> {
         let telemetry = self.link.telemetry().borrow().clone();
         let mission: Option<MissionState> = self.mission.as_ref().map(|m| m.state());
+        let vio: Option<VioStatus> = self.vio.as_ref().map(|v| v.borrow().clone());
         fields(json!({
             "daemon": {
                 "version": env!("CARGO_PKG_VERSION"),
@@ -390,6 +453,7 @@ impl Core {
             },
             "link": {
                 "address": self.cfg.link.address,
+                "local_addr": self.link.local_addr().map(|a| a.to_string()),
                 "connected": telemetry.connected,
                 "stats": self.link.stats(),
             },
@@ -399,9 +463,10 @@ impl Core {
                 "streaming": self.link.offboard().is_streaming(),
                 "streaming_for_s": self.link.offboard().streaming_for().as_secs_f64(),
             },
-            // TODO(daemon, after the link merge): VioStatus and its delay estimate.
-            "vio": Value::Null,
-            "delay": Value::Null,
+            "delay": vio.as_ref().and_then(|v| v.delay),
+            "delay_problem": vio.as_ref().and_then(|v| v.delay_problem.clone()),
+            "vio": vio,
+            "vio_local_addr": self.vio_local_addr.map(|a| a.to_string()),
             "mission": mission,
         }))
     }
@@ -437,30 +502,49 @@ fn telemetry_summary(t: &Telemetry) -> Value {
 /// `ev_delay`: reports the VIO delay estimate; with `apply`, writes it to EKF2_EV_DELAY, only
 /// while disarmed and no mission runs (PX4 reads it at boot; a write in flight does nothing
 /// useful and a reboot in flight is not an option).
-async fn ev_delay(link: &Link, apply: bool, mission_running: bool) -> Reply {
-    // TODO(daemon, after the link merge): take the estimate from VioStatus::delay.
-    let estimate_ms: Option<f64> = None;
-    let Some(lag_ms) = estimate_ms else {
-        return Err(
-            "ev_delay: no delay estimate yet (the VIO forwarder has not produced one)".into(),
-        );
-    };
-    if !apply {
-        return Ok(fields(json!({"lag_ms": lag_ms, "applied": false})));
-    }
-    if link.telemetry().borrow().armed {
+async fn ev_delay(
+    link: &Link,
+    vio: Option<VioStatus>,
+    apply: bool,
+    mission_running: bool,
+) -> Reply {
+    // Refuse the unsafe request first, whatever the estimate.
+    if apply && link.telemetry().borrow().armed {
         return Err(
             "ev_delay: refusing to write EKF2_EV_DELAY while armed; land and disarm first".into(),
         );
     }
-    if mission_running {
+    if apply && mission_running {
         return Err("ev_delay: refusing to write EKF2_EV_DELAY while a mission runs".into());
+    }
+    let Some(vio) = vio else {
+        return Err("ev_delay: the VIO forwarder is not running".into());
+    };
+    let Some(estimate) = vio.delay else {
+        let why = vio
+            .delay_problem
+            .unwrap_or_else(|| "none computed yet".into());
+        return Err(format!("ev_delay: no delay estimate: {why}"));
+    };
+    let lag_ms = estimate.lag_ms;
+    if !apply {
+        return Ok(fields(json!({"estimate": estimate, "applied": false})));
+    }
+    if !(0.0..=300.0).contains(&lag_ms) {
+        return Err(format!(
+            "ev_delay: estimate {lag_ms:.0} ms is outside EKF2_EV_DELAY's 0..=300 ms; not written"
+        ));
     }
     let echoed = link
         .param_set("EKF2_EV_DELAY", ParamValue::Real32(lag_ms as f32))
         .await
         .map_err(|e| format!("ev_delay: {e}"))?;
+    tracing::info!(
+        lag_ms,
+        "daemon: EKF2_EV_DELAY written from the delay estimate"
+    );
+    // PX4 reads EKF2_EV_DELAY at boot only.
     Ok(fields(
-        json!({"lag_ms": lag_ms, "applied": true, "echoed": echoed, "reboot_required": true}),
+        json!({"estimate": estimate, "applied": true, "echoed": echoed, "reboot_required": true}),
     ))
 }

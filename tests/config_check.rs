@@ -26,12 +26,18 @@ fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
 }
 
 fn line_of(text: &str, starts: &str) -> usize {
-    text.lines().position(|l| l.starts_with(starts)).expect("line present") + 1
+    text.lines()
+        .position(|l| l.starts_with(starts))
+        .expect("line present")
+        + 1
 }
 
 #[test]
 fn the_default_config_passes() {
-    let (ok, stdout, stderr) = check(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config.toml")));
+    let (ok, stdout, stderr) = check(Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config.toml"
+    )));
     assert!(ok, "{stderr}");
     assert!(stdout.trim_end().ends_with("ok"), "{stdout}");
 }
@@ -43,7 +49,11 @@ fn unknown_key_names_line_and_field() {
     let path = write(dir.path(), "unknown.toml", &text);
     let (ok, _, stderr) = check(&path);
     assert!(!ok);
-    let want = format!("{}:{}: offboard.rate_hzz: unknown key 'rate_hzz'", path.display(), line_of(&text, "rate_hzz"));
+    let want = format!(
+        "{}:{}: offboard.rate_hzz: unknown key 'rate_hzz'",
+        path.display(),
+        line_of(&text, "rate_hzz")
+    );
     assert!(stderr.contains(&want), "wanted `{want}` in:\n{stderr}");
 }
 
@@ -54,7 +64,11 @@ fn wrong_type_names_line_and_field() {
     let path = write(dir.path(), "type.toml", &text);
     let (ok, _, stderr) = check(&path);
     assert!(!ok);
-    let want = format!("{}:{}: link.sysid: invalid type: string \"one\"", path.display(), line_of(&text, "sysid"));
+    let want = format!(
+        "{}:{}: link.sysid: invalid type: string \"one\"",
+        path.display(),
+        line_of(&text, "sysid")
+    );
     assert!(stderr.contains(&want), "wanted `{want}` in:\n{stderr}");
 }
 
@@ -64,15 +78,27 @@ fn out_of_range_values_are_all_reported() {
     let text = DEFAULT
         .replace("compid = 191", "compid = 1")
         .replace("command_attempts = 3", "command_attempts = 0")
-        .replace("address = \"udpin:127.0.0.1:14600\"", "address = \"udp:127.0.0.1:14600\"");
+        .replace(
+            "address = \"udpin:127.0.0.1:14600\"",
+            "address = \"udp:127.0.0.1:14600\"",
+        );
     let path = write(dir.path(), "range.toml", &text);
     let (ok, _, stderr) = check(&path);
     assert!(!ok);
     let p = path.display();
     for want in [
-        format!("{p}:{}: link.compid: must not be 1", line_of(&text, "compid = 1")),
-        format!("{p}:{}: link.command_attempts: must be at least 1", line_of(&text, "command_attempts")),
-        format!("{p}:{}: vio.address: 'udp:127.0.0.1:14600': unknown scheme 'udp'", line_of(&text, "address = \"udp:")),
+        format!(
+            "{p}:{}: link.compid: must not be 1",
+            line_of(&text, "compid = 1")
+        ),
+        format!(
+            "{p}:{}: link.command_attempts: must be at least 1",
+            line_of(&text, "command_attempts")
+        ),
+        format!(
+            "{p}:{}: vio.address: 'udp:127.0.0.1:14600': unknown scheme 'udp'",
+            line_of(&text, "address = \"udp:")
+        ),
     ] {
         assert!(stderr.contains(&want), "wanted `{want}` in:\n{stderr}");
     }
@@ -94,5 +120,54 @@ fn a_missing_file_says_where_it_looked() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(stderr.contains("config.toml") && stderr.contains("/etc/aerograsp/config.toml"), "{stderr}");
+    assert!(
+        stderr.contains("config.toml") && stderr.contains("/etc/aerograsp/config.toml"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn run_refuses_a_bad_config_with_the_same_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = DEFAULT.replace("compid = 191", "compid = 1");
+    let path = write(dir.path(), "bad.toml", &text);
+    let out = Command::new(env!("CARGO_BIN_EXE_aerograsp"))
+        .args(["run", "--config"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let want = format!(
+        "{}:{}: link.compid: must not be 1",
+        path.display(),
+        line_of(&text, "compid = 1")
+    );
+    assert!(stderr.contains(&want), "wanted `{want}` in:\n{stderr}");
+}
+
+#[test]
+fn run_with_an_unopenable_link_fails_and_leaves_no_socket() {
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("control.sock");
+    let text = DEFAULT
+        .replace(
+            "address = \"udpin:0.0.0.0:14540\"",
+            "address = \"serial:/nonexistent/tty:57600\"",
+        )
+        .replace(
+            "socket_path = \"\"",
+            &format!("socket_path = \"{}\"", socket.display()),
+        )
+        .replace("target = \"auto\"", "target = \"stderr\"");
+    let path = write(dir.path(), "serial.toml", &text);
+    let out = Command::new(env!("CARGO_BIN_EXE_aerograsp"))
+        .args(["run", "--config"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("/nonexistent/tty"), "{stderr}");
+    assert!(!socket.exists(), "socket file left behind");
 }

@@ -377,6 +377,32 @@ mod tests {
     }
 
     #[test]
+    fn odd_shapes_are_reported_not_panicked_on() {
+        // An unknown table, a table given as a value, an inline table with a bad field.
+        let start = DEFAULT_TOML.find("[link.signing]").unwrap();
+        let end = DEFAULT_TOML.find("[vio]").unwrap();
+        let without_signing = format!("{}{}", &DEFAULT_TOML[..start], &DEFAULT_TOML[end..]);
+        let src = without_signing
+            .replace("[log]\n", "[extra]\nx = 1\n\n[log]\n")
+            .replace(
+                "timesync_hz = 10.0",
+                "timesync_hz = 10.0\nsigning = { enabled = \"no\", key_file = \"\", link_id = 0 }",
+            )
+            .replace("[mission]\n", "mission = 3\n[mission_old]\n");
+        let problems = parse(&src).unwrap_err();
+        let field = |f: &str| problems.iter().find(|p| p.field.as_deref() == Some(f));
+        let line_of = |needle: &str| src.lines().position(|l| l.starts_with(needle)).unwrap() + 1;
+        assert_eq!(
+            field("extra").and_then(|p| p.line),
+            Some(line_of("[extra]")),
+            "{problems:#?}"
+        );
+        let signing = field("link.signing.enabled").expect("inline table field");
+        assert_eq!(signing.line, Some(line_of("signing = {")));
+        assert!(field("mission_old").is_some(), "{problems:#?}");
+    }
+
+    #[test]
     fn signing_needs_a_key_file() {
         let src = DEFAULT_TOML.replace("enabled = false", "enabled = true");
         let problems = parse(&src).unwrap_err();

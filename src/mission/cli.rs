@@ -138,9 +138,11 @@ impl Client {
         if let Err(send_error) = self.send(request) {
             // The daemon may have refused us and closed before we wrote: its reason is waiting.
             return match self.next() {
-                Ok(Some(v)) if v.get("ok") == Some(&Value::Bool(false)) => {
-                    Err(v.get("error").and_then(Value::as_str).unwrap_or("refused").to_string())
-                }
+                Ok(Some(v)) if v.get("ok") == Some(&Value::Bool(false)) => Err(v
+                    .get("error")
+                    .and_then(Value::as_str)
+                    .unwrap_or("refused")
+                    .to_string()),
                 _ => Err(send_error),
             };
         }

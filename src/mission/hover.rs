@@ -83,6 +83,8 @@ pub enum Action {
     SetMode(Px4Mode),
     /// NAV_LAND; answer with [`CommandKind::Land`].
     Land,
+    /// Disarm on the ground (no answer needed: the mission is ending).
+    Disarm,
     StopStream,
     /// The mission is over; nothing follows.
     Finish {
@@ -213,7 +215,7 @@ impl HoverMission {
                 } else if snap.mode != Some(Px4Mode::Offboard) {
                     let mode = snap
                         .mode
-                        .map(|m| format!("{m:?}"))
+                        .map(|m| m.to_string())
                         .unwrap_or_else(|| "unknown".into());
                     self.finish(
                         Outcome::Failed,
@@ -237,7 +239,11 @@ impl HoverMission {
                 }
             }
             Phase::Land => {
-                if snap.landed_state == LandedState::OnGround || !snap.armed {
+                // Down means PX4 took the landing (not still OFFBOARD, which an abort right
+                // after takeoff would otherwise count as landed) and says so, or disarmed.
+                let on_ground = snap.landed_state == LandedState::OnGround
+                    && snap.mode.is_some_and(|m| m != Px4Mode::Offboard);
+                if self.accepted && (on_ground || !snap.armed) {
                     self.enter(Phase::Landed, now_s);
                     let (outcome, reason) = self
                         .landing_for
@@ -301,18 +307,29 @@ impl HoverMission {
         }
     }
 
-    /// Stops the mission: lands if armed, else ends at once.
+    /// Stops the mission the safe way for where the vehicle is (see `stop`).
     pub fn abort(&mut self, now_s: f64, reason: &str) {
         if self.finished.is_some() {
             return;
         }
         let reason = format!("aborted in phase {}: {reason}", self.phase);
-        if self.phase == Phase::Land {
-            self.landing_for = Some((Outcome::Aborted, reason));
-        } else if self.last.armed {
-            self.start_landing(now_s, Some((Outcome::Aborted, reason)));
-        } else {
-            self.finish(Outcome::Aborted, reason);
+        self.stop(now_s, Outcome::Aborted, reason);
+    }
+
+    /// Ends the mission in the safe way for where the vehicle is: before any climb was asked
+    /// for (arming, offboard) it is on the ground, so disarm (an ARM still in flight is
+    /// answered before our DISARM, the link serialises commands); once a climb was asked
+    /// for, land; never armed, just end.
+    fn stop(&mut self, now_s: f64, outcome: Outcome, reason: String) {
+        match self.phase {
+            Phase::Land => self.landing_for = Some((outcome, reason)),
+            Phase::Arming | Phase::Offboard => {
+                self.actions.push_back(Action::Disarm);
+                self.finish(outcome, reason);
+            }
+            Phase::Takeoff | Phase::Hover => self.start_landing(now_s, Some((outcome, reason))),
+            _ if self.last.armed => self.start_landing(now_s, Some((outcome, reason))),
+            _ => self.finish(outcome, reason),
         }
     }
 
@@ -383,13 +400,9 @@ impl HoverMission {
         self.send(CommandKind::Land, Action::Land);
     }
 
-    /// A failure: land if the vehicle is armed, else end here.
+    /// A failure: see [`Self::stop`].
     fn fail_or_land(&mut self, now_s: f64, reason: String) {
-        if self.last.armed {
-            self.start_landing(now_s, Some((Outcome::Failed, reason)));
-        } else {
-            self.finish(Outcome::Failed, reason);
-        }
+        self.stop(now_s, Outcome::Failed, reason);
     }
 
     fn enter(&mut self, phase: Phase, now_s: f64) {
@@ -498,6 +511,7 @@ mod tests {
                             m.handle_result(self.t_s, CommandKind::Land, Ok(()));
                         }
                         Action::StopStream => self.streaming_since = None,
+                        Action::Disarm => self.snap.armed = false,
                         Action::Finish { outcome, reason } => return Some((outcome, reason)),
                         _ => {}
                     }
@@ -608,6 +622,57 @@ mod tests {
         );
         assert!(!sim.log.contains(&Action::Land));
         assert!(sim.log.contains(&Action::StopStream));
+    }
+
+    #[test]
+    fn abort_while_arming_disarms_instead_of_landing() {
+        let mut sim = Sim::new();
+        let mut m = HoverMission::new(params(), 0.0);
+        while m.phase() != Phase::Arming {
+            sim.run(&mut m, sim.t_s + DT);
+        }
+        // The ARM went out; its answer has not come back.
+        m.abort(sim.t_s, "operator");
+        let tail: Vec<Action> = std::iter::from_fn(|| m.poll_action()).collect();
+        assert_eq!(tail[0], Action::Disarm, "{tail:?}");
+        assert!(!tail.contains(&Action::Land));
+        assert!(matches!(
+            tail.last(),
+            Some(Action::Finish {
+                outcome: Outcome::Aborted,
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn abort_at_takeoff_start_waits_for_px4_to_take_the_landing() {
+        let mut sim = Sim::new();
+        let mut m = HoverMission::new(params(), 0.0);
+        while m.phase() != Phase::Takeoff {
+            sim.run(&mut m, sim.t_s + DT);
+        }
+        // Still on the ground, armed, OFFBOARD: abort, and PX4 accepts NAV_LAND but its
+        // heartbeat still says OFFBOARD.
+        let t = sim.t_s;
+        m.abort(t, "operator");
+        while let Some(a) = m.poll_action() {
+            if a == Action::Land {
+                m.handle_result(t, CommandKind::Land, Ok(()));
+            }
+        }
+        let mut snap = sim.snap.clone();
+        snap.landed_state = LandedState::OnGround;
+        snap.mode = Some(Px4Mode::Offboard);
+        m.update(t + 0.1, &snap);
+        assert_eq!(
+            m.outcome(),
+            None,
+            "not landed while PX4 still reports OFFBOARD"
+        );
+        snap.mode = Some(Px4Mode::AutoLand);
+        m.update(t + 0.2, &snap);
+        assert_eq!(m.outcome(), Some(Outcome::Aborted));
     }
 
     #[test]

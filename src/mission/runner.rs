@@ -172,6 +172,14 @@ async fn run_hover(
                         let _ = tx.send((CommandKind::Land, r)).await;
                     });
                 }
+                Action::Disarm => {
+                    let link = link.clone();
+                    tokio::spawn(async move {
+                        if let Err(e) = link.disarm(false).await {
+                            tracing::warn!("mission: disarm after stopping on the ground: {e}");
+                        }
+                    });
+                }
                 Action::StopStream => link.offboard().stop(),
                 Action::Finish { outcome, reason } => {
                     finish(&events, &state, now_s, outcome, reason);
@@ -201,9 +209,26 @@ fn finish(
     let _ = events.send(Event::MissionEnd { outcome, reason });
 }
 
-/// The EKF2 preflight of `link::params` with its report folded into the mission's terms.
+/// The EKF2 preflight of `link::params` in the mission's terms. Parameters PX4 reads only at
+/// boot (EKF2_HGT_REF, EKF2_EV_DELAY) do nothing until a reboot, so writing one fails the
+/// preflight with that instruction rather than flying on the old value.
 async fn ekf2_preflight(link: &Link, cfg: &crate::config::Ekf2Config) -> Result<(), String> {
-    // TODO(daemon, after the link merge): call crate::link::params::ekf2_preflight(link, cfg).
-    let _ = (link, cfg);
+    let applied = crate::link::params::ekf2_preflight(link, cfg)
+        .await
+        .map_err(|e| e.to_string())?;
+    for a in &applied {
+        tracing::info!(param = %a.name, to = %a.to, "mission: preflight wrote a parameter");
+    }
+    let needs_reboot: Vec<&str> = applied
+        .iter()
+        .filter(|a| a.reboot_required)
+        .map(|a| a.name.as_str())
+        .collect();
+    if !needs_reboot.is_empty() {
+        return Err(format!(
+            "wrote {} which PX4 only reads at boot; reboot the autopilot and start again",
+            needs_reboot.join(", ")
+        ));
+    }
     Ok(())
 }

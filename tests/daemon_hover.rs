@@ -1,0 +1,545 @@
+//! The daemon end to end: the real `aerograsp` binary, a real UDP link to a pymavlink PX4
+//! stand-in (`tests/daemon_standin.py`, named as such: it is not the simulator), the real
+//! control socket and CLI, and systemd's notify protocol on a real datagram socket. Every
+//! process has a readiness deadline and is torn down on drop.
+
+use std::io::{BufRead, BufReader};
+use std::os::unix::net::UnixDatagram;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+const DEFAULT: &str = include_str!("../config.toml");
+const READY_DEADLINE: Duration = Duration::from_secs(15);
+const MISSION_DEADLINE: Duration = Duration::from_secs(60);
+
+/// Python with pymavlink: `$AEROGRASP_PYTHON`, else `<repo>/.venv/bin/python` (as the link tests).
+fn python() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("AEROGRASP_PYTHON") {
+        return Some(PathBuf::from(p));
+    }
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    p.exists().then_some(p)
+}
+
+/// Starts the stand-in, or says why the test is skipped.
+macro_rules! stand_in {
+    ($params:expr) => {
+        match StandIn::with_params($params) {
+            Some(s) => s,
+            None => {
+                eprintln!("SKIP: no python with pymavlink (set AEROGRASP_PYTHON or create .venv)");
+                return;
+            }
+        }
+    };
+}
+
+/// The pymavlink PX4 stand-in on an OS-assigned UDP port.
+struct StandIn {
+    child: Child,
+    port: u16,
+}
+
+impl StandIn {
+    /// `params`: JSON object of parameter values that differ from the config's.
+    fn with_params(params: &str) -> Option<StandIn> {
+        let python = python()?;
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/daemon_standin.py");
+        let mut child = Command::new(python)
+            .arg(script)
+            .env("STANDIN_PARAMS", params)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("start the pymavlink stand-in");
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            let mut line = String::new();
+            let _ = BufReader::new(stdout).read_line(&mut line);
+            let _ = tx.send(line);
+        });
+        let line = rx
+            .recv_timeout(READY_DEADLINE)
+            .expect("stand-in printed its port in time");
+        let v: Value = serde_json::from_str(&line).expect("stand-in port line");
+        Some(StandIn {
+            child,
+            port: v["port"].as_u64().unwrap() as u16,
+        })
+    }
+}
+
+impl Drop for StandIn {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Runs a command to completion, killing it at the deadline; (success, stdout, stderr).
+fn run_with_deadline(mut cmd: Command, deadline: Duration) -> (bool, String, String) {
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let end = Instant::now() + deadline;
+    while child.try_wait().unwrap().is_none() {
+        if Instant::now() > end {
+            let _ = child.kill();
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let out = child.wait_with_output().unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+struct Daemon {
+    child: Child,
+    socket: PathBuf,
+    log: PathBuf,
+}
+
+fn config_for(dir: &Path, link_address: &str, socket: &Path) -> PathBuf {
+    let text = DEFAULT
+        .replace(
+            "address = \"udpin:0.0.0.0:14540\"",
+            &format!("address = \"{link_address}\""),
+        )
+        .replace(
+            "address = \"udpin:127.0.0.1:14600\"",
+            "address = \"udpin:127.0.0.1:0\"",
+        )
+        .replace("heartbeat_hz = 1.0", "heartbeat_hz = 2.0")
+        .replace(
+            "socket_path = \"\"",
+            &format!("socket_path = \"{}\"", socket.display()),
+        )
+        .replace("takeoff_alt_m = 1.5", "takeoff_alt_m = 0.5")
+        .replace("hover_s = 20.0", "hover_s = 1.0")
+        .replace("phase_timeout_s = 30.0", "phase_timeout_s = 15.0")
+        .replace("target = \"auto\"", "target = \"stderr\"");
+    let path = dir.join("aerograsp.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+impl Daemon {
+    fn spawn(dir: &Path, link_address: &str, env: &[(&str, String)]) -> Daemon {
+        let config = config_for(dir, link_address, &dir.join("control.sock"));
+        let log = dir.join(format!("daemon-{}.log", std::process::id()));
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_aerograsp"));
+        cmd.args(["run", "--config"]).arg(&config).current_dir(dir);
+        cmd.env_remove("NOTIFY_SOCKET")
+            .env_remove("WATCHDOG_USEC")
+            .env_remove("JOURNAL_STREAM");
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        let child = cmd
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .expect("start aerograsp run");
+        Daemon {
+            child,
+            socket: dir.join("control.sock"),
+            log,
+        }
+    }
+
+    /// Starts the daemon and waits until its status says the link is up.
+    fn start(dir: &Path, link_address: &str, env: &[(&str, String)]) -> Daemon {
+        let mut d = Daemon::spawn(dir, link_address, env);
+        let deadline = Instant::now() + READY_DEADLINE;
+        loop {
+            if let Some(status) = d.try_status() {
+                if status["link"]["connected"] == true {
+                    return d;
+                }
+            }
+            if let Ok(Some(code)) = d.child.try_wait() {
+                panic!("daemon exited early ({code}):\n{}", d.log_text());
+            }
+            assert!(
+                Instant::now() < deadline,
+                "daemon not ready in time:\n{}",
+                d.log_text()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    fn cli(&self, args: &[&str], deadline: Duration) -> (bool, String, String) {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_aerograsp"));
+        cmd.args(args).arg("--socket").arg(&self.socket);
+        run_with_deadline(cmd, deadline)
+    }
+
+    fn try_status(&self) -> Option<Value> {
+        let (ok, stdout, _) = self.cli(&["mission", "status", "--json"], Duration::from_secs(5));
+        ok.then(|| serde_json::from_str(&stdout).ok()).flatten()
+    }
+
+    fn status(&self) -> Value {
+        self.try_status()
+            .unwrap_or_else(|| panic!("status failed:\n{}", self.log_text()))
+    }
+
+    /// One raw request line over the socket.
+    fn request(&self, line: &str) -> Value {
+        use std::io::Write;
+        let mut s = std::os::unix::net::UnixStream::connect(&self.socket).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        writeln!(s, "{line}").unwrap();
+        let mut reply = String::new();
+        BufReader::new(s).read_line(&mut reply).unwrap();
+        serde_json::from_str(&reply).unwrap()
+    }
+
+    /// SIGTERM, then the exit status (killed after a deadline).
+    fn terminate(&mut self) -> Option<i32> {
+        // SAFETY: kill with a pid we spawned and have not reaped.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        let end = Instant::now() + Duration::from_secs(10);
+        loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                return status.code();
+            }
+            if Instant::now() > end {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    fn wait_for(&self, what: &str, deadline: Duration, pred: impl Fn(&Value) -> bool) -> Value {
+        let end = Instant::now() + deadline;
+        loop {
+            let s = self.status();
+            if pred(&s) {
+                return s;
+            }
+            assert!(
+                Instant::now() < end,
+                "timed out waiting for {what}; last status {s}\n{}",
+                self.log_text()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if self.child.try_wait().ok().flatten().is_none() {
+            self.terminate();
+        }
+    }
+}
+
+#[test]
+fn hover_mission_flies_every_phase_and_watch_exits_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    let px4 = stand_in!("{}");
+    let daemon = Daemon::start(dir.path(), &format!("udpout:127.0.0.1:{}", px4.port), &[]);
+    let (ok, stdout, stderr) = daemon.cli(
+        &["mission", "start", "--kind", "hover", "--watch"],
+        MISSION_DEADLINE,
+    );
+    assert!(
+        ok,
+        "watch exited non-zero\nstdout:\n{stdout}\nstderr:\n{stderr}\nlog:\n{}",
+        daemon.log_text()
+    );
+    let phases: Vec<&str> = stdout
+        .lines()
+        .filter_map(|l| l.split_once("phase ").map(|(_, p)| p.trim()))
+        .collect();
+    assert_eq!(
+        phases,
+        [
+            "preflight",
+            "prestream",
+            "arming",
+            "offboard",
+            "takeoff",
+            "hover",
+            "land",
+            "landed"
+        ],
+        "{stdout}"
+    );
+    assert!(stdout.contains("mission success"), "{stdout}");
+    let status = daemon.status();
+    assert_eq!(status["mission"]["outcome"], "success");
+    assert_eq!(
+        status["offboard"]["streaming"], false,
+        "the stream stops after landing"
+    );
+    assert_eq!(status["telemetry"]["landed_state"], "OnGround");
+    // PX4 disarms a moment after it detects the landing.
+    daemon.wait_for("disarm", Duration::from_secs(10), |s| {
+        s["telemetry"]["armed"] == false
+    });
+}
+
+#[test]
+fn abort_in_flight_lands_and_ev_delay_is_refused_while_armed() {
+    let dir = tempfile::tempdir().unwrap();
+    let px4 = stand_in!("{}");
+    let daemon = Daemon::start(dir.path(), &format!("udpout:127.0.0.1:{}", px4.port), &[]);
+    let (ok, stdout, stderr) = daemon.cli(&["mission", "start"], Duration::from_secs(10));
+    assert!(
+        ok && stdout.contains("mission started (hover)"),
+        "{stdout}{stderr}"
+    );
+    // A second start while one runs is refused.
+    let (ok, _, stderr) = daemon.cli(&["mission", "start"], Duration::from_secs(10));
+    assert!(!ok && stderr.contains("already running"), "{stderr}");
+    // Airborne: 20 cm up (NED z < -0.2) in takeoff.
+    daemon.wait_for("20 cm up in takeoff", MISSION_DEADLINE, |s| {
+        s["mission"]["phase"] == "takeoff"
+            && s["telemetry"]["p_ned_m"][2]
+                .as_f64()
+                .is_some_and(|z| z < -0.2)
+    });
+    let reply = daemon.request(r#"{"cmd":"ev_delay","apply":true}"#);
+    assert_eq!(reply["ok"], false);
+    assert!(
+        reply["error"].as_str().unwrap().contains("while armed"),
+        "{reply}"
+    );
+    let (ok, _, stderr) = daemon.cli(&["mission", "abort"], Duration::from_secs(10));
+    assert!(ok, "{stderr}");
+    let s = daemon.wait_for("the aborted mission to end", MISSION_DEADLINE, |s| {
+        !s["mission"]["outcome"].is_null()
+    });
+    assert_eq!(s["mission"]["outcome"], "aborted", "{s}");
+    assert!(
+        s["mission"]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("aborted in phase takeoff"),
+        "{s}"
+    );
+    assert_eq!(s["mission"]["phase"], "landed", "{s}");
+    assert!(
+        s["telemetry"]["p_ned_m"][2].as_f64().unwrap() > -0.05,
+        "on the ground: {s}"
+    );
+    daemon.wait_for("disarm after the landing", Duration::from_secs(10), |s| {
+        s["telemetry"]["armed"] == false
+    });
+}
+
+#[test]
+fn sd_notify_ready_watchdog_and_clean_sigterm() {
+    let dir = tempfile::tempdir().unwrap();
+    let notify_path = dir.path().join("notify.sock");
+    let notify = UnixDatagram::bind(&notify_path).unwrap();
+    notify
+        .set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    let px4 = stand_in!("{}");
+    let mut daemon = Daemon::spawn(
+        dir.path(),
+        &format!("udpout:127.0.0.1:{}", px4.port),
+        &[
+            ("NOTIFY_SOCKET", notify_path.display().to_string()),
+            ("WATCHDOG_USEC", "400000".into()),
+        ],
+    );
+    let mut seen: Vec<String> = Vec::new();
+    let end = Instant::now() + READY_DEADLINE;
+    let mut buf = [0u8; 4096];
+    while Instant::now() < end {
+        if let Ok(n) = notify.recv(&mut buf) {
+            seen.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+        }
+        let ready = seen.iter().any(|m| m.lines().any(|l| l == "READY=1"));
+        let watchdogs = seen
+            .iter()
+            .filter(|m| m.lines().any(|l| l == "WATCHDOG=1"))
+            .count();
+        if ready && watchdogs >= 3 {
+            break;
+        }
+    }
+    let ready_at = seen.iter().position(|m| m.lines().any(|l| l == "READY=1"));
+    assert!(
+        ready_at.is_some(),
+        "no READY=1 in {seen:?}\n{}",
+        daemon.log_text()
+    );
+    assert!(
+        seen[ready_at.unwrap()].contains("STATUS=link up"),
+        "{seen:?}"
+    );
+    assert!(
+        seen.iter().filter(|m| m.contains("WATCHDOG=1")).count() >= 3,
+        "{seen:?}"
+    );
+    assert!(daemon.socket.exists());
+
+    // STATUS= follows the mission.
+    let (ok, _, stderr) = daemon.cli(&["mission", "start"], Duration::from_secs(10));
+    assert!(ok, "{stderr}");
+    let (ok, _, stderr) = daemon.cli(&["mission", "abort"], Duration::from_secs(10));
+    assert!(ok, "{stderr}");
+    let end = Instant::now() + READY_DEADLINE;
+    let mut statuses = Vec::new();
+    while Instant::now() < end
+        && !statuses
+            .iter()
+            .any(|m: &String| m.contains("last mission aborted"))
+    {
+        if let Ok(n) = notify.recv(&mut buf) {
+            let m = String::from_utf8_lossy(&buf[..n]).into_owned();
+            if m.starts_with("STATUS=") {
+                statuses.push(m);
+            }
+        }
+    }
+    assert!(
+        statuses
+            .iter()
+            .any(|m| m.contains("STATUS=link up; mission phase preflight")),
+        "{statuses:?}"
+    );
+    assert!(
+        statuses
+            .iter()
+            .any(|m| m.contains("STATUS=link up; last mission aborted")),
+        "{statuses:?}"
+    );
+
+    assert_eq!(
+        daemon.terminate(),
+        Some(0),
+        "clean exit on SIGTERM:\n{}",
+        daemon.log_text()
+    );
+    let mut rest = Vec::new();
+    while let Ok(n) = notify.recv(&mut buf) {
+        rest.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+    }
+    assert!(rest.iter().any(|m| m.contains("STOPPING=1")), "{rest:?}");
+    assert!(!daemon.socket.exists(), "socket removed on shutdown");
+}
+
+#[test]
+fn a_second_daemon_is_refused_and_no_link_means_no_mission() {
+    let dir = tempfile::tempdir().unwrap();
+    // Nobody listens on this port: the link never comes up.
+    let silent = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let address = format!("udpout:127.0.0.1:{}", silent.local_addr().unwrap().port());
+    let first = Daemon::spawn(dir.path(), &address, &[]);
+    let end = Instant::now() + READY_DEADLINE;
+    while first.try_status().is_none() {
+        assert!(
+            Instant::now() < end,
+            "first daemon never answered:\n{}",
+            first.log_text()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let (ok, _, stderr) = first.cli(&["mission", "start"], Duration::from_secs(10));
+    assert!(!ok && stderr.contains("no autopilot heartbeat"), "{stderr}");
+
+    // A second daemon on the same socket path.
+    let other = tempfile::tempdir().unwrap();
+    let config = config_for(other.path(), &address, &first.socket);
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_aerograsp"));
+    cmd.args(["run", "--config"]).arg(&config);
+    let (ok, _, stderr) = run_with_deadline(cmd, Duration::from_secs(10));
+    assert!(!ok);
+    assert!(
+        stderr.contains("another daemon is already listening"),
+        "{stderr}"
+    );
+    assert!(
+        first.socket.exists(),
+        "the refused daemon left the live socket alone"
+    );
+}
+
+#[test]
+fn watch_exits_nonzero_when_the_link_is_lost_in_flight() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut px4 = stand_in!("{}");
+    let daemon = Daemon::start(dir.path(), &format!("udpout:127.0.0.1:{}", px4.port), &[]);
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_aerograsp"));
+    cmd.args(["mission", "start", "--watch", "--socket"])
+        .arg(&daemon.socket);
+    let watcher = std::thread::spawn(move || run_with_deadline(cmd, MISSION_DEADLINE));
+    daemon.wait_for("takeoff", MISSION_DEADLINE, |s| {
+        s["mission"]["phase"] == "takeoff"
+    });
+    // The autopilot goes silent.
+    let _ = px4.child.kill();
+    let _ = px4.child.wait();
+    let (ok, stdout, stderr) = watcher.join().unwrap();
+    assert!(!ok, "watch must fail\n{stdout}{stderr}");
+    assert!(stdout.contains("link lost"), "{stdout}");
+    assert!(
+        stdout.contains("mission failed: link to the autopilot lost in phase"),
+        "{stdout}"
+    );
+    let s = daemon.status();
+    assert_eq!(s["mission"]["outcome"], "failed");
+    assert_eq!(
+        s["offboard"]["streaming"], false,
+        "stream stopped so PX4 fails safe"
+    );
+}
+
+#[test]
+fn ekf2_preflight_writes_runtime_params_and_refuses_boot_time_ones() {
+    // EKF2_EV_CTRL differs: written, and the mission goes on.
+    let dir = tempfile::tempdir().unwrap();
+    let px4 = stand_in!(r#"{"EKF2_EV_CTRL": 0}"#);
+    let daemon = Daemon::start(dir.path(), &format!("udpout:127.0.0.1:{}", px4.port), &[]);
+    let (ok, _, stderr) = daemon.cli(&["mission", "start"], Duration::from_secs(10));
+    assert!(ok, "{stderr}");
+    daemon.wait_for("prestream", MISSION_DEADLINE, |s| {
+        s["mission"]["phase"] == "prestream" || s["mission"]["phase"] == "arming"
+    });
+    assert!(
+        daemon.log_text().contains("EKF2_EV_CTRL"),
+        "{}",
+        daemon.log_text()
+    );
+    let _ = daemon.cli(&["mission", "abort"], Duration::from_secs(10));
+    drop(daemon);
+    drop(px4);
+
+    // EKF2_EV_DELAY differs: PX4 reads it at boot, so the preflight fails and says why.
+    let dir = tempfile::tempdir().unwrap();
+    let px4 = stand_in!(r#"{"EKF2_EV_DELAY": 0.0}"#);
+    let daemon = Daemon::start(dir.path(), &format!("udpout:127.0.0.1:{}", px4.port), &[]);
+    let (ok, stdout, _) = daemon.cli(&["mission", "start", "--watch"], MISSION_DEADLINE);
+    assert!(!ok);
+    assert!(
+        stdout.contains("EKF2_EV_DELAY which PX4 only reads at boot; reboot the autopilot"),
+        "{stdout}"
+    );
+    assert!(!stdout.contains("phase arming"), "{stdout}");
+}
