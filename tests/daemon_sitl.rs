@@ -1,7 +1,9 @@
-//! The daemon against the MuJoCo PX4 stand-in (`sitl/`, `python -m aerograsp_sitl.sim`): a hover
-//! mission started through the CLI, judged by the simulator's ground truth (the height reached,
-//! back on the ground, not crashed). Skipped, saying so, when the simulator is not in this
-//! checkout (it is built in parallel) — point AEROGRASP_SITL_DIR at a `sitl/` folder to run it.
+//! The daemon against the MuJoCo PX4 stand-in (`sitl/`, `python -m aerograsp_sitl.sim`): hover
+//! missions started through the CLI and judged by the simulator's ground truth (height reached,
+//! back on the ground, not crashed), the VIO delay estimate written to EKF2_EV_DELAY, and the
+//! safe state on SIGTERM in flight (the stream stops; PX4 fails safe and lands by itself).
+//! Skipped, saying so, when the simulator or its Python is not in this checkout (they are built
+//! in parallel): set AEROGRASP_SITL_DIR and AEROGRASP_PYTHON to run it from elsewhere.
 //! Ports: the daemon binds 0 for the link and VIO and reports them in `status`; the simulator
 //! is then pointed at them, so runs can go side by side.
 
@@ -28,16 +30,29 @@ fn sitl() -> Option<(PathBuf, PathBuf)> {
     (dir.join("aerograsp_sitl/sim.py").exists() && python.exists()).then_some((dir, python))
 }
 
-/// A child process killed and reaped on drop.
+/// A child process stopped (SIGTERM, then SIGKILL) and reaped on drop.
 struct Proc(Child);
+
+impl Proc {
+    /// SIGTERM and wait up to `grace`; the exit code if it exited.
+    fn terminate(&mut self, grace: Duration) -> Option<i32> {
+        // SAFETY: a pid we spawned and have not reaped.
+        unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
+        let end = Instant::now() + grace;
+        while Instant::now() < end {
+            if let Ok(Some(status)) = self.0.try_wait() {
+                return status.code();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        None
+    }
+}
 
 impl Drop for Proc {
     fn drop(&mut self) {
-        // SAFETY: a pid we spawned and have not reaped; SIGTERM first for a clean stop.
-        unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
-        let end = Instant::now() + Duration::from_secs(5);
-        while self.0.try_wait().ok().flatten().is_none() && Instant::now() < end {
-            std::thread::sleep(Duration::from_millis(20));
+        if self.0.try_wait().ok().flatten().is_none() {
+            self.terminate(Duration::from_secs(5));
         }
         let _ = self.0.kill();
         let _ = self.0.wait();
@@ -66,18 +81,24 @@ fn request(socket: &Path, line: &str) -> Value {
     serde_json::from_str(&reply).unwrap()
 }
 
-#[test]
-fn hover_mission_in_the_mujoco_sitl_reaches_the_height_and_lands() {
-    let Some((sitl, python)) = sitl() else {
-        eprintln!("SKIP: no sitl/aerograsp_sitl/sim.py or no .venv python (set AEROGRASP_SITL_DIR, AEROGRASP_PYTHON)");
-        return;
-    };
-    let dir = tempfile::tempdir().unwrap();
-    let socket = dir.path().join("control.sock");
-    let config = dir.path().join("aerograsp.toml");
-    std::fs::write(
-        &config,
-        DEFAULT
+/// The daemon and the simulator, wired together, with the truth log in a temp dir.
+struct Rig {
+    socket: PathBuf,
+    log: PathBuf,
+    truth: PathBuf,
+    // Dropped in this order: the simulator outlives the daemon's shutdown.
+    daemon: Proc,
+    _sim: Proc,
+    _dir: tempfile::TempDir,
+}
+
+impl Rig {
+    fn start(hover_s: f64) -> Option<Rig> {
+        let (sitl, python) = sitl()?;
+        let dir = tempfile::tempdir().unwrap();
+        let socket = dir.path().join("control.sock");
+        let config = dir.path().join("aerograsp.toml");
+        let text = DEFAULT
             .replace(
                 "address = \"udpin:0.0.0.0:14540\"",
                 "address = \"udpin:127.0.0.1:0\"",
@@ -90,83 +111,150 @@ fn hover_mission_in_the_mujoco_sitl_reaches_the_height_and_lands() {
                 "socket_path = \"\"",
                 &format!("socket_path = \"{}\"", socket.display()),
             )
-            .replace("hover_s = 20.0", "hover_s = 3.0")
-            .replace("target = \"auto\"", "target = \"stderr\""),
-    )
-    .unwrap();
-    let log = dir.path().join("daemon.log");
-    let _daemon = Proc(
-        Command::new(env!("CARGO_BIN_EXE_aerograsp"))
-            .args(["run", "--config"])
-            .arg(&config)
-            .stderr(std::fs::File::create(&log).unwrap())
-            .spawn()
-            .unwrap(),
-    );
-    let end = Instant::now() + DEADLINE;
-    let first = loop {
-        if let Some(s) = status(&socket) {
-            break s;
-        }
-        assert!(
-            Instant::now() < end,
-            "daemon did not answer: {}",
-            std::fs::read_to_string(&log).unwrap_or_default()
+            .replace("hover_s = 20.0", &format!("hover_s = {hover_s:?}"))
+            .replace("target = \"auto\"", "target = \"stderr\"");
+        std::fs::write(&config, text).unwrap();
+        let log = dir.path().join("daemon.log");
+        let daemon = Proc(
+            Command::new(env!("CARGO_BIN_EXE_aerograsp"))
+                .args(["run", "--config"])
+                .arg(&config)
+                .stderr(std::fs::File::create(&log).unwrap())
+                .spawn()
+                .unwrap(),
         );
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    let link_addr = first["link"]["local_addr"]
-        .as_str()
-        .expect("link local_addr")
-        .to_string();
-    let vio_addr = first["vio_local_addr"]
-        .as_str()
-        .expect("vio local addr")
-        .to_string();
+        let log_text = || std::fs::read_to_string(&log).unwrap_or_default();
+        let end = Instant::now() + DEADLINE;
+        let first = loop {
+            if let Some(s) = status(&socket) {
+                break s;
+            }
+            assert!(
+                Instant::now() < end,
+                "daemon did not answer: {}",
+                log_text()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        let link_addr = first["link"]["local_addr"]
+            .as_str()
+            .expect("link local_addr")
+            .to_string();
+        let vio_addr = first["vio_local_addr"]
+            .as_str()
+            .expect("vio local addr")
+            .to_string();
 
-    let truth = dir.path().join("truth.jsonl");
-    let mut sim = Proc(
-        Command::new(&python)
-            .args([
-                "-m",
-                "aerograsp_sitl.sim",
-                "--no-camera",
-                "--mavlink-listen",
-                "127.0.0.1:0",
-            ])
-            .args([
-                "--mavlink-remote",
-                &link_addr,
-                "--vio",
-                &vio_addr,
-                "--truth-log",
-            ])
-            .arg(&truth)
-            .current_dir(&sitl)
-            .env("PYTHONPATH", &sitl)
-            .env("MUJOCO_GL", "egl")
-            .stdout(Stdio::piped())
-            .stderr(std::fs::File::create(dir.path().join("sim.log")).unwrap())
-            .spawn()
-            .unwrap(),
-    );
-    let stdout = sim.0.stdout.take().unwrap();
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
+        let truth = dir.path().join("truth.jsonl");
+        let mut sim = Proc(
+            Command::new(&python)
+                .args([
+                    "-m",
+                    "aerograsp_sitl.sim",
+                    "--no-camera",
+                    "--mavlink-listen",
+                    "127.0.0.1:0",
+                ])
+                .args([
+                    "--mavlink-remote",
+                    &link_addr,
+                    "--vio",
+                    &vio_addr,
+                    "--truth-log",
+                ])
+                .arg(&truth)
+                .current_dir(&sitl)
+                .env("PYTHONPATH", &sitl)
+                .env("MUJOCO_GL", "egl")
+                .stdout(Stdio::piped())
+                .stderr(std::fs::File::create(dir.path().join("sim.log")).unwrap())
+                .spawn()
+                .unwrap(),
+        );
+        let stdout = sim.0.stdout.take().unwrap();
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let ready = rx.recv_timeout(DEADLINE).expect("simulator ready line");
+        assert!(ready.contains("\"ready\""), "{ready}");
+        let end = Instant::now() + DEADLINE;
+        while !status(&socket).is_some_and(|s| s["link"]["connected"] == true) {
+            assert!(
+                Instant::now() < end,
+                "link never came up: {}\nsim: {}",
+                log_text(),
+                std::fs::read_to_string(dir.path().join("sim.log")).unwrap_or_default()
+            );
+            std::thread::sleep(Duration::from_millis(100));
         }
-    });
-    let ready = rx.recv_timeout(DEADLINE).expect("simulator ready line");
-    assert!(ready.contains("\"ready\""), "{ready}");
-    while !status(&socket).is_some_and(|s| s["link"]["connected"] == true) {
-        assert!(Instant::now() < end + DEADLINE, "link never came up");
-        std::thread::sleep(Duration::from_millis(100));
+        Some(Rig {
+            socket,
+            log,
+            truth,
+            daemon,
+            _sim: sim,
+            _dir: dir,
+        })
     }
 
+    fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    fn truth(&self) -> Vec<Value> {
+        std::fs::read_to_string(&self.truth)
+            .unwrap()
+            .lines()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect()
+    }
+
+    fn wait_status(&self, what: &str, pred: impl Fn(&Value) -> bool) {
+        let end = Instant::now() + DEADLINE;
+        while !status(&self.socket).is_some_and(|s| pred(&s)) {
+            assert!(
+                Instant::now() < end,
+                "timed out waiting for {what}:\n{}",
+                self.log_text()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+macro_rules! rig {
+    ($hover_s:expr) => {
+        match Rig::start($hover_s) {
+            Some(rig) => rig,
+            None => {
+                eprintln!(
+                    "SKIP: no sitl/aerograsp_sitl/sim.py or no .venv python (set AEROGRASP_SITL_DIR, AEROGRASP_PYTHON)"
+                );
+                return;
+            }
+        }
+    };
+}
+
+/// Height above the first truth sample, m (NED: up is −z).
+fn climbed_m(records: &[Value]) -> f64 {
+    let z0 = records[0]["p"][2].as_f64().unwrap();
+    let top = records
+        .iter()
+        .filter_map(|r| r["p"][2].as_f64())
+        .fold(f64::INFINITY, f64::min);
+    z0 - top
+}
+
+#[test]
+fn hover_mission_in_the_mujoco_sitl_reaches_the_height_and_lands() {
+    let rig = rig!(3.0);
     let out = Command::new(env!("CARGO_BIN_EXE_aerograsp"))
         .args(["mission", "start", "--watch", "--socket"])
-        .arg(&socket)
+        .arg(&rig.socket)
         .output()
         .unwrap();
     let watch = String::from_utf8_lossy(&out.stdout);
@@ -174,44 +262,33 @@ fn hover_mission_in_the_mujoco_sitl_reaches_the_height_and_lands() {
         out.status.success(),
         "{watch}{}\n{}",
         String::from_utf8_lossy(&out.stderr),
-        std::fs::read_to_string(&log).unwrap_or_default()
+        rig.log_text()
     );
     assert!(
         watch.contains("phase landed") && watch.contains("mission success"),
         "{watch}"
     );
 
-    // Judge by ground truth (NED: up is −z; the default takeoff_alt_m is 1.5 above the start).
-    let records: Vec<Value> = std::fs::read_to_string(&truth)
-        .unwrap()
-        .lines()
-        .filter_map(|l| serde_json::from_str(l).ok())
-        .collect();
+    // Judged by ground truth; the default takeoff_alt_m is 1.5 above the start.
+    let records = rig.truth();
     assert!(records.len() > 100, "truth log too short");
-    let z0 = records[0]["p"][2].as_f64().unwrap();
-    let top = records
-        .iter()
-        .filter_map(|r| r["p"][2].as_f64())
-        .fold(f64::INFINITY, f64::min);
-    let climbed_m = z0 - top;
+    let climbed = climbed_m(&records);
     assert!(
-        (climbed_m - 1.5).abs() < 0.25,
-        "climbed {climbed_m:.2} m, wanted 1.5"
+        (climbed - 1.5).abs() < 0.25,
+        "climbed {climbed:.2} m, wanted 1.5"
     );
     assert!(records.iter().all(|r| r["crashed"] == false), "crashed");
     let last = records.last().unwrap();
     assert_eq!(last["on_ground"], true, "{last}");
-    eprintln!("sitl hover: climbed {climbed_m:.2} m");
+    eprintln!("sitl hover: climbed {climbed:.2} m");
 
     // The climb and the landing are motion enough for the VIO delay estimate (the simulator's
     // VIO lags ~140 ms); once PX4 has disarmed (COM_DISARM_LAND after touchdown), ev_delay may
     // write it.
-    let end = Instant::now() + DEADLINE;
-    while !status(&socket).is_some_and(|s| s["telemetry"]["armed"] == false) {
-        assert!(Instant::now() < end, "PX4 never disarmed after landing");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    let reply = request(&socket, r#"{"cmd":"ev_delay","apply":true}"#);
+    rig.wait_status("PX4 to disarm after landing", |s| {
+        s["telemetry"]["armed"] == false
+    });
+    let reply = request(&rig.socket, r#"{"cmd":"ev_delay","apply":true}"#);
     eprintln!("sitl ev_delay: {reply}");
     assert_eq!(reply["ok"], true, "{reply}");
     assert_eq!(reply["applied"], true, "{reply}");
@@ -222,4 +299,52 @@ fn hover_mission_in_the_mujoco_sitl_reaches_the_height_and_lands() {
     );
     let echoed = reply["echoed"]["Real32"].as_f64().unwrap();
     assert!((echoed - lag_ms).abs() < 0.01, "PX4 echoed {echoed}");
+}
+
+#[test]
+fn sigterm_in_flight_stops_the_stream_and_px4_lands_by_itself() {
+    let mut rig = rig!(60.0);
+    let out = Command::new(env!("CARGO_BIN_EXE_aerograsp"))
+        .args(["mission", "start", "--socket"])
+        .arg(&rig.socket)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    rig.wait_status("hover", |s| s["mission"]["phase"] == "hover");
+    let socket = rig.socket.clone();
+    assert_eq!(
+        rig.daemon.terminate(Duration::from_secs(10)),
+        Some(0),
+        "clean exit:\n{}",
+        rig.log_text()
+    );
+    assert!(!socket.exists(), "socket removed");
+    let stopped_at = rig.truth().last().unwrap()["t"].as_f64().unwrap();
+
+    // With no setpoints PX4 holds (COM_OF_LOSS_T, COM_FAIL_ACT_T), then applies COM_OBL_RC_ACT
+    // = 4 (Land, as the default config's EKF2 preflight makes sure).
+    let end = Instant::now() + Duration::from_secs(45);
+    loop {
+        let records = rig.truth();
+        let last = records.last().unwrap().clone();
+        if last["on_ground"] == true && last["armed"] == false {
+            let t = last["t"].as_f64().unwrap();
+            assert!(records.iter().all(|r| r["crashed"] == false), "crashed");
+            assert!(
+                climbed_m(&records) > 1.2,
+                "it was flying when the daemon stopped"
+            );
+            eprintln!(
+                "sitl sigterm: down and disarmed {:.1} s after the daemon stopped",
+                t - stopped_at
+            );
+            break;
+        }
+        assert!(Instant::now() < end, "PX4 did not land on its own: {last}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
 }
