@@ -3,7 +3,8 @@
 //! no spans) can still point at the line a user must edit. The scanner understands what our
 //! config files use — `[table]` headers, `key = value` lines, dotted and quoted keys, comments,
 //! multi-line strings and arrays — and is only asked for lines, never for values (the real
-//! parse is `toml`'s).
+//! parse is `toml`'s). (Deserializing into `toml::Spanned` keys was tried: toml 0.8 cannot
+//! give a span inside its private datetime map, so one datetime value would cost every line.)
 
 use std::collections::HashMap;
 
@@ -139,7 +140,7 @@ mod tests {
 
     #[test]
     fn finds_keys_tables_and_skips_multiline_values() {
-        let src = "# c\n[a]\nx = 1\n\"q.k\" = 2\narr = [\n  1,\n  2,\n]\ns = \"\"\"\nz = 3\n\"\"\"\n[a.b]\ny.z = 'v'\n";
+        let src = "# c\n[a]\nx = 1\n\"q.k\" = 2\narr = [\n  1,\n  2,\n]\ns = \"\"\"\nz = 3\n\"\"\"\n[a.b]\ny.z = 'v'\nt = { u = 1 }\nd = 1979-05-27T07:32:00Z\n";
         let lines = KeyLines::scan(src);
         assert_eq!(lines.exact("a"), Some(2));
         assert_eq!(lines.exact("a.x"), Some(3));
@@ -153,6 +154,8 @@ mod tests {
         );
         assert_eq!(lines.exact("a.b"), Some(12));
         assert_eq!(lines.exact("a.b.y.z"), Some(13));
+        assert_eq!(lines.line_of("a.b.t.u"), Some(14), "inline table keys fall back to its line");
+        assert_eq!(lines.exact("a.b.d"), Some(15));
         assert_eq!(lines.line_of("a.b.missing"), Some(12));
         assert_eq!(lines.line_of("nothing.here"), None);
     }
