@@ -118,9 +118,13 @@ pub fn init_tracing(cfg: &LogConfig) {
     } else {
         None
     };
-    let stderr = journald
-        .is_none()
-        .then(|| tracing_subscriber::fmt::layer().with_writer(std::io::stderr));
+    // Colours only for a terminal: log files and `systemctl status` show escapes otherwise.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let stderr = journald.is_none().then(|| {
+        tracing_subscriber::fmt::layer()
+            .with_writer(std::io::stderr)
+            .with_ansi(ansi)
+    });
     let _ = tracing_subscriber::registry()
         .with(filter)
         .with(journald)
