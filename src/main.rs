@@ -24,9 +24,8 @@ enum Cmd {
     Mission(aerograsp::mission::cli::MissionArgs),
     /// Check a config file and print every problem with its line.
     CheckConfig(aerograsp::config::check::CheckConfigArgs),
-    // TODO(lead): enable once the vision author's `vision::cli` lands.
-    // /// Run the oriented-box detector on image files.
-    // Detect(aerograsp::vision::cli::DetectArgs),
+    /// Run the oriented-box detector on image files.
+    Detect(aerograsp::vision::cli::DetectArgs),
     /// Benchmarks that print latency figures.
     #[command(subcommand)]
     Bench(BenchCmd),
@@ -34,11 +33,10 @@ enum Cmd {
 
 #[derive(Debug, Subcommand)]
 enum BenchCmd {
-    /// MAVLink link figures (round trips, codec throughput).
+    /// MAVLink link figures: VIO-in to aiding-out latency, setpoint-stream jitter.
     Link(aerograsp::link::bench::BenchLinkArgs),
-    // TODO(lead): enable once the vision author's `vision::bench` lands.
-    // /// Detector inference latency.
-    // Detect(aerograsp::vision::bench::BenchDetectArgs),
+    /// Detector latency: preprocess, inference, decode+NMS, with onnxruntime as the peer.
+    Detect(aerograsp::vision::bench::BenchDetectArgs),
 }
 
 fn main() -> ExitCode {
@@ -46,8 +44,8 @@ fn main() -> ExitCode {
         Cmd::Run(args) => aerograsp::daemon::run(args),
         Cmd::Mission(args) => aerograsp::mission::cli::run(args),
         Cmd::CheckConfig(args) => aerograsp::config::check::run(args),
-        // Cmd::Detect(args) => aerograsp::vision::cli::run(args),
+        Cmd::Detect(args) => aerograsp::vision::cli::run(args),
         Cmd::Bench(BenchCmd::Link(args)) => aerograsp::link::bench::run(args),
-        // Cmd::Bench(BenchCmd::Detect(args)) => aerograsp::vision::bench::run(args),
+        Cmd::Bench(BenchCmd::Detect(args)) => aerograsp::vision::bench::run(args),
     }
 }
