@@ -157,6 +157,8 @@ def test_set_message_interval(peer):
         assert mi is not None and mi.interval_us == -1
         assert peer.command(511, (mavlink.MAVLINK_MSG_ID_HEARTBEAT, 100000)).result == FAILED
         assert peer.command(511, (60000, 100000)).result == FAILED  # no such message
+        # a stream PX4 knows but has no data for (no GNSS here): taken, and still nothing is sent
+        assert peer.command(511, (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 100000)).result == ACCEPTED
         assert peer.command(511, (att, 100000, 1)).result == FAILED
     finally:
         assert peer.command(511, (att, 0)).result == ACCEPTED

@@ -44,3 +44,10 @@ def test_not_toml_names_the_file(tmp_path):
     p.write_text("mission = [\n")
     with pytest.raises(ScenarioError, match="bad.toml: not valid TOML"):
         load_scenario(p)
+
+
+def test_faults_parse_and_block_vio_in_the_window():
+    s = parse_scenario({"mission": {"kind": "hover"},
+                        "faults": {"vio_dropouts": [[2.0, 3.0]], "kill_daemon_after_hover_s": 5}}, "f.toml")
+    assert s.faults["kill_daemon_after_hover_s"] == 5.0
+    assert not s.vio_blocked(1.9) and s.vio_blocked(2.0) and s.vio_blocked(4.9) and not s.vio_blocked(5.0)

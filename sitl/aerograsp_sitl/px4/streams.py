@@ -25,13 +25,25 @@ ONBOARD_RATES_HZ = {
     "HOME_POSITION": (mavlink.MAVLINK_MSG_ID_HOME_POSITION, 0.5),
     "BATTERY_STATUS": (mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, 0.5),
 }
+# Streams PX4 knows but this stand-in has no data for (no GNSS, no RC, ...): PX4 takes their
+# SET_MESSAGE_INTERVAL and then sends nothing, because their uORB topics never update.
+SILENT_STREAMS = {
+    "GPS_RAW_INT": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, "GLOBAL_POSITION_INT": mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    "GPS_GLOBAL_ORIGIN": mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, "GPS2_RAW": mavlink.MAVLINK_MSG_ID_GPS2_RAW,
+    "RC_CHANNELS": mavlink.MAVLINK_MSG_ID_RC_CHANNELS, "HIGHRES_IMU": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
+    "VFR_HUD": mavlink.MAVLINK_MSG_ID_VFR_HUD, "ATTITUDE_TARGET": mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET,
+    "SERVO_OUTPUT_RAW": mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "VIBRATION": mavlink.MAVLINK_MSG_ID_VIBRATION,
+    "SYSTEM_TIME": mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, "NAV_CONTROLLER_OUTPUT": mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT,
+}
 NAME_BY_ID = {mid: name for name, (mid, _) in ONBOARD_RATES_HZ.items()}
+SILENT_BY_ID = {mid: name for name, mid in SILENT_STREAMS.items()}
 
 
 class StreamScheduler:
     def __init__(self):
         self.rate_hz = {name: hz for name, (_, hz) in ONBOARD_RATES_HZ.items()}
         self.next_due_s = {name: 0.0 for name in self.rate_hz}
+        self.silent_hz: dict[str, float] = {}
 
     def due(self, now_s: float) -> list[str]:
         out = []
@@ -48,6 +60,9 @@ class StreamScheduler:
 
     def set_interval(self, msg_id: int, interval_us: float, now_s: float) -> bool:
         """SET_MESSAGE_INTERVAL; False means FAILED (HEARTBEAT or an id we do not stream)."""
+        if int(msg_id) in SILENT_BY_ID:
+            self.silent_hz[SILENT_BY_ID[int(msg_id)]] = 1e6 / interval_us if interval_us > 0 else 0.0
+            return True
         name = NAME_BY_ID.get(int(msg_id))
         if name is None or name == "HEARTBEAT":
             return False
