@@ -1,17 +1,27 @@
-//! Opening a MAVLink connection, sending with our identity, and the one reader task.
+//! Opening the link's MAVLink connection, sending with our identity, and the one reader task.
 //!
-//! rust-mavlink 0.21 does the framing. Its `recv` retries every error silently on UDP, so the
-//! reader uses `try_recv` and counts parse failures itself (`LinkStats::malformed`); frames with a
-//! bad CRC or a bad signature are dropped inside the crate's frame decoder before we see them,
-//! so those are skipped but not counted. The reader survives every `MessageReadError`.
+//! Two transports sit behind [`Transport`]:
+//! - `udpin:` / `udpout:` (PX4 SITL, and the companion computer's UDP link to PX4) use the link's
+//!   own UDP socket ([`super::udp`]): every datagram goes through the sans-IO
+//!   [`super::frame_scan::FrameScanner`], so garbage bytes, bad CRCs, unknown message ids,
+//!   truncated frames and bad signatures are all skipped *and counted* in [`LinkStats`].
+//! - `tcpin:` / `tcpout:` / `serial:` keep rust-mavlink 0.21's connection. Its frame decoder
+//!   drops bad-CRC frames, unknown ids and bad signatures before we see them, so on these
+//!   transports only CRC-valid frames whose payload fails to decode are counted (`malformed`,
+//!   `undecodable`); the other counters stay 0.
 //!
-//! `udpin:` addresses are bound here with a std socket and handed to the crate, so port 0 works
-//! and the bound address is known ([`Opened::local_addr`]) — the tests rely on that.
+//! Both paths verify MAVLink 2 signatures with mavlink-core's `SigningData` when signing is on.
+//! The reader survives every read error and every byte of input.
+//!
+//! `udpin:` addresses are bound here with a std socket, so port 0 works and the bound address is
+//! known ([`Opened::local_addr`]) — the tests rely on that.
 //!
 //! Transport notes: `tcpin:` waits in `open` until one client connects (rust-mavlink accepts a
 //! single stream); a TCP peer that goes away is not reconnected (the reader logs the EOF and keeps
-//! polling). `udpin:` answers whoever spoke last, so nothing is sent before the autopilot's first
-//! packet — PX4 SITL speaks first on its onboard port, as it does here.
+//! polling). `udpin:` answers whoever last sent it a good frame, so nothing is sent before the
+//! autopilot's first packet — PX4 SITL speaks first on its onboard port, as it does here.
+//!
+//! [`open`] (the crate's connection for any scheme) stays for the VIO input and the link bench.
 
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -20,9 +30,11 @@ use std::time::Duration;
 
 use mavlink::dialects::common::MavMessage;
 use mavlink::error::MessageReadError;
-use mavlink::{AsyncConnectable, AsyncConnection, AsyncMavConnection, MavHeader};
+use mavlink::{AsyncConnectable, AsyncConnection, AsyncMavConnection, MavHeader, Message};
 use tokio::sync::watch;
 
+use super::frame_scan::{FrameScanner, ScanCounts};
+use super::udp::UdpLink;
 use super::{LinkError, LinkStats};
 
 /// A freshly opened connection.
@@ -75,6 +87,53 @@ pub async fn open(address: &str) -> Result<Opened, LinkError> {
     Ok(opened)
 }
 
+/// The link's connection: its own UDP socket, or the crate's connection for TCP and serial.
+pub(crate) enum Transport {
+    Udp(UdpLink),
+    Crate(AsyncConnection<MavMessage>),
+}
+
+fn scheme_of(address: &str) -> &str {
+    address.split_once(':').map(|(s, _)| s).unwrap_or("")
+}
+
+/// Opens the link's connection for `address`, with signing when `signing` holds a key and a
+/// link id. Returns the transport and, for `udpin:`, the bound address.
+pub(crate) async fn open_link(
+    address: &str,
+    signing: Option<([u8; 32], u8)>,
+) -> Result<(Transport, Option<SocketAddr>), LinkError> {
+    let open_err = |source: std::io::Error| LinkError::Open {
+        address: address.to_string(),
+        source,
+    };
+    match (scheme_of(address), address.split_once(':')) {
+        ("udpin", Some((_, rest))) => {
+            let socket = UdpSocket::bind(rest).map_err(open_err)?;
+            let mut udp = UdpLink::udpin(socket).map_err(open_err)?;
+            if let Some((key, link_id)) = signing {
+                udp.enable_signing(key, link_id);
+            }
+            let local = udp.local_addr();
+            Ok((Transport::Udp(udp), local))
+        }
+        ("udpout", Some((_, rest))) => {
+            let mut udp = UdpLink::udpout(rest).await.map_err(open_err)?;
+            if let Some((key, link_id)) = signing {
+                udp.enable_signing(key, link_id);
+            }
+            Ok((Transport::Udp(udp), None))
+        }
+        _ => {
+            let mut opened = open(address).await?;
+            if let Some((key, link_id)) = signing {
+                enable_signing(&mut opened.conn, key, link_id);
+            }
+            Ok((Transport::Crate(opened.conn), opened.local_addr))
+        }
+    }
+}
+
 /// Reads a signing key: exactly 32 raw bytes, file mode 0600 (anything looser could leak it).
 pub fn load_signing_key(path: &str) -> Result<[u8; 32], LinkError> {
     let err = |reason: String| LinkError::SigningKey {
@@ -109,32 +168,60 @@ pub fn enable_signing(conn: &mut AsyncConnection<MavMessage>, key: [u8; 32], lin
 #[derive(Debug, Default)]
 pub(crate) struct StatsCounters {
     received: AtomicU64,
-    malformed: AtomicU64,
+    undecodable: AtomicU64,
+    bad_signature: AtomicU64,
     foreign: AtomicU64,
     sent: AtomicU64,
+    skipped_bytes: AtomicU64,
+    bad_crc: AtomicU64,
+    unknown_id: AtomicU64,
+    truncated: AtomicU64,
+    v1_frames: AtomicU64,
 }
 
 impl StatsCounters {
     pub(crate) fn snapshot(&self) -> LinkStats {
+        let get = |c: &AtomicU64| c.load(Ordering::Relaxed);
+        let undecodable = get(&self.undecodable);
+        let bad_signature = get(&self.bad_signature);
+        let bad_crc = get(&self.bad_crc);
+        let unknown_id = get(&self.unknown_id);
+        let truncated = get(&self.truncated);
         LinkStats {
-            frames_received: self.received.load(Ordering::Relaxed),
-            malformed: self.malformed.load(Ordering::Relaxed),
-            foreign: self.foreign.load(Ordering::Relaxed),
-            frames_sent: self.sent.load(Ordering::Relaxed),
+            frames_received: get(&self.received),
+            malformed: undecodable + bad_signature + bad_crc + unknown_id + truncated,
+            foreign: get(&self.foreign),
+            frames_sent: get(&self.sent),
+            undecodable,
+            bad_signature,
+            bad_crc,
+            unknown_id,
+            truncated,
+            skipped_bytes: get(&self.skipped_bytes),
+            v1_frames: get(&self.v1_frames),
         }
+    }
+
+    /// Mirrors the scanner's cumulative counts (the reader owns the one scanner).
+    fn set_scan(&self, c: ScanCounts) {
+        self.skipped_bytes.store(c.skipped_bytes, Ordering::Relaxed);
+        self.bad_crc.store(c.bad_crc, Ordering::Relaxed);
+        self.unknown_id.store(c.unknown_id, Ordering::Relaxed);
+        self.truncated.store(c.truncated, Ordering::Relaxed);
+        self.v1_frames.store(c.v1_frames, Ordering::Relaxed);
     }
 }
 
 /// The connection with our identity and the autopilot's address; shared by every task.
 pub(crate) struct Conn {
-    conn: AsyncConnection<MavMessage>,
+    conn: Transport,
     header: MavHeader,
     target: (u8, u8),
     pub(crate) stats: StatsCounters,
 }
 
 impl Conn {
-    pub(crate) fn new(conn: AsyncConnection<MavMessage>, ours: (u8, u8), target: (u8, u8)) -> Self {
+    pub(crate) fn new(conn: Transport, ours: (u8, u8), target: (u8, u8)) -> Self {
         Self {
             conn,
             header: MavHeader {
@@ -152,15 +239,33 @@ impl Conn {
         self.target
     }
 
-    /// Sends one message with our sysid/compid (the crate numbers the sequence).
+    /// Sends one message with our sysid/compid (the transport numbers the sequence).
     pub(crate) async fn send(&self, msg: &MavMessage) -> Result<(), String> {
-        match self.conn.send(&self.header, msg).await {
+        let r = match &self.conn {
+            Transport::Udp(u) => u.send(&self.header, msg).await.map_err(|e| e.to_string()),
+            Transport::Crate(c) => c.send(&self.header, msg).await.map_err(|e| e.to_string()),
+        };
+        match r {
             Ok(0) => Err("no peer yet (udpin has not heard from the autopilot)".into()),
             Ok(_) => {
                 self.stats.sent.fetch_add(1, Ordering::Relaxed);
                 Ok(())
             }
-            Err(e) => Err(e.to_string()),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Counts, filters by sender and dispatches one decoded message; sends the reply, if any.
+    async fn deliver<D: Dispatch + ?Sized>(&self, sink: &D, header: MavHeader, msg: MavMessage) {
+        self.stats.received.fetch_add(1, Ordering::Relaxed);
+        if (header.system_id, header.component_id) != (self.target.0 as u32, self.target.1) {
+            self.stats.foreign.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+        if let Some(reply) = sink.dispatch(header, msg) {
+            if let Err(e) = self.send(&reply).await {
+                tracing::debug!("link: reply not sent: {e}");
+            }
         }
     }
 }
@@ -171,48 +276,108 @@ pub(crate) trait Dispatch: Send + Sync {
     fn dispatch(&self, header: MavHeader, msg: MavMessage) -> Option<MavMessage>;
 }
 
+/// Logs the first read error and then rarely: a dead TCP peer or a refused udpout repeats.
+async fn on_io_error(io_errors: &mut u64, e: &(dyn std::fmt::Display + Sync)) {
+    *io_errors += 1;
+    if *io_errors == 1 || *io_errors % 100 == 0 {
+        tracing::warn!("link: read error ({io_errors} so far): {e}");
+    }
+    tokio::time::sleep(Duration::from_millis(50)).await;
+}
+
 /// The one reader: parses, counts, filters by sender, dispatches. Never ends on bad input.
 pub(crate) async fn run_reader<D: Dispatch + ?Sized>(
     conn: Arc<Conn>,
     sink: Arc<D>,
+    shutdown: watch::Receiver<bool>,
+) {
+    match &conn.conn {
+        Transport::Udp(udp) => read_udp(&conn, udp, &*sink, shutdown).await,
+        Transport::Crate(c) => read_crate(&conn, c, &*sink, shutdown).await,
+    }
+}
+
+async fn read_udp<D: Dispatch + ?Sized>(
+    conn: &Conn,
+    udp: &UdpLink,
+    sink: &D,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    let mut io_errors: u64 = 0;
+    let mut scanner = FrameScanner::new();
+    let mut buf = Vec::new();
+    loop {
+        let r = tokio::select! {
+            r = udp.recv(&mut buf, &mut scanner) => r,
+            c = shutdown.changed() => {
+                if c.is_err() || *shutdown.borrow() { return; }
+                continue;
+            }
+        };
+        let (frames, from) = match r {
+            Ok(v) => v,
+            Err(e) => {
+                on_io_error(&mut io_errors, &e).await;
+                continue;
+            }
+        };
+        conn.stats.set_scan(scanner.counts());
+        let mut adopted = false;
+        for frame in frames {
+            if !udp.signature_ok(&frame) {
+                conn.stats.bad_signature.fetch_add(1, Ordering::Relaxed);
+                tracing::debug!(
+                    msgid = frame.0.message_id(),
+                    "link: frame with a bad or missing signature skipped"
+                );
+                continue;
+            }
+            if !adopted {
+                // Before dispatch, so a reply (TIMESYNC) goes to this sender.
+                udp.heard_from(from);
+                adopted = true;
+            }
+            let raw = &frame.0;
+            let header = MavHeader {
+                system_id: raw.system_id(),
+                component_id: raw.component_id(),
+                sequence: raw.sequence(),
+            };
+            match MavMessage::parse(mavlink::MavlinkVersion::V2, raw.message_id(), raw.payload()) {
+                Ok(msg) => conn.deliver(sink, header, msg).await,
+                Err(e) => {
+                    conn.stats.received.fetch_add(1, Ordering::Relaxed);
+                    conn.stats.undecodable.fetch_add(1, Ordering::Relaxed);
+                    tracing::debug!("link: malformed frame skipped: {e}");
+                }
+            }
+        }
+    }
+}
+
+async fn read_crate<D: Dispatch + ?Sized>(
+    conn: &Conn,
+    c: &AsyncConnection<MavMessage>,
+    sink: &D,
     mut shutdown: watch::Receiver<bool>,
 ) {
     let mut io_errors: u64 = 0;
     loop {
         let r = tokio::select! {
-            r = conn.conn.try_recv() => r,
+            r = c.try_recv() => r,
             c = shutdown.changed() => {
                 if c.is_err() || *shutdown.borrow() { return; }
                 continue;
             }
         };
         match r {
-            Ok((header, msg)) => {
-                conn.stats.received.fetch_add(1, Ordering::Relaxed);
-                if (header.system_id, header.component_id) != (conn.target.0 as u32, conn.target.1)
-                {
-                    conn.stats.foreign.fetch_add(1, Ordering::Relaxed);
-                    continue;
-                }
-                if let Some(reply) = sink.dispatch(header, msg) {
-                    if let Err(e) = conn.send(&reply).await {
-                        tracing::debug!("link: reply not sent: {e}");
-                    }
-                }
-            }
+            Ok((header, msg)) => conn.deliver(sink, header, msg).await,
             Err(MessageReadError::Parse(e)) => {
                 conn.stats.received.fetch_add(1, Ordering::Relaxed);
-                conn.stats.malformed.fetch_add(1, Ordering::Relaxed);
+                conn.stats.undecodable.fetch_add(1, Ordering::Relaxed);
                 tracing::debug!("link: malformed frame skipped: {e}");
             }
-            Err(MessageReadError::Io(e)) => {
-                io_errors += 1;
-                // Log the first and then rarely: a dead TCP peer or an ICMP-refused udpout repeats.
-                if io_errors == 1 || io_errors % 100 == 0 {
-                    tracing::warn!("link: read error ({io_errors} so far): {e}");
-                }
-                tokio::time::sleep(Duration::from_millis(50)).await;
-            }
+            Err(MessageReadError::Io(e)) => on_io_error(&mut io_errors, &e).await,
         }
     }
 }

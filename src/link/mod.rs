@@ -8,12 +8,14 @@
 pub mod bench;
 pub mod command;
 pub mod connection;
+pub mod frame_scan;
 pub mod heartbeat;
 pub mod offboard;
 pub mod params;
 pub mod px4_mode;
 pub mod telemetry;
 pub mod timesync;
+mod udp;
 pub mod vision;
 
 use std::collections::{HashMap, VecDeque};
@@ -54,18 +56,37 @@ pub enum LinkEvent {
     StatusText { severity: u8, text: String },
 }
 
-/// Counters of what the reader saw; for status and tests.
+/// Counters of what the reader saw; for status and tests. Everything counted as bad was
+/// skipped; none of it is ever fatal.
+///
+/// On `udpin:` / `udpout:` every counter is live. On `tcpin:`, `tcpout:` and `serial:`
+/// rust-mavlink 0.21's own frame decoder drops bad-CRC frames, unknown ids and bad signatures
+/// before the reader sees them, so there only `undecodable` (and so `malformed`) can rise.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct LinkStats {
+    /// Frames that passed the CRC (and signature) check, decoded or not.
     pub frames_received: u64,
-    /// CRC-valid frames whose payload failed to decode (e.g. an enum value out of range):
-    /// skipped, never fatal. Frames with a bad CRC, an unknown message id or a bad signature are
-    /// dropped inside rust-mavlink 0.21's frame decoder before the reader sees them, so they are
-    /// skipped but not counted here.
+    /// Every frame-like thing rejected: `bad_crc + unknown_id + truncated + bad_signature +
+    /// undecodable`.
     pub malformed: u64,
     /// Well-formed messages from a system/component we do not talk to: ignored.
     pub foreign: u64,
     pub frames_sent: u64,
+    /// CRC-valid frames whose payload failed to decode (e.g. an enum value out of range).
+    pub undecodable: u64,
+    /// CRC-valid MAVLink 2 frames with a bad signature, or unsigned while signing is on.
+    pub bad_signature: u64,
+    /// Complete frames with a known message id and a wrong CRC.
+    pub bad_crc: u64,
+    /// Frame starts whose message id the common dialect does not know (garbage that happens to
+    /// hold a magic byte lands here too: without the id there is no CRC to check).
+    pub unknown_id: u64,
+    /// Frame starts cut off by the end of their UDP datagram.
+    pub truncated: u64,
+    /// Bytes outside any accepted frame (garbage, and every byte of a rejected frame).
+    pub skipped_bytes: u64,
+    /// CRC-valid MAVLink 1 frames: skipped, the link speaks MAVLink 2 only.
+    pub v1_frames: u64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -332,12 +353,10 @@ impl Link {
         } else {
             None
         };
-        let mut opened = connection::open(&cfg.address).await?;
-        if let Some(key) = key {
-            connection::enable_signing(&mut opened.conn, key, cfg.signing.link_id);
-        }
+        let (transport, local_addr) =
+            connection::open_link(&cfg.address, key.map(|k| (k, cfg.signing.link_id))).await?;
         let conn = Arc::new(Conn::new(
-            opened.conn,
+            transport,
             (cfg.sysid, cfg.compid),
             (cfg.autopilot_sysid, cfg.autopilot_compid),
         ));
@@ -359,7 +378,7 @@ impl Link {
             command_lock: tokio::sync::Mutex::new(()),
             param_lock: tokio::sync::Mutex::new(()),
             offboard: Offboard::new(telemetry_rx, offboard),
-            local_addr: opened.local_addr,
+            local_addr,
         });
         tokio::spawn(connection::run_reader(
             conn.clone(),
