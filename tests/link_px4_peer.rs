@@ -521,7 +521,11 @@ async fn malformed_bytes_counted_and_skipped() {
         .expect("garbage sent");
     tokio::time::sleep(Duration::from_millis(300)).await;
     let before = r.link.stats();
-    assert!(before.malformed >= 1, "{before:?}");
+    assert!(before.malformed >= 3, "{before:?}");
+    assert!(before.unknown_id >= 1, "the truncated start: {before:?}");
+    assert!(before.bad_crc >= 1, "the flipped CRC byte: {before:?}");
+    assert!(before.undecodable >= 1, "the out-of-range enum: {before:?}");
+    assert!(before.skipped_bytes >= 47, "{before:?}");
     assert!(before.foreign >= 1, "{before:?}");
     // The reader survived: frames keep coming and commands still work.
     r.link

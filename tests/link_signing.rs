@@ -1,6 +1,7 @@
 //! MAVLink 2 signing on the link, against an in-process rust-mavlink peer on real UDP sockets:
-//! a signed autopilot is heard, an unsigned one is not, and a key file with loose permissions
-//! or the wrong size is refused before anything is opened.
+//! a signed autopilot is heard, an unsigned one or one with another key is not (and its frames
+//! are counted as `bad_signature`), and a key file with loose permissions or the wrong size is
+//! refused before anything is opened.
 
 use std::io::Write;
 use std::os::unix::fs::PermissionsExt;
@@ -127,6 +128,24 @@ async fn signed_peer_is_heard_unsigned_is_not() {
             .is_err(),
         "unsigned heartbeats must be rejected"
     );
+    let s = link2.stats();
+    assert!(s.bad_signature > 0, "unsigned frames are counted: {s:?}");
+    assert_eq!(s.frames_received, 0, "{s:?}");
+
+    let (_stop3, rx3) = watch::channel(false);
+    let link3 = Link::start(&cfg(&path), &off(), rx3)
+        .await
+        .expect("third link");
+    let port3 = link3.local_addr().unwrap().port();
+    autopilot(port3, Some([0xa5u8; 32]), Duration::from_millis(800)).await;
+    assert!(
+        link3
+            .wait_connected(Duration::from_millis(100))
+            .await
+            .is_err(),
+        "heartbeats signed with another key must be rejected"
+    );
+    assert!(link3.stats().bad_signature > 0, "{:?}", link3.stats());
 }
 
 #[tokio::test]

@@ -73,7 +73,10 @@ impl PartialEq for Frame {
 /// The outcome of judging the candidate at the front of the buffer.
 enum Judged {
     /// A CRC-valid frame of `len` bytes.
-    Accept { len: usize, v2: bool },
+    Accept {
+        len: usize,
+        v2: bool,
+    },
     Reject(Reject),
     NeedMore,
 }
@@ -284,14 +287,15 @@ mod tests {
         (frames, s.counts())
     }
 
-    /// A stream as a PX4 link carries it, with the faults the reader must survive in between.
+    /// A stream built with the crate's serializer, with the faults the reader must survive in
+    /// between: noise, a flipped CRC byte, an unknown id, a MAVLink 1 frame, a cut-off tail.
     struct Captured {
         bytes: Vec<u8>,
         good: Vec<Vec<u8>>,
         expected: ScanCounts,
     }
 
-    fn captured() -> Captured {
+    fn mixed_stream() -> Captured {
         let hb0 = v2(0, &heartbeat());
         let pos1 = v2(1, &position(10));
         let mut corrupted = v2(2, &heartbeat());
@@ -344,8 +348,8 @@ mod tests {
     }
 
     #[test]
-    fn captured_stream_at_every_chunk_size() {
-        let c = captured();
+    fn mixed_stream_at_every_chunk_size() {
+        let c = mixed_stream();
         for chunk in 1..=c.bytes.len() {
             let (frames, counts) = scan_chunked(&c.bytes, chunk);
             let got: Vec<Vec<u8>> = frames.iter().map(|f| f.0.raw_bytes().to_vec()).collect();
@@ -354,9 +358,84 @@ mod tests {
         }
     }
 
+    /// MAVLink 2 frames as pymavlink 2.4.50 packs them (sysid 1, compid 1, seq 0..5):
+    /// HEARTBEAT, LOCAL_POSITION_NED, STATUSTEXT (its message id 253 is a 0xFD byte inside the
+    /// frame), TIMESYNC, COMMAND_ACK, HEARTBEAT. Captured with
+    /// `MAVLink(None, 1, 1).<msg>_encode(..).pack(mav)` under MAVLINK20=1.
+    const PYMAVLINK_FRAMES: [&str; 6] = [
+        "fd090000000101000000000003000d0c010303519a",
+        "fd140000010101200000dc0500000000803f00000040000040c0cdcccc3d1bab",
+        "fd220000020101fd000004507265666c69676874204661696c3a20656b6632206d697373696e672064617461d9c0",
+        "fd0c00000301016f0000000000000000000015cd5b07ab57",
+        "fd0a00000401014d0000900100000000000001bfa196",
+        "fd090000050101000000000003000d0c010303233c",
+    ];
+
+    fn unhex(s: &str) -> Vec<u8> {
+        (0..s.len())
+            .step_by(2)
+            .map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn pymavlink_capture_with_garbage_and_a_bad_crc_at_every_chunk_size() {
+        let f: Vec<Vec<u8>> = PYMAVLINK_FRAMES.iter().map(|h| unhex(h)).collect();
+        let mut statustext = f[2].clone();
+        let last = statustext.len() - 1;
+        statustext[last] ^= 0x5A; // flipped CRC byte: 0xc0 -> 0x9a
+        let noise: Vec<u8> = b"AT+GARBAGE\r\n\x00\x01\x02 serial noise".to_vec();
+        let mut stream = Vec::new();
+        for part in [
+            &f[0],
+            &f[1],
+            &noise,
+            &statustext,
+            &f[3],
+            &f[4],
+            &noise,
+            &f[5],
+        ] {
+            stream.extend_from_slice(part);
+        }
+        for chunk in 1..=stream.len() {
+            let (frames, counts) = scan_chunked(&stream, chunk);
+            let ids: Vec<(u32, u8)> = frames
+                .iter()
+                .map(|x| (x.0.message_id(), x.0.sequence()))
+                .collect();
+            assert_eq!(
+                ids,
+                [(0, 0), (32, 1), (111, 3), (77, 4), (0, 5)],
+                "chunk {chunk}"
+            );
+            for (got, want) in frames.iter().zip([&f[0], &f[1], &f[3], &f[4], &f[5]]) {
+                assert_eq!(got.0.raw_bytes(), &want[..], "chunk {chunk}");
+            }
+            // The corrupted STATUSTEXT is rescanned from its second byte: its inner 0xFD starts
+            // a candidate with an unknown id, and all its 46 bytes end up skipped.
+            let want = ScanCounts {
+                skipped_bytes: (2 * noise.len() + statustext.len()) as u64,
+                bad_crc: 1,
+                unknown_id: 1,
+                truncated: 0,
+                v1_frames: 0,
+            };
+            assert_eq!(counts, want, "chunk {chunk}");
+        }
+        // Unharmed, the same STATUSTEXT decodes (the inner 0xFD is no obstacle).
+        let (frames, counts) = scan_chunked(&f[2], 5);
+        assert_eq!(counts, ScanCounts::default());
+        let raw = &frames[0].0;
+        match MavMessage::parse(mavlink::MavlinkVersion::V2, raw.message_id(), raw.payload()) {
+            Ok(MavMessage::STATUSTEXT(st)) => assert_eq!(st.severity as u8, 4),
+            other => panic!("not a STATUSTEXT: {other:?}"),
+        }
+    }
+
     #[test]
     fn accepted_frames_decode_to_what_was_sent() {
-        let c = captured();
+        let c = mixed_stream();
         let (frames, _) = scan_chunked(&c.bytes, c.bytes.len());
         let f = &frames[1].0;
         let msg = MavMessage::parse(mavlink::MavlinkVersion::V2, f.message_id(), f.payload())

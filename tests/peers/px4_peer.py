@@ -107,8 +107,14 @@ def main():
             )
         if a.garbage_at is not None and not garbage_sent and now - t0 >= a.garbage_at:
             garbage_sent = True
-            # A truncated frame start followed by noise (no further STX bytes, so it is deterministic).
+            # A frame start with an unknown message id (0x030201), then noise without STX bytes.
             conn.write(bytes([0xFD, 0x09, 0x00, 0x00, 0x07, 0x01, 0x01]) + bytes(range(1, 41)))
+            # A good heartbeat with its last CRC byte flipped, in a datagram of its own.
+            flipped = bytearray(conn.mav.heartbeat_encode(
+                mav.MAV_TYPE_HEXAROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0, mav.MAV_STATE_STANDBY
+            ).pack(conn.mav))
+            flipped[-1] ^= 0x5A
+            conn.write(bytes(flipped))
             # CRC-valid frame whose enum field is out of range: the parser must reject it.
             bad = conn.mav.heartbeat_encode(250, mav.MAV_AUTOPILOT_PX4, 0, 0, 3)
             conn.write(bad.pack(conn.mav))
