@@ -545,7 +545,9 @@ async fn heartbeat_loss_and_regain() {
         link_timeout_s: 1.5,
         ..link_cfg()
     };
-    let Some(r) = rig_with(cfg, &["--silent-at", "0.5", "--silent-for", "3.0"]).await else {
+    // Silence starts after the peer's second heartbeat (1 Hz from its start): with 0.5 s a peer
+    // that stalled at start-up under load could go silent before its first heartbeat.
+    let Some(r) = rig_with(cfg, &["--silent-at", "1.5", "--silent-for", "3.0"]).await else {
         return;
     };
     let mut events = r.link.events();
@@ -565,14 +567,17 @@ async fn heartbeat_loss_and_regain() {
     assert!(r.link.telemetry().borrow().connected);
 }
 
-/// The next link-state event (STATUSTEXTs skipped), within 6 s.
+/// The next loss/regain event (STATUSTEXTs skipped), within 6 s. `Connected` is skipped too:
+/// the link flips `telemetry.connected` before it broadcasts the event (so that a receiver of
+/// `Lost`/`Regained` sees the new state), so a subscription made right after `wait_connected`
+/// can still catch the start-up `Connected`.
 async fn next_link_event(
     events: &mut tokio::sync::broadcast::Receiver<link::LinkEvent>,
 ) -> Option<link::LinkEvent> {
     let fut = async {
         loop {
             match events.recv().await {
-                Ok(link::LinkEvent::StatusText { .. }) => continue,
+                Ok(link::LinkEvent::StatusText { .. } | link::LinkEvent::Connected) => continue,
                 Ok(e) => return Some(e),
                 Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
                 Err(_) => return None,
