@@ -1,6 +1,6 @@
 #!/bin/sh
 # Export the latest checkpoint of run $1 (default r1) to models/, evaluate it on N test images ($2,
-# default 300) and write models/MODEL_CARD.md. Training may keep running meanwhile.
+# default 300) and write models/MODEL_CARD.md (env STATUS, NOTES: the card's status line and notes). Training may keep running meanwhile.
 set -e
 cd "$(dirname "$0")/.."
 RUN=${1:-r1}
@@ -13,4 +13,4 @@ nice -n 10 $PY training/export.py --ckpt training/runs/$RUN/eval/exported.pt 2>/
 cat training/runs/$RUN/eval/export.json
 nice -n 10 $PY training/evaluate.py --max-images "$N" --bench --out training/runs/$RUN/eval/eval.json
 nice -n 10 $PY training/write_card.py --ckpt training/runs/$RUN/eval/exported.pt --eval training/runs/$RUN/eval/eval.json \
-  --export-json training/runs/$RUN/eval/export.json ${STATUS:+--status "$STATUS"}
+  --export-json training/runs/$RUN/eval/export.json ${STATUS:+--status "$STATUS"} ${NOTES:+--notes "$NOTES"}

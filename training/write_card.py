@@ -70,13 +70,15 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 | theta error median / p95 (TPs at IoU 0.5, angle defined) | {th_med} / {th_p95} deg (n = {th_n}) |
 | onnxruntime latency 1 / 2 threads, median (p99) | {lat1} / {lat2} ms |
 
+{notes}
 Latency was measured with onnxruntime on the shared, loaded 2-core build machine (other jobs running), so it
 is an upper bound; the goal (<= 20 ms median end-to-end on 2 cores in tract) is measured by the Rust
 `bench detect`. The reference 3x3x567-head model measured 27 ms in tract at 2 threads unloaded.
 
 ## Limits
 - Synthetic data only: never seen a real photograph, a real D435 image, UAV-BD, motion of the drone, the
-  arm/gripper in view, crushed/deformed bottles, cans or bottles lying in grass, water reflections, people.
+  arm/gripper in view, crushed/deformed bottles, real grass blades or clutter over a bottle, water, people;
+  its distractors (sticks, cans) are still often scored as bottles.
 - Bottles are always fully inside the frame in training (no truncated bottles); behaviour on bottles cut by
   the image border is unknown. Bottles smaller than about 10 px are rare in the data.
 - {step} steps is far from converged (SqueezeDet trains for tens of thousands): treat detections as a smoke
@@ -91,6 +93,7 @@ def main(argv=None) -> int:
     ap.add_argument("--eval", required=True, help="evaluate.py --out json")
     ap.add_argument("--export-json", help="export.py's printed json, saved to a file")
     ap.add_argument("--status", default="early checkpoint, training in progress")
+    ap.add_argument("--notes", default="", help="a paragraph on what the results mean, put under the table")
     ap.add_argument("--out", default=os.path.join(ROOT, "models", "MODEL_CARD.md"))
     args = ap.parse_args(argv)
     import torch
@@ -110,12 +113,12 @@ def main(argv=None) -> int:
 
     text = TEMPLATE.format(
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
-        min_score=ev["min_score"], dec_err=ex.get("max_px_contract_vs_train_decode", "?"),
+        min_score=ev["min_score"], dec_err=f'{ex["max_px_contract_vs_train_decode"]:.1e}' if ex else "?",
         sizes=", ".join(f"{w:g}x{h:g}" for w, h in ck["sizes_px"]), ema=round(ck.get("ema_loss") or 0, 3),
         n_train=n_train, n_shards=len(shards), ck_images=ck.get("images"), n_masked=n_masked,
         n_test_boxes=ev["test_boxes"], n_test=ev["test_images"], ap50=ev["ap50_all_point"],
         ap25=ev["ap25_all_point"], th_med=ev["theta_err_deg_median"], th_p95=ev["theta_err_deg_p95"],
-        th_n=ev["theta_err_n"], lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
+        th_n=ev["theta_err_n"], notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
     )
     with open(args.out, "w") as f:
         f.write(text)

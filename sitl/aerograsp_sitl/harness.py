@@ -264,6 +264,22 @@ class DaemonProcess:
     def status(self) -> dict:
         return control_request(self.socket_path, {"cmd": "status"})
 
+    def wait_link(self, timeout_s: float = 15.0) -> bool:
+        """Until the daemon reports its autopilot link connected (status link.connected)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                st = self.status()
+            except (OSError, ValueError, HarnessError):
+                st = {}
+            link = st.get("link") if isinstance(st, dict) else None
+            if isinstance(link, dict) and link.get("connected") is True:
+                return True
+            if self.proc is not None and self.proc.poll() is not None:
+                return False
+            time.sleep(0.2)
+        return False
+
     def kill(self) -> None:
         """SIGKILL: the daemon dies without a word, as in a crash."""
         if self.proc and self.proc.poll() is None:

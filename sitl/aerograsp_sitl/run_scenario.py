@@ -189,6 +189,9 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
                     timers.append(timer)
                     timer.start()
 
+            if not daemon.wait_link(15.0):
+                print("run-scenario: the daemon did not report its autopilot link within 15 s; "
+                      "starting the mission anyway", file=sys.stderr)
             try:
                 rc, events = daemon.mission(scenario.mission["kind"], on_event, scenario.mission["timeout_s"])
             finally:

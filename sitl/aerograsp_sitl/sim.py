@@ -51,7 +51,7 @@ class Sim:
         self.world = World(scenario.vehicle, scenario.seed)
         self.controller = MulticopterController(dict(scenario.controller))
         self.ap = Autopilot(scenario.params)
-        self.link = UdpLink(mavlink_listen, mavlink_remote)
+        self.link = UdpLink(mavlink_listen, mavlink_remote, proto_ver=int(self.ap.params.get("MAV_PROTO_VER")))
         v = scenario.vio
         self.vio = VioStandIn(rate_hz=v["rate_hz"], latency_s=v["latency_ms"] / 1000.0, noise_m=v["noise_m"],
                               drift_mps=v["drift_mps"], reset_prob=v["reset_prob"], seed=scenario.seed)

@@ -66,9 +66,25 @@ def statustext_after(peer, t0, needle, timeout_s=2.0):
 
 # ---- 1. link ---------------------------------------------------------------------------------
 @pytest.mark.standin_only
-def test_link_sends_to_remote_before_partner_then_mavlink2(tmp_path):
-    """§6.1: PX4 sends to its remote from the start (MAVLink 1), switches to v2 after a v2 frame."""
+def test_link_sends_mavlink2_to_remote_before_any_partner(tmp_path):
+    """§6.1: PX4 sends to its remote from the start; current PX4 (MAV_PROTO_VER 2) in MAVLink 2."""
     with harness.SimProcess(tmp_path, truth_log=False) as sim:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", sim.mavlink_remote_port))
+        s.settimeout(3.0)
+        try:
+            data, addr = s.recvfrom(65535)
+            assert data[0] == 0xFD and addr[1] == sim.listen[1]
+        finally:
+            s.close()
+
+
+@pytest.mark.standin_only
+def test_link_mavlink1_until_it_hears_mavlink2_with_proto_ver_0(tmp_path):
+    """§6.1: with MAV_PROTO_VER 0 (PX4 <= v1.16's default) it talks MAVLink 1 until a v2 frame."""
+    scenario = tmp_path / "proto0.toml"
+    scenario.write_text('[mission]\nkind = "hover"\n[params]\nMAV_PROTO_VER = 0\n')
+    with harness.SimProcess(tmp_path, scenario=str(scenario), truth_log=False) as sim:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.bind(("127.0.0.1", sim.mavlink_remote_port))
         s.settimeout(3.0)

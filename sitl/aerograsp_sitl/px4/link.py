@@ -2,9 +2,10 @@
 
 PX4 binds its local port (14580), sends to a configured remote (127.0.0.1:14540) from the start,
 drops everything it receives until it has learned a partner, then locks onto the first sender's
-IP:port for good (px4-wire.md §3.1). It talks MAVLink 1 until it hears a MAVLink 2 frame, then
-switches for good (`set_proto_version(2)`); messages with ids above 255 cannot go out as MAVLink 1
-and are skipped, as PX4 does.
+IP:port for good (px4-wire.md §3.1). The protocol follows MAV_PROTO_VER: 0 talks MAVLink 1 until
+it hears a MAVLink 2 frame, then switches for good (`set_proto_version(2)`, PX4 <= v1.16's
+default); 1 always MAVLink 1; 2 always MAVLink 2 (current PX4). Messages with ids above 255 cannot
+go out as MAVLink 1 and are skipped, as PX4 does.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ class UdpLink:
     """One UDP MAVLink endpoint with PX4's partner lock and protocol switch."""
 
     def __init__(self, listen: tuple[str, int], remote: tuple[str, int],
-                 sysid: int = PX4_SYSID, compid: int = PX4_COMPID):
+                 sysid: int = PX4_SYSID, compid: int = PX4_COMPID, proto_ver: int = 2):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(listen)
         self.sock.setblocking(False)
@@ -49,7 +50,8 @@ class UdpLink:
         self.partner: tuple[str, int] | None = None
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
-        self.mavlink2 = False
+        self.proto_ver = proto_ver
+        self.mavlink2 = proto_ver == 2
         self.rx_packets = 0
         self.dropped_before_partner = 0
         self.dropped_foreign = 0
@@ -64,7 +66,7 @@ class UdpLink:
     def reset_partner(self) -> None:
         """A reboot forgets the partner and the protocol version, as a restarted PX4 does."""
         self.partner = None
-        self.mavlink2 = False
+        self.mavlink2 = self.proto_ver == 2
 
     def receive(self) -> list:
         """Every message waiting on the socket from the partner (learning it on the first packet)."""
@@ -83,7 +85,7 @@ class UdpLink:
                 self.dropped_foreign += 1
                 continue
             self.rx_packets += 1
-            if data[:1] == b"\xfd":
+            if data[:1] == b"\xfd" and self.proto_ver == 0:
                 self.mavlink2 = True
             try:
                 msgs = self.mav.parse_buffer(data) or []

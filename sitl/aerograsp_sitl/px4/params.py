@@ -37,6 +37,9 @@ DEFINITIONS = [
     ParamDef("MAV_SYS_ID", INT32, 1, True),
     ParamDef("MAV_TYPE", INT32, 13, True),
     ParamDef("MAV_FWDEXTSP", INT32, 1),
+    # 0 = MAVLink 1 until a MAVLink 2 frame arrives (PX4 <= v1.16's default), 1 = always 1,
+    # 2 = always 2: PX4 main since PR #25583 (Sept 2025) uses MAVLink 1 only as an opt-in.
+    ParamDef("MAV_PROTO_VER", INT32, 2, True),
     ParamDef("SYS_AUTOSTART", INT32, 4001, True),
     ParamDef("COM_OF_LOSS_T", REAL32, 1.0),
     ParamDef("COM_OBL_RC_ACT", INT32, 0),
