@@ -279,3 +279,20 @@ async fn udpout_counts_too() {
         (NOISE.len() + bad_crc_heartbeat().len()) as u64
     );
 }
+
+/// PX4 speaks MAVLink 1 until it hears MAVLink 2 from its partner; a `udpin` link that waited for
+/// a v2 frame before answering would never get one (both sides silent in v2).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn udpin_adopts_a_mavlink1_autopilot_and_answers_in_v2() {
+    let (link, _stop) = start("udpin:127.0.0.1:0".into()).await;
+    let to = link.local_addr().expect("udpin port");
+    let autopilot = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let mut v1 = MAVLinkV1MessageRaw::new();
+    v1.serialize_message(ap(0), &heartbeat());
+    autopilot.send_to(v1.raw_bytes(), to).await.unwrap();
+    assert!(
+        link_heartbeat(&autopilot, Duration::from_secs(3)).await,
+        "the link answers a v1-only autopilot with its v2 heartbeat"
+    );
+    assert_eq!(link.stats().v1_frames, 1);
+}

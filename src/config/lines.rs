@@ -154,7 +154,11 @@ mod tests {
         );
         assert_eq!(lines.exact("a.b"), Some(12));
         assert_eq!(lines.exact("a.b.y.z"), Some(13));
-        assert_eq!(lines.line_of("a.b.t.u"), Some(14), "inline table keys fall back to its line");
+        assert_eq!(
+            lines.line_of("a.b.t.u"),
+            Some(14),
+            "inline table keys fall back to its line"
+        );
         assert_eq!(lines.exact("a.b.d"), Some(15));
         assert_eq!(lines.line_of("a.b.missing"), Some(12));
         assert_eq!(lines.line_of("nothing.here"), None);

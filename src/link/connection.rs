@@ -307,6 +307,7 @@ async fn read_udp<D: Dispatch + ?Sized>(
     let mut scanner = FrameScanner::new();
     let mut buf = Vec::new();
     loop {
+        let v1_before = scanner.counts().v1_frames;
         let r = tokio::select! {
             r = udp.recv(&mut buf, &mut scanner) => r,
             c = shutdown.changed() => {
@@ -322,6 +323,12 @@ async fn read_udp<D: Dispatch + ?Sized>(
             }
         };
         conn.stats.set_scan(scanner.counts());
+        // PX4 talks MAVLink 1 until it hears MAVLink 2 from its partner. Its CRC-valid v1 frames
+        // are not dispatched, but they must make us adopt the sender (unsigned links only), or
+        // neither side would ever speak v2 first.
+        if scanner.counts().v1_frames > v1_before && !udp.signing_enabled() {
+            udp.heard_from(from);
+        }
         let mut adopted = false;
         for frame in frames {
             if !udp.signature_ok(&frame) {

@@ -37,9 +37,9 @@ pub struct TimesyncState {
 }
 
 impl TimesyncState {
-    /// Our monotonic time (ns, [`mono_ns`]) in the autopilot's clock in µs, for stamping outgoing
-    /// aiding. 0 until converged: PX4 then uses the arrival time, which is what an unsynced
-    /// stamp would have to mean anyway.
+    /// Our monotonic time (ns, [`mono_ns`]) in the autopilot's clock in µs; 0 until converged.
+    /// For reading the autopilot's own stamps against ours — not for stamping outgoing aiding:
+    /// PX4 maps companion stamps into its clock itself (see `link::vision`).
     pub fn to_autopilot_us(&self, our_ns: i64) -> u64 {
         match (self.converged, self.offset_ns) {
             (true, Some(off)) => {

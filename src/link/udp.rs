@@ -86,6 +86,10 @@ impl UdpLink {
         )));
     }
 
+    pub(crate) fn signing_enabled(&self) -> bool {
+        self.signing.is_some()
+    }
+
     /// Whether a frame's signature (or its absence) is acceptable.
     pub(crate) fn signature_ok(&self, frame: &Frame) -> bool {
         match &self.signing {

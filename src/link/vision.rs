@@ -1,6 +1,6 @@
 //! VIO in, aiding out: receives the VIO's ODOMETRY on its own MAVLink connection, rotates it into
-//! PX4's frames (through `crate::frames`), attaches covariances and reset counters, stamps it in
-//! the autopilot's clock once timesync has converged, and forwards it to PX4 as ODOMETRY
+//! PX4's frames (through `crate::frames`), attaches covariances and reset counters, stamps it with
+//! our clock at arrival (PX4 maps it through its own timesync), and forwards it to PX4 as ODOMETRY
 //! (estimator_type VIO) or VISION_POSITION_ESTIMATE. It also watches the VIO's rate and age
 //! (EKF2 silently stops fusing at ≤ 5 Hz) and feeds the delay estimator.
 //!
@@ -364,7 +364,6 @@ async fn receive(
     epoch: Instant,
     mut shutdown: watch::Receiver<bool>,
 ) {
-    let timesync = link.timesync();
     loop {
         let r = tokio::select! {
             r = conn.try_recv() => r,
@@ -387,7 +386,12 @@ async fn receive(
             }
         };
         let arrival = Instant::now();
-        let stamp = timesync.borrow().to_autopilot_us(timesync::mono_ns());
+        // Stamped with our own clock, as PX4 expects: its mavlink receiver maps a companion stamp
+        // into its clock with its own timesync offset (`sync_stamp`) once that has converged, and
+        // uses the arrival time before. A stamp already in the autopilot's clock would be shifted
+        // twice. Arrival time, so EKF2_EV_DELAY covers capture→arrival, which is the lag the delay
+        // estimator measures.
+        let stamp = (timesync::mono_ns().max(0) / 1000) as u64;
         let converted = {
             let mut s = lock(&shared);
             s.rate.push(arrival);
