@@ -8,9 +8,9 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use aerograsp::config::{
-    LinkConfig, OffboardConfig, SigningConfig, VioConfig, VioInputFrame, VioOutput,
-};
+mod common;
+
+use aerograsp::config::{LinkConfig, OffboardConfig, VioConfig, VioInputFrame, VioOutput};
 use aerograsp::link::{self, CommandError, Link, ParamValue, Setpoint};
 use nalgebra::Vector3;
 use serde_json::Value;
@@ -115,39 +115,22 @@ impl Peer {
 
 fn link_cfg() -> LinkConfig {
     LinkConfig {
-        address: "udpin:127.0.0.1:0".into(),
-        sysid: 1,
-        compid: 191,
-        autopilot_sysid: 1,
-        autopilot_compid: 1,
         heartbeat_hz: 1.0,
-        link_timeout_s: 3.0,
         command_timeout_s: 0.4,
         command_attempts: 3,
         param_timeout_s: 0.4,
         param_attempts: 3,
         timesync_hz: 10.0,
-        signing: SigningConfig {
-            enabled: false,
-            key_file: String::new(),
-            link_id: 0,
-        },
+        ..common::link_cfg("udpin:127.0.0.1:0")
     }
 }
 
 fn offboard_cfg() -> OffboardConfig {
     OffboardConfig {
         rate_hz: 50.0,
-        prestream_s: 1.0,
         pos_kp_xy: 0.95,
-        pos_ki_xy: 0.0,
-        pos_kd_xy: 0.0,
-        pos_kp_z: 1.0,
-        pos_ki_z: 0.0,
-        pos_kd_z: 0.0,
-        max_vel_xy_mps: 1.0,
         max_vel_up_mps: 0.7,
-        max_vel_down_mps: 0.5,
+        ..common::offboard_cfg()
     }
 }
 

@@ -7,6 +7,8 @@ use std::io::Write;
 use std::os::unix::fs::PermissionsExt;
 use std::time::Duration;
 
+mod common;
+
 use aerograsp::config::{LinkConfig, OffboardConfig, SigningConfig};
 use aerograsp::link::{Link, LinkError};
 use mavlink::dialects::common::*;
@@ -15,40 +17,20 @@ use tokio::sync::watch;
 
 fn cfg(key_file: &str) -> LinkConfig {
     LinkConfig {
-        address: "udpin:127.0.0.1:0".into(),
-        sysid: 1,
-        compid: 191,
-        autopilot_sysid: 1,
-        autopilot_compid: 1,
         heartbeat_hz: 1.0,
         link_timeout_s: 2.0,
-        command_timeout_s: 0.3,
-        command_attempts: 2,
-        param_timeout_s: 0.3,
-        param_attempts: 2,
         timesync_hz: 10.0,
         signing: SigningConfig {
             enabled: true,
             key_file: key_file.into(),
             link_id: 3,
         },
+        ..common::link_cfg("udpin:127.0.0.1:0")
     }
 }
 
 fn off() -> OffboardConfig {
-    OffboardConfig {
-        rate_hz: 20.0,
-        prestream_s: 1.0,
-        pos_kp_xy: 1.0,
-        pos_ki_xy: 0.0,
-        pos_kd_xy: 0.0,
-        pos_kp_z: 1.0,
-        pos_ki_z: 0.0,
-        pos_kd_z: 0.0,
-        max_vel_xy_mps: 1.0,
-        max_vel_up_mps: 0.5,
-        max_vel_down_mps: 0.5,
-    }
+    common::offboard_cfg()
 }
 
 fn key_file(dir: &tempfile::TempDir, key: &[u8], mode: u32) -> String {
@@ -59,14 +41,7 @@ fn key_file(dir: &tempfile::TempDir, key: &[u8], mode: u32) -> String {
 }
 
 fn heartbeat() -> MavMessage {
-    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-        custom_mode: 0,
-        mavtype: MavType::MAV_TYPE_HEXAROTOR,
-        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
-        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-        system_status: MavState::MAV_STATE_STANDBY,
-        mavlink_version: 3,
-    })
+    common::px4_heartbeat(0)
 }
 
 /// Sends heartbeats (signed with `key` if given) to `port` until `stop`, and reports whether

@@ -7,7 +7,9 @@ use std::io::Write;
 use std::os::fd::FromRawFd;
 use std::time::Duration;
 
-use aerograsp::config::{LinkConfig, OffboardConfig, SigningConfig};
+mod common;
+
+use aerograsp::config::{LinkConfig, OffboardConfig};
 use aerograsp::link::Link;
 use mavlink::dialects::common::*;
 use mavlink::{AsyncMavConnection, MavHeader, MavlinkVersion};
@@ -15,51 +17,18 @@ use tokio::sync::watch;
 
 fn cfg(address: String) -> LinkConfig {
     LinkConfig {
-        address,
-        sysid: 1,
-        compid: 191,
-        autopilot_sysid: 1,
-        autopilot_compid: 1,
-        heartbeat_hz: 5.0,
         link_timeout_s: 2.0,
-        command_timeout_s: 0.3,
-        command_attempts: 2,
-        param_timeout_s: 0.3,
-        param_attempts: 2,
         timesync_hz: 10.0,
-        signing: SigningConfig {
-            enabled: false,
-            key_file: String::new(),
-            link_id: 0,
-        },
+        ..common::link_cfg(&address)
     }
 }
 
 fn off() -> OffboardConfig {
-    OffboardConfig {
-        rate_hz: 20.0,
-        prestream_s: 1.0,
-        pos_kp_xy: 1.0,
-        pos_ki_xy: 0.0,
-        pos_kd_xy: 0.0,
-        pos_kp_z: 1.0,
-        pos_ki_z: 0.0,
-        pos_kd_z: 0.0,
-        max_vel_xy_mps: 1.0,
-        max_vel_up_mps: 0.5,
-        max_vel_down_mps: 0.5,
-    }
+    common::offboard_cfg()
 }
 
 fn heartbeat() -> MavMessage {
-    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-        custom_mode: 0x0006_0000,
-        mavtype: MavType::MAV_TYPE_HEXAROTOR,
-        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
-        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-        system_status: MavState::MAV_STATE_STANDBY,
-        mavlink_version: 3,
-    })
+    common::px4_heartbeat(0x0006_0000)
 }
 
 const AP: MavHeader = MavHeader {
