@@ -19,9 +19,7 @@ use nalgebra::Vector3;
 use tokio::sync::watch;
 
 use super::{connection, Link, Setpoint};
-use crate::config::{
-    LinkConfig, OffboardConfig, SigningConfig, VioConfig, VioInputFrame, VioOutput,
-};
+use crate::config::{LinkConfig, VioConfig, VioInputFrame, VioOutput};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchLinkArgs {
@@ -123,38 +121,16 @@ struct Arrivals {
 
 async fn bench(samples: usize, seconds: f64) -> Result<BenchLinkReport, String> {
     let (shutdown_tx, shutdown) = watch::channel(false);
+    // The shipped defaults (config.toml), on loopback ports of our own: the bench measures
+    // what a user's daemon would do.
+    let defaults = crate::config::parse(crate::config::DEFAULT_TOML)
+        .map_err(|_| "bench: the built-in default config does not parse".to_string())?;
     let link_cfg = LinkConfig {
         address: "udpin:127.0.0.1:0".into(),
-        sysid: 1,
-        compid: 191,
-        autopilot_sysid: 1,
-        autopilot_compid: 1,
-        heartbeat_hz: 1.0,
         link_timeout_s: 2.0,
-        command_timeout_s: 0.5,
-        command_attempts: 3,
-        param_timeout_s: 0.5,
-        param_attempts: 3,
-        timesync_hz: 10.0,
-        signing: SigningConfig {
-            enabled: false,
-            key_file: String::new(),
-            link_id: 0,
-        },
+        ..defaults.link
     };
-    let off_cfg = OffboardConfig {
-        rate_hz: 50.0,
-        prestream_s: 1.0,
-        pos_kp_xy: 0.95,
-        pos_ki_xy: 0.0,
-        pos_kd_xy: 0.0,
-        pos_kp_z: 1.0,
-        pos_ki_z: 0.0,
-        pos_kd_z: 0.0,
-        max_vel_xy_mps: 1.0,
-        max_vel_up_mps: 0.7,
-        max_vel_down_mps: 0.5,
-    };
+    let off_cfg = defaults.offboard;
     let link = Link::start(&link_cfg, &off_cfg, shutdown.clone())
         .await
         .map_err(|e| e.to_string())?;
@@ -166,11 +142,7 @@ async fn bench(samples: usize, seconds: f64) -> Result<BenchLinkReport, String> 
         address: "udpin:127.0.0.1:0".into(),
         input_frame: VioInputFrame::EnuFlu,
         output: VioOutput::Odometry,
-        position_variance_m2: 0.0025,
-        orientation_variance_rad2: 0.0025,
-        min_rate_hz: 5.0,
-        stale_after_s: 0.5,
-        reset_jump_m: 0.5,
+        ..defaults.vio
     };
     let vio = super::vision::spawn(&vio_cfg, link.clone(), shutdown.clone())
         .await
