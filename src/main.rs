@@ -40,7 +40,17 @@ enum BenchCmd {
 }
 
 fn main() -> ExitCode {
-    match Cli::parse().command {
+    let cli = Cli::parse();
+    if !matches!(cli.command, Cmd::Run(_)) {
+        // A CLI piped into `head` should stop quietly when the pipe closes, as other tools do
+        // (Rust ignores SIGPIPE, so println! would panic). Not the daemon: a watcher that hangs
+        // up must be a write error there, never the end of the process.
+        // SAFETY: called before any thread exists; SIG_DFL is a valid disposition for SIGPIPE.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
+    match cli.command {
         Cmd::Run(args) => aerograsp::daemon::run(args),
         Cmd::Mission(args) => aerograsp::mission::cli::run(args),
         Cmd::CheckConfig(args) => aerograsp::config::check::run(args),

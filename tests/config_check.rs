@@ -171,3 +171,20 @@ fn run_with_an_unopenable_link_fails_and_leaves_no_socket() {
     assert!(stderr.contains("/nonexistent/tty"), "{stderr}");
     assert!(!socket.exists(), "socket file left behind");
 }
+
+/// `aerograsp check-config | head`-style use: a closed stdout ends the CLI quietly, not with a
+/// panic (Rust ignores SIGPIPE unless the binary restores it).
+#[test]
+fn a_closed_stdout_is_not_a_panic() {
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader); // the reader has gone before the CLI prints its "ok"
+    let out = Command::new(env!("CARGO_BIN_EXE_aerograsp"))
+        .arg("check-config")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("config.toml"))
+        .stdout(writer)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_ne!(out.status.code(), Some(101), "{stderr}");
+}
