@@ -46,3 +46,12 @@ def test_hover_through_mavproxy(daemon_bin, tmp_path):
                          via_mavproxy=True)
     check_judged(r)
     assert r["outcome"] == "success", f"{r['reason']} (logs: {r['log_dir']})"
+
+
+def test_hover_with_an_autopilot_that_starts_in_mavlink1(daemon_bin, tmp_path):
+    """PX4 ≤ v1.16 (MAV_PROTO_VER 0) talks MAVLink 1 until it hears MAVLink 2: a daemon that only
+    answered v2 partners would never connect (both sides waiting)."""
+    r = run_scenario.run(str(SCENARIOS / "hover_mavlink1.toml"), log_dir=str(tmp_path),
+                         daemon_bin=str(daemon_bin))
+    check_judged(r)
+    assert r["outcome"] == "success", f"{r['reason']} (logs: {r['log_dir']})"
