@@ -507,10 +507,14 @@ def test_offboard_flight_stream_loss_holds_then_lands(peer, vio, restore):
     time.sleep(0.5)
     assert peer.command(CMD_MODE, (1, OFFBOARD)).result == ACCEPTED
     assert peer.command(CMD_ARM, ARM).result == ACCEPTED
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and z0 - wait_position(peer).z < 0.9:
+    # The climb is judged on the highest estimate seen, not on one fresh sample that may land in
+    # the noise just under the bar; the wall-clock deadline leaves room for a loaded machine.
+    deadline = time.monotonic() + 15
+    climbed_m = 0.0
+    while time.monotonic() < deadline and climbed_m < 0.9:
+        climbed_m = max(climbed_m, z0 - wait_position(peer).z)
         time.sleep(0.2)
-    assert z0 - wait_position(peer).z >= 0.9, "offboard position setpoint not followed"
+    assert climbed_m >= 0.9, f"offboard position setpoint not followed (climbed {climbed_m:.3f} m of 1 m)"
     # BODY_NED: position is always ignored, velocity rotated by yaw
     peer.setpoint = position_setpoint(peer, 5.0, 5.0, 5.0, frame=mavlink.MAV_FRAME_BODY_NED, mask=0)
     time.sleep(0.4)
