@@ -6,7 +6,7 @@
 //! the next byte when a frame's type, count or sum is wrong. Call order as in `lx::Decoder`:
 //! push, then decode until `NeedMore`.
 
-use crate::bytequeue::ByteQueue;
+use crate::bytequeue::FrameSync;
 
 pub const HEADER: [u8; 2] = [0x5A, 0x5A];
 /// The data-type byte of a distance frame.
@@ -135,20 +135,12 @@ pub enum DecodeError {
     BadChecksum { offset: u64, got: u8, expected: u8 },
 }
 
-/// Counters for link-quality reporting.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct DecoderStats {
-    pub frames: u64,
-    pub errors: u64,
-    pub skipped_bytes: u64,
-}
+pub use crate::bytequeue::DecoderStats;
 
 /// Chunk-fed GY-53 frame decoder.
 #[derive(Debug, Default, Clone)]
 pub struct Decoder {
-    q: ByteQueue,
-    stats: DecoderStats,
-    last_frame_offset: u64,
+    sync: FrameSync,
 }
 
 impl Decoder {
@@ -157,63 +149,46 @@ impl Decoder {
     }
 
     pub fn push(&mut self, bytes: &[u8]) {
-        self.q.push(bytes);
+        self.sync.push(bytes);
     }
 
     pub fn buffered(&self) -> usize {
-        self.q.len()
+        self.sync.buffered()
     }
 
     pub fn stats(&self) -> DecoderStats {
-        self.stats
+        self.sync.stats()
     }
 
     /// Stream offset of the first byte of the last frame returned.
     pub fn last_frame_offset(&self) -> u64 {
-        self.last_frame_offset
-    }
-
-    fn skip_one(&mut self) {
-        self.q.consume(1);
-        self.stats.skipped_bytes += 1;
-    }
-
-    fn fail(&mut self, e: DecodeError) -> Result<Decoded, DecodeError> {
-        self.skip_one();
-        self.stats.errors += 1;
-        Err(e)
+        self.sync.last_frame_offset()
     }
 
     pub fn decode(&mut self) -> Result<Decoded, DecodeError> {
         loop {
-            self.stats.skipped_bytes += self.q.skip_to(HEADER[0]) as u64;
-            let offset = self.q.offset();
-            let b = self.q.bytes();
-            if b.len() < 2 {
+            let Some(offset) = self.sync.hunt(HEADER) else {
                 return Ok(Decoded::NeedMore);
-            }
-            if b[1] != HEADER[1] {
-                self.skip_one();
-                continue;
-            }
+            };
+            let b = self.sync.bytes();
             if b.len() < 3 {
                 return Ok(Decoded::NeedMore);
             }
             if b[2] == HEADER[1] {
                 // `5A 5A 5A`: the first byte was noise before a real header, not a bad frame.
-                self.skip_one();
+                self.sync.skip_one();
                 continue;
             }
             if b[2] != TYPE_DISTANCE {
                 let got = b[2];
-                return self.fail(DecodeError::BadType { offset, got });
+                return self.sync.fail(DecodeError::BadType { offset, got });
             }
             if b.len() < 4 {
                 return Ok(Decoded::NeedMore);
             }
             if b[3] != DISTANCE_DATA_LEN {
                 let got = b[3];
-                return self.fail(DecodeError::BadCount { offset, got });
+                return self.sync.fail(DecodeError::BadCount { offset, got });
             }
             if b.len() < FRAME_LEN {
                 return Ok(Decoded::NeedMore);
@@ -221,7 +196,7 @@ impl Decoder {
             let expected = sum(&b[..7]);
             if b[7] != expected {
                 let got = b[7];
-                return self.fail(DecodeError::BadChecksum {
+                return self.sync.fail(DecodeError::BadChecksum {
                     offset,
                     got,
                     expected,
@@ -231,9 +206,7 @@ impl Decoder {
                 distance_mm: u16::from_be_bytes([b[4], b[5]]),
                 mode_byte: b[6],
             };
-            self.q.consume(FRAME_LEN);
-            self.last_frame_offset = offset;
-            self.stats.frames += 1;
+            self.sync.accept(FRAME_LEN, offset);
             return Ok(Decoded::Measurement(m));
         }
     }

@@ -8,7 +8,7 @@
 
 use super::frame::{checksum, Frame, BROADCAST_ID, HEADER, MAX_LENGTH, MIN_LENGTH};
 use super::Cmd;
-use crate::bytequeue::ByteQueue;
+use crate::bytequeue::FrameSync;
 
 /// What one call to [`Decoder::decode`] produced.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -48,21 +48,12 @@ fn cmd_label(cmd: u8) -> String {
     }
 }
 
-/// Counters for link-quality reporting.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct DecoderStats {
-    pub frames: u64,
-    pub errors: u64,
-    /// Bytes dropped while hunting for a header, including the first byte of each bad frame.
-    pub skipped_bytes: u64,
-}
+pub use crate::bytequeue::DecoderStats;
 
 /// Chunk-fed LX frame decoder.
 #[derive(Debug, Default, Clone)]
 pub struct Decoder {
-    q: ByteQueue,
-    stats: DecoderStats,
-    last_frame_offset: u64,
+    sync: FrameSync,
 }
 
 impl Decoder {
@@ -71,62 +62,46 @@ impl Decoder {
     }
 
     pub fn push(&mut self, bytes: &[u8]) {
-        self.q.push(bytes);
+        self.sync.push(bytes);
     }
 
     /// Bytes held back as a possible frame start.
     pub fn buffered(&self) -> usize {
-        self.q.len()
+        self.sync.buffered()
     }
 
     /// Drops buffered bytes; a driver does this before it transmits, since anything older than
     /// its request cannot be the answer to it.
     pub fn clear(&mut self) {
-        self.stats.skipped_bytes += self.q.len() as u64;
-        self.q.clear();
+        self.sync.clear();
     }
 
     pub fn stats(&self) -> DecoderStats {
-        self.stats
+        self.sync.stats()
     }
 
     /// Stream offset of the first byte of the last frame returned.
     pub fn last_frame_offset(&self) -> u64 {
-        self.last_frame_offset
-    }
-
-    fn skip_one(&mut self) {
-        self.q.consume(1);
-        self.stats.skipped_bytes += 1;
-    }
-
-    fn fail(&mut self, e: DecodeError) -> Result<Decoded, DecodeError> {
-        self.skip_one();
-        self.stats.errors += 1;
-        Err(e)
+        self.sync.last_frame_offset()
     }
 
     pub fn decode(&mut self) -> Result<Decoded, DecodeError> {
         loop {
-            self.stats.skipped_bytes += self.q.skip_to(HEADER[0]) as u64;
-            let offset = self.q.offset();
-            let b = self.q.bytes();
-            if b.len() < 2 {
+            let Some(offset) = self.sync.hunt(HEADER) else {
                 return Ok(Decoded::NeedMore);
-            }
-            if b[1] != HEADER[1] {
-                self.skip_one();
-                continue;
-            }
+            };
+            let b = self.sync.bytes();
             if b.len() < 4 {
                 return Ok(Decoded::NeedMore);
             }
             let (id, length) = (b[2], b[3]);
             if id > BROADCAST_ID {
-                return self.fail(DecodeError::BadId { offset });
+                return self.sync.fail(DecodeError::BadId { offset });
             }
             if !(MIN_LENGTH..=MAX_LENGTH).contains(&length) {
-                return self.fail(DecodeError::BadLength { offset, id, length });
+                return self
+                    .sync
+                    .fail(DecodeError::BadLength { offset, id, length });
             }
             let total = usize::from(length) + 3;
             if b.len() < total {
@@ -137,7 +112,7 @@ impl Decoder {
             let got = b[total - 1];
             let expected = checksum(id, length, cmd, params);
             if got != expected {
-                return self.fail(DecodeError::BadChecksum {
+                return self.sync.fail(DecodeError::BadChecksum {
                     offset,
                     id,
                     cmd,
@@ -147,12 +122,10 @@ impl Decoder {
             }
             let Some(frame) = Frame::new(id, cmd, params) else {
                 // Unreachable given the checks above; skip rather than trust it.
-                self.skip_one();
+                self.sync.skip_one();
                 continue;
             };
-            self.q.consume(total);
-            self.last_frame_offset = offset;
-            self.stats.frames += 1;
+            self.sync.accept(total, offset);
             return Ok(Decoded::Frame(frame));
         }
     }
