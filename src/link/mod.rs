@@ -640,44 +640,25 @@ impl Link {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::SigningConfig;
+    /// The shipped defaults (config.toml) with short command/param timeouts.
+    fn defaults() -> crate::config::Config {
+        crate::config::parse(crate::config::DEFAULT_TOML)
+            .unwrap_or_else(|_| panic!("the built-in config.toml does not parse"))
+    }
 
     fn cfg() -> LinkConfig {
         LinkConfig {
             address: "udpin:127.0.0.1:0".into(),
-            sysid: 1,
-            compid: 191,
-            autopilot_sysid: 1,
-            autopilot_compid: 1,
-            heartbeat_hz: 1.0,
-            link_timeout_s: 1.5,
             command_timeout_s: 0.1,
             command_attempts: 2,
             param_timeout_s: 0.1,
             param_attempts: 2,
-            timesync_hz: 10.0,
-            signing: SigningConfig {
-                enabled: false,
-                key_file: String::new(),
-                link_id: 0,
-            },
+            ..defaults().link
         }
     }
 
     fn off() -> OffboardConfig {
-        OffboardConfig {
-            rate_hz: 50.0,
-            prestream_s: 1.0,
-            pos_kp_xy: 1.0,
-            pos_ki_xy: 0.0,
-            pos_kd_xy: 0.0,
-            pos_kp_z: 1.0,
-            pos_ki_z: 0.0,
-            pos_kd_z: 0.0,
-            max_vel_xy_mps: 1.0,
-            max_vel_up_mps: 0.5,
-            max_vel_down_mps: 0.5,
-        }
+        defaults().offboard
     }
 
     #[tokio::test]
