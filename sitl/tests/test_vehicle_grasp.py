@@ -5,23 +5,11 @@ servo strength, CoG compensation) without any daemon."""
 
 import math
 
-import mujoco
 import numpy as np
 
 from aerograsp_sitl.controller import ControlState, MulticopterController, TrajectorySetpoint
 from aerograsp_sitl.world import ARM_BASE_FRD_M, ARM_L1_M, ARM_L2_M, World
-
-
-def _slider_for(w, shoulder, elbow):
-    m = w.model
-    d = mujoco.MjData(m)
-    d.qpos[:] = w.data.qpos
-    for name, val in (("shoulder", shoulder), ("elbow", elbow), ("slider", 0.0)):
-        d.qpos[m.jnt_qposadr[m.joint(name).id]] = val
-    mujoco.mj_forward(m, d)
-    b = w._body
-    R = d.xmat[b].reshape(3, 3)
-    return -float((R.T @ (d.subtree_com[b] - d.xpos[b]))[0]) * w.total_mass_kg / 0.525
+from vehicle_helpers import dcs_slider_for
 
 
 def _flyer(w):
@@ -49,7 +37,7 @@ def test_gripper_holds_the_bottle_by_friction_while_climbing():
     reach_x = ARM_BASE_FRD_M[0] + (ARM_L1_M + ARM_L2_M) * math.cos(shoulder)
     reach_z = ARM_BASE_FRD_M[2] + (ARM_L1_M + ARM_L2_M) * math.sin(shoulder)
     fly(0.8, -1.2, 4.0)
-    slider = _slider_for(w, shoulder, 0.0)
+    slider = dcs_slider_for(w, shoulder, 0.0)
     w.set_arm_targets(shoulder, 0.0, 0.0, 1.0, slider)
     fly(0.8, -1.2, 3.0)
     assert abs(w.cog_frd_m()[0]) < 0.005  # the DCS keeps the CoG centred
@@ -80,7 +68,7 @@ def test_tilted_bottle_is_grasped_with_the_wrist_turned_and_the_tape_peels():
     reach_x = ARM_BASE_FRD_M[0] + (ARM_L1_M + ARM_L2_M) * math.cos(shoulder)
     reach_z = ARM_BASE_FRD_M[2] + (ARM_L1_M + ARM_L2_M) * math.sin(shoulder)
     fly(0.8, -1.2, 4.0)
-    slider = _slider_for(w, shoulder, 0.0)
+    slider = dcs_slider_for(w, shoulder, 0.0)
     w.set_arm_targets(shoulder, 0.0, wrist, 1.0, slider)
     fly(0.8, -1.2, 3.0)
     assert w.tape_active

@@ -9,6 +9,7 @@ import pytest
 from aerograsp_sitl import world as W
 from aerograsp_sitl.controller import ControlState, MulticopterController, TrajectorySetpoint
 from aerograsp_sitl.world import GRAVITY_MPS2, World, WorldError
+from vehicle_helpers import dcs_slider_for
 
 
 def _R(q):
@@ -155,7 +156,7 @@ def test_servos_move_the_arm_in_flight_and_the_dcs_keeps_it_level():
             assert not w.crashed, w.crash_reason
 
     fly(2500)
-    slider = -_cog_x_at(w, 0.3, 0.0) * w.total_mass_kg / 0.525
+    slider = dcs_slider_for(w, 0.3, 0.0)
     w.set_arm_targets(0.3, 0.0, 0.0, 1.0, slider)
     fly(2500)
     joints = w.arm_joint_positions()
@@ -165,20 +166,6 @@ def test_servos_move_the_arm_in_flight_and_the_dcs_keeps_it_level():
     p = w.truth().p_ned
     assert np.linalg.norm(p - [0.0, 0.0, -1.5]) < 0.1
     w.close()
-
-
-def _cog_x_at(w, shoulder, elbow):
-    """CoG x for an arm pose with the slider at 0, on a scratch copy of the data."""
-    import mujoco
-    m = w.model
-    d = mujoco.MjData(m)
-    d.qpos[:] = w.data.qpos
-    for name, val in (("shoulder", shoulder), ("elbow", elbow), ("slider", 0.0)):
-        d.qpos[m.jnt_qposadr[m.joint(name).id]] = val
-    mujoco.mj_forward(m, d)
-    b = w._body
-    R = d.xmat[b].reshape(3, 3)
-    return float((R.T @ (d.subtree_com[b] - d.xpos[b]))[0])
 
 
 def _trajectory(seed):
