@@ -125,6 +125,20 @@ fn link_cfg() -> LinkConfig {
     }
 }
 
+/// The VIO input on a free loopback port, ENU/FLU in as the paper's VINS-mono gives it.
+fn vio_cfg(output: VioOutput) -> VioConfig {
+    VioConfig {
+        address: "udpin:127.0.0.1:0".into(),
+        input_frame: VioInputFrame::EnuFlu,
+        output,
+        position_variance_m2: 0.0025,
+        orientation_variance_rad2: 0.0025,
+        min_rate_hz: 5.0,
+        stale_after_s: 0.5,
+        reset_jump_m: 0.5,
+    }
+}
+
 fn offboard_cfg() -> OffboardConfig {
     OffboardConfig {
         rate_hz: 50.0,
@@ -375,16 +389,7 @@ async fn aiding_forwarded_rotated_to_ned() {
     let link = Link::start(&link_cfg(), &offboard_cfg(), rx.clone())
         .await
         .expect("link");
-    let vio_cfg = VioConfig {
-        address: "udpin:127.0.0.1:0".into(),
-        input_frame: VioInputFrame::EnuFlu,
-        output: VioOutput::Odometry,
-        position_variance_m2: 0.0025,
-        orientation_variance_rad2: 0.0025,
-        min_rate_hz: 5.0,
-        stale_after_s: 0.5,
-        reset_jump_m: 0.5,
-    };
+    let vio_cfg = vio_cfg(VioOutput::Odometry);
     let vio = link::vision::spawn(&vio_cfg, link.clone(), rx)
         .await
         .expect("vio");
@@ -579,16 +584,7 @@ async fn slow_vio_rate_measured_and_stale_detected() {
     let link = Link::start(&link_cfg(), &offboard_cfg(), rx.clone())
         .await
         .expect("link");
-    let vio_cfg = VioConfig {
-        address: "udpin:127.0.0.1:0".into(),
-        input_frame: VioInputFrame::EnuFlu,
-        output: VioOutput::VisionPositionEstimate,
-        position_variance_m2: 0.0025,
-        orientation_variance_rad2: 0.0025,
-        min_rate_hz: 5.0,
-        stale_after_s: 0.5,
-        reset_jump_m: 0.5,
-    };
+    let vio_cfg = vio_cfg(VioOutput::VisionPositionEstimate);
     let vio = link::vision::spawn(&vio_cfg, link.clone(), rx)
         .await
         .expect("vio");
