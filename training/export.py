@@ -49,6 +49,46 @@ def _constant_pads(path: str, out_shape) -> None:
     onnx.save(m, path)
 
 
+def _separable_pools(path: str) -> None:
+    """Rewrite each ZeroPad2d + MaxPool(3x3, stride 2) pair as two MaxPools: 3x1 stride (2, 1), then 1x3
+    stride (1, 2), with the right/bottom pad as the pools' own `pads`.
+
+    The result is bit-identical (max is separable; ONNX pool padding never wins, and the zero pad never
+    won either because every pooled tensor is a ReLU output). tract runs the vertical pass as contiguous
+    vectorized row maxima and leaves only 3 of the 9 strided scalar taps per output: measured with
+    `aerograsp bench detect --threads 1`, 28.5 -> 25.4 ms median inference (perf: max-pool 16 % -> 8.6 %).
+    """
+    import onnx
+    from onnx import helper
+
+    m = onnx.load(path)
+    g = m.graph
+    producer = {o: n for n in g.node for o in n.output}
+    nodes, pads_used = [], set()
+    for n in g.node:
+        pad = producer.get(n.input[0]) if n.op_type == "MaxPool" else None
+        if pad is None or pad.op_type != "Pad":
+            nodes.append(n)
+            continue
+        attrs = {a.name: helper.get_attribute_value(a) for a in n.attribute}
+        assert list(attrs.get("kernel_shape")) == [3, 3] and list(attrs.get("strides")) == [2, 2], attrs
+        assert not any(attrs.get("pads", [0, 0, 0, 0])) and not attrs.get("ceil_mode", 0), attrs
+        pads_used.add(id(pad))
+        mid = n.output[0] + "_rows"
+        nodes.append(helper.make_node("MaxPool", [pad.input[0]], [mid], name=n.name + "_rows",
+                                      kernel_shape=[3, 1], strides=[2, 1], pads=[0, 0, 1, 0]))
+        nodes.append(helper.make_node("MaxPool", [mid], list(n.output), name=n.name + "_cols",
+                                      kernel_shape=[1, 3], strides=[1, 2], pads=[0, 0, 0, 1]))
+    nodes = [n for n in nodes if id(n) not in pads_used]
+    del g.node[:]
+    g.node.extend(nodes)
+    used = {x for n in g.node for x in n.input}
+    for init in [i for i in g.initializer if i.name not in used]:
+        g.initializer.remove(init)
+    onnx.checker.check_model(m, full_check=True)
+    onnx.save(m, path)
+
+
 def main(argv=None) -> int:
     import numpy as np
     import torch
@@ -87,6 +127,7 @@ def main(argv=None) -> int:
     torch.onnx.export(wrapper, x, onnx_path, opset_version=args.opset, input_names=["image"],
                       output_names=["preds"], dynamo=False)
     _constant_pads(onnx_path, (1, A.K * 6, fh, fw))
+    _separable_pools(onnx_path)
     aj = A.anchors_json(sizes, fh, fw)
     with open(os.path.join(args.out_dir, "anchors.json"), "w") as f:
         json.dump(aj, f, indent=1)

@@ -1,6 +1,8 @@
 #!/bin/sh
-# Start (or resume) the background training run r1 at the lowest priority, one thread.
+# Start (or resume) the background training run r1 at the lowest priority.
+# THREADS (default 1) sets torch's intra-op threads; nice 19 lets builds and tests go first.
 cd "$(dirname "$0")"
-export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+THREADS=${THREADS:-1}
+export OMP_NUM_THREADS=$THREADS MKL_NUM_THREADS=$THREADS
 mkdir -p runs/r1
-exec nice -n 19 .venv/bin/python train.py --run r1 --steps 20000 --threads 1 >> runs/r1/stdout.txt 2>&1
+exec nice -n 19 .venv/bin/python train.py --run r1 --steps 20000 --threads "$THREADS" >> runs/r1/stdout.txt 2>&1

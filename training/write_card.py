@@ -26,8 +26,9 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 
 ## Model
 - Backbone: torchvision `squeezenet1_1(weights=None).features`, from scratch (no ImageNet weights), BatchNorm
-  after every conv in training, folded into the convs at export; ceil-mode max-pools exported as a right/bottom
-  zero pad + floor pool (identical after ReLU).
+  after every conv in training, folded into the convs at export; ceil-mode max-pools trained as a right/bottom
+  zero pad + floor pool and exported as two separable pools, 3x1 stride (2,1) then 1x3 stride (1,2), padded
+  right/bottom (bit-identical after ReLU; tract runs it in half the time, see training/export.py).
 - Head: 3x3 depthwise conv (+BN, ReLU) + 1x1 conv 512 -> 486 (K = 81 R-anchors = 9 sizes x 9 angles
   {{0, pi/9, ..., 8pi/9}}, 6 values each, no class score). About 0.09 GMAC instead of the 0.95 GMAC of a
   3x3x567 ConvDet (63 % of the whole reference model), keeping a 3x3 receptive field for the head.

@@ -171,6 +171,11 @@ impl Detector {
                 )));
             }
         }
+        if !super::malloc_tuning::keep_large_blocks_in_heap() {
+            tracing::debug!(
+                "malloc thresholds not applied (not glibc): tract tensors come from mmap"
+            );
+        }
         let typed = model
             .with_input_fact(0, f32::fact(want_in).into())
             .and_then(|m| m.into_optimized())

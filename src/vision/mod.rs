@@ -14,6 +14,7 @@ pub mod error;
 pub mod frame;
 pub mod iou;
 pub mod localize;
+pub mod malloc_tuning;
 pub mod nms;
 pub mod obb;
 pub mod pipeline;
