@@ -3,6 +3,9 @@
 //! one shutdown signal (`watch<bool>`) that every task watches, and a tracker that waits until
 //! all have stopped (mini-redis style). It also speaks systemd's notify protocol: READY=1 once
 //! the autopilot's heartbeat has been seen, STATUS= lines, WATCHDOG=1 from the main loop.
+//! With `[vision] enabled`, the detector is loaded before the link starts (a bad model stops the
+//! daemon at start-up, naming the file) and its task publishes the newest detections, which
+//! `status` reports.
 //!
 //! Safe state on shutdown: the link stops the offboard stream (PX4 holds, then applies
 //! COM_OBL_RC_ACT), a running mission ends as aborted, the socket file is removed.
@@ -21,6 +24,7 @@ use crate::link::vision::VioStatus;
 use crate::link::{Link, LinkError, LinkEvent, ParamValue, Telemetry};
 use crate::mission::runner::{spawn_hover, MissionHandle, MissionState};
 use crate::mission::KINDS;
+use crate::vision::pipeline::{FrameSourceConfig, Pipeline, VisionOutput};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
@@ -35,6 +39,8 @@ pub enum DaemonError {
     Control(#[from] ControlError),
     #[error(transparent)]
     Link(#[from] LinkError),
+    #[error("vision: {0}")]
+    Vision(String),
 }
 
 pub fn run(args: RunArgs) -> ExitCode {
@@ -176,6 +182,17 @@ pub async fn serve(cfg: Config, mut shutdown: watch::Receiver<bool>) -> Result<(
         &cfg.control.allowed_group,
     )?;
     tracing::info!(socket = %socket.path().display(), "daemon: control socket ready");
+    let vision = if cfg.vision.enabled {
+        match start_vision(&cfg).await {
+            Ok(v) => Some(v),
+            Err(e) => {
+                socket.close();
+                return Err(e);
+            }
+        }
+    } else {
+        None
+    };
     notify(&[sd_notify::NotifyState::Status(&format!(
         "waiting for the autopilot on {}",
         cfg.link.address
@@ -245,6 +262,9 @@ pub async fn serve(cfg: Config, mut shutdown: watch::Receiver<bool>) -> Result<(
     };
     let vio_local_addr = vio.as_ref().and_then(|h| h.local_addr());
     let vio = vio.map(|h| h.status());
+    let vision = vision.map(|(pipeline, source)| {
+        spawn_vision(pipeline, source, &cfg, tracker.token(), shutdown.clone())
+    });
 
     let watchdog_period = watchdog_period();
     let mut watchdog = tokio::time::interval(watchdog_period.unwrap_or(Duration::from_secs(3600)));
@@ -253,6 +273,7 @@ pub async fn serve(cfg: Config, mut shutdown: watch::Receiver<bool>) -> Result<(
         link: link.clone(),
         vio,
         vio_local_addr,
+        vision,
         events: events_tx.clone(),
         shutdown: shutdown.clone(),
         mission: None,
@@ -381,6 +402,7 @@ struct Core {
     vio: Option<watch::Receiver<VioStatus>>,
     /// Where the VIO forwarder listens (for `udpin:...:0`).
     vio_local_addr: Option<std::net::SocketAddr>,
+    vision: Option<VisionTask>,
     events: broadcast::Sender<Event>,
     shutdown: watch::Receiver<bool>,
     mission: Option<MissionHandle>,
@@ -471,8 +493,100 @@ impl Core {
             "delay_problem": vio.as_ref().and_then(|v| v.delay_problem.clone()),
             "vio": vio,
             "vio_local_addr": self.vio_local_addr.map(|a| a.to_string()),
+            "vision": self.vision.as_ref().map(VisionTask::status),
             "mission": mission,
         }))
+    }
+}
+
+/// Loads the detector named by `[vision]`; the error names the field or the model file.
+async fn start_vision(cfg: &Config) -> Result<(Pipeline, FrameSourceConfig), DaemonError> {
+    let (source, detector) =
+        crate::vision::settings::from_config(&cfg.vision).map_err(DaemonError::Vision)?;
+    let pipeline = Pipeline::start(detector)
+        .await
+        .map_err(|e| DaemonError::Vision(e.to_string()))?;
+    tracing::info!(
+        model = %pipeline.model_path().display(),
+        source = %cfg.vision.source,
+        "vision: detector loaded"
+    );
+    Ok((pipeline, source))
+}
+
+/// The running vision task as `status` sees it.
+struct VisionTask {
+    model: PathBuf,
+    source: String,
+    latest: watch::Receiver<Option<VisionOutput>>,
+    /// Set when the task has ended: why.
+    ended: watch::Receiver<Option<String>>,
+}
+
+fn spawn_vision(
+    pipeline: Pipeline,
+    source: FrameSourceConfig,
+    cfg: &Config,
+    token: mpsc::Sender<()>,
+    shutdown: watch::Receiver<bool>,
+) -> VisionTask {
+    let (latest_tx, latest) = watch::channel(None);
+    let (ended_tx, ended) = watch::channel(None);
+    let model = pipeline.model_path().to_path_buf();
+    let reconnect = Duration::from_secs_f64(cfg.vision.reconnect_s);
+    tokio::spawn(async move {
+        let why = match pipeline.run(source, latest_tx, shutdown, reconnect).await {
+            Ok(stats) => {
+                tracing::info!(frames = stats.frames_done, "vision: stopped");
+                format!("stopped after {} frames", stats.frames_done)
+            }
+            Err(e) => {
+                tracing::error!("vision: {e}");
+                e.to_string()
+            }
+        };
+        let _ = ended_tx.send(Some(why));
+        drop(token);
+    });
+    VisionTask {
+        model,
+        source: cfg.vision.source.clone(),
+        latest,
+        ended,
+    }
+}
+
+impl VisionTask {
+    fn status(&self) -> Value {
+        let latest = self.latest.borrow().clone();
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        let last = latest.as_ref().map(|o| {
+            json!({
+                "seq": o.seq,
+                "stamp_us": o.stamp_us,
+                "detections": o.detections.iter().map(|d| json!({
+                    "cx_px": d.detection.obb.cx,
+                    "cy_px": d.detection.obb.cy,
+                    "w_px": d.detection.obb.w,
+                    "h_px": d.detection.obb.h,
+                    "theta_rad": d.detection.obb.theta_rad,
+                    "score": d.detection.score,
+                    "p_cam_m": d.target.map(|t| t.p_cam_m),
+                })).collect::<Vec<_>>(),
+                "preprocess_ms": ms(o.timings.preprocess),
+                "inference_ms": ms(o.timings.inference),
+                "decode_ms": ms(o.timings.decode),
+                "total_ms": ms(o.timings.total()),
+            })
+        });
+        json!({
+            "model": self.model.display().to_string(),
+            "source": self.source,
+            "running": self.ended.borrow().is_none(),
+            "ended": *self.ended.borrow(),
+            "stats": latest.as_ref().map(|o| o.stats),
+            "last": last,
+        })
     }
 }
 

@@ -13,6 +13,7 @@ pub struct Config {
     pub ekf2: Ekf2Config,
     pub mission: MissionConfig,
     pub control: ControlConfig,
+    pub vision: VisionConfig,
     pub log: LogConfig,
 }
 
@@ -120,4 +121,20 @@ pub struct ControlConfig {
 pub struct LogConfig {
     pub level: String,
     pub target: String,
+}
+
+/// Inline detection (reference: `vision::settings` reads it; config.toml documents each field).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct VisionConfig {
+    pub enabled: bool,
+    pub source: String,
+    pub replay_period_s: f64,
+    pub model: String,
+    pub threads: usize,
+    pub score_threshold: f64,
+    pub top_n: usize,
+    pub nms_iou: f64,
+    pub iou: String,
+    pub reconnect_s: f64,
 }

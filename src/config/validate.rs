@@ -191,6 +191,10 @@ pub fn validate(cfg: &Config) -> Vec<Violation> {
         );
     }
 
+    for (path, message) in crate::vision::settings::check(&cfg.vision) {
+        r.fail(path, message);
+    }
+
     let log = &cfg.log;
     if let Err(e) = tracing_subscriber::EnvFilter::builder().parse(&log.level) {
         r.fail(

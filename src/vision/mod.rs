@@ -20,6 +20,7 @@ pub mod obb;
 pub mod pipeline;
 #[cfg(feature = "realsense")]
 pub mod realsense;
+pub mod settings;
 
 pub use decode::{Anchors, DecodeConfig, Detection};
 pub use error::VisionError;

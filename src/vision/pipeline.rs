@@ -12,7 +12,9 @@ use std::time::Duration;
 
 use tokio::sync::{mpsc, watch};
 
-use super::detector::{DetectReply, DetectorConfig, DetectorWorker, LocatedDetection, Timings};
+use super::detector::{
+    resolve_model_path, DetectReply, DetectorConfig, DetectorWorker, LocatedDetection, Timings,
+};
 use super::error::VisionError;
 use super::frame::{read_frame_file, Frame, FrameError, FrameStream, ReplaySource};
 
@@ -44,63 +46,107 @@ pub struct VisionStats {
     pub source_errors: u64,
 }
 
-/// Runs until `shutdown` is true (or a replay ends and its last frame is done).
+/// Runs until `shutdown` is true (or a replay ends and its last frame is done): [`Pipeline::start`]
+/// then [`Pipeline::run`].
 pub async fn run(
     source: FrameSourceConfig,
     cfg: DetectorConfig,
     out: watch::Sender<Option<VisionOutput>>,
-    mut shutdown: watch::Receiver<bool>,
+    shutdown: watch::Receiver<bool>,
     reconnect: Duration,
 ) -> Result<VisionStats, VisionError> {
-    let (worker, mut replies) = tokio::task::spawn_blocking(move || DetectorWorker::spawn(cfg, 1))
+    Pipeline::start(cfg)
+        .await?
+        .run(source, out, shutdown, reconnect)
         .await
-        .map_err(|e| VisionError::Worker(format!("model loading task failed: {e}")))??;
-    let (frame_tx, mut frame_rx) = mpsc::channel::<Result<Frame, FrameError>>(2);
-    let reader = tokio::spawn(read_frames(source, frame_tx, shutdown.clone(), reconnect));
-    let mut stats = VisionStats::default();
-    let mut in_flight = 0u32;
-    let mut source_done = false;
-    loop {
-        if source_done && in_flight == 0 {
-            break;
-        }
-        tokio::select! {
-            _ = shutdown.changed() => {
-                if *shutdown.borrow() {
-                    break;
-                }
+}
+
+/// A loaded detector waiting for its frames. Starting is separate from running so the daemon can
+/// refuse to start on a bad model (missing file, wrong shapes) before it touches the autopilot.
+pub struct Pipeline {
+    worker: DetectorWorker,
+    replies: mpsc::Receiver<DetectReply>,
+    model: PathBuf,
+}
+
+impl Pipeline {
+    /// Loads the model on the detector's own thread (off the reactor).
+    pub async fn start(cfg: DetectorConfig) -> Result<Self, VisionError> {
+        let model = resolve_model_path(cfg.model.as_deref())?;
+        let (worker, replies) = tokio::task::spawn_blocking(move || DetectorWorker::spawn(cfg, 1))
+            .await
+            .map_err(|e| VisionError::Worker(format!("model loading task failed: {e}")))??;
+        Ok(Self {
+            worker,
+            replies,
+            model,
+        })
+    }
+
+    /// The model file that was loaded.
+    pub fn model_path(&self) -> &std::path::Path {
+        &self.model
+    }
+
+    pub async fn run(
+        self,
+        source: FrameSourceConfig,
+        out: watch::Sender<Option<VisionOutput>>,
+        mut shutdown: watch::Receiver<bool>,
+        reconnect: Duration,
+    ) -> Result<VisionStats, VisionError> {
+        let Pipeline {
+            worker,
+            mut replies,
+            ..
+        } = self;
+        let (frame_tx, mut frame_rx) = mpsc::channel::<Result<Frame, FrameError>>(2);
+        let reader = tokio::spawn(read_frames(source, frame_tx, shutdown.clone(), reconnect));
+        let mut stats = VisionStats::default();
+        let mut in_flight = 0u32;
+        let mut source_done = false;
+        loop {
+            if source_done && in_flight == 0 {
+                break;
             }
-            f = frame_rx.recv(), if !source_done => match f {
-                Some(Ok(frame)) => {
-                    stats.frames_in += 1;
-                    match worker.try_submit(frame) {
-                        Ok(()) => in_flight += 1,
-                        Err(_) => stats.frames_dropped_busy += 1,
+            tokio::select! {
+                _ = shutdown.changed() => {
+                    if *shutdown.borrow() {
+                        break;
                     }
                 }
-                Some(Err(e)) => {
-                    stats.source_errors += 1;
-                    tracing::warn!("vision: {e}");
-                }
-                None => source_done = true,
-            },
-            r = replies.recv() => match r {
-                Some(reply) => {
-                    in_flight = in_flight.saturating_sub(1);
-                    publish(reply, &mut stats, &out);
-                }
-                None => return Err(VisionError::Worker("the detector thread stopped".into())),
-            },
+                f = frame_rx.recv(), if !source_done => match f {
+                    Some(Ok(frame)) => {
+                        stats.frames_in += 1;
+                        match worker.try_submit(frame) {
+                            Ok(()) => in_flight += 1,
+                            Err(_) => stats.frames_dropped_busy += 1,
+                        }
+                    }
+                    Some(Err(e)) => {
+                        stats.source_errors += 1;
+                        tracing::warn!("vision: {e}");
+                    }
+                    None => source_done = true,
+                },
+                r = replies.recv() => match r {
+                    Some(reply) => {
+                        in_flight = in_flight.saturating_sub(1);
+                        publish(reply, &mut stats, &out);
+                    }
+                    None => return Err(VisionError::Worker("the detector thread stopped".into())),
+                },
+            }
         }
+        reader.abort();
+        drop(frame_rx);
+        // The worker ends once its queue is closed; its replies are dropped with the receiver.
+        drop(replies);
+        tokio::task::spawn_blocking(move || worker.shutdown())
+            .await
+            .ok();
+        Ok(stats)
     }
-    reader.abort();
-    drop(frame_rx);
-    // The worker ends once its queue is closed; its replies are dropped with the receiver.
-    drop(replies);
-    tokio::task::spawn_blocking(move || worker.shutdown())
-        .await
-        .ok();
-    Ok(stats)
 }
 
 fn publish(reply: DetectReply, stats: &mut VisionStats, out: &watch::Sender<Option<VisionOutput>>) {
