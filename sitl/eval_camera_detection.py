@@ -9,7 +9,7 @@ the daemon's own detector (the Rust CLI, tract) rather than a Python re-implemen
 What it does: puts the vehicle at a deterministic set of poses around the bottle by setting the
 world state (no flight): horizontal distance 0.6-3 m, a height that puts the bottle near the
 image's middle row (clamped to 0.5-2 m), any bearing around the bottle, a yaw offset of up to
-±28° (so some frames cut the bottle at the image border), bottle tilts 0/30/60° and camera pitches
+±40° (so some frames cut the bottle at the image border), bottle tilts 0/30/60° and camera pitches
 20/35° down, cycled. Each frame is rendered by the SITL camera (``World.render_rgbd``, passed
 through the AGF1 codec the FrameServer sends) and written as a PNG; the ground truth and "fully
 visible" come from aerograsp_sitl.camera_truth. Then ``aerograsp detect --json`` runs on all PNGs,
