@@ -23,6 +23,7 @@ of its area) on the truth box cut to the image: a box on a partly visible bottle
 either way.
 
     .venv/bin/python sitl/eval_camera_detection.py [--frames N] [--out DIR] [--bin PATH] [--json]
+        [--model PATH] [--threshold S] [--iou-min X] [--annotate]
 
 Exit status 0 whenever the evaluation ran (the figures are the output, not a verdict); 2 on a
 setup error (no binary, no model, no GL, the detector failed), with a message naming what.
@@ -161,10 +162,13 @@ def render_frames(todo: list[Pose], out_dir: Path) -> list[dict]:
     return [frames[p.index] for p in todo]
 
 
-def run_detector(binary: Path, model: Path, images: list[str], threshold: float) -> list[list[dict]]:
+def run_detector(binary: Path, model: Path, images: list[str], threshold: float,
+                 annotate: Path | None = None) -> list[list[dict]]:
     """``aerograsp detect --json`` on all images at once; the detections per image, in order."""
-    cmd = [str(binary), "detect", "--json", "--model", str(model), "--threshold", str(threshold),
-           *images]
+    cmd = [str(binary), "detect", "--json", "--model", str(model), "--threshold", str(threshold)]
+    if annotate is not None:
+        cmd += ["--annotate", str(annotate)]
+    cmd += images
     try:
         r = subprocess.run(cmd, cwd=REPO_DIR, capture_output=True, text=True,
                            timeout=120 + 2 * len(images))
@@ -234,7 +238,7 @@ def _percentile(xs: list[float], q: float):
 
 
 def evaluate(n_frames: int, out_dir: Path, binary: Path, model: Path, threshold: float,
-             iou_min: float) -> dict:
+             iou_min: float, annotate: bool = False) -> dict:
     if not binary.is_file() or not os.access(binary, os.X_OK):
         raise SetupError(f"detector binary {binary} not found or not executable "
                          f"(cargo build --release, or --bin PATH / $AEROGRASP_BIN)")
@@ -244,7 +248,8 @@ def evaluate(n_frames: int, out_dir: Path, binary: Path, model: Path, threshold:
     t0 = time.monotonic()
     frames = render_frames(poses(n_frames), out_dir)
     t_render = time.monotonic() - t0
-    dets = run_detector(binary, model, [f["image"] for f in frames], threshold)
+    dets = run_detector(binary, model, [f["image"] for f in frames], threshold,
+                        out_dir / "annotated" if annotate else None)
     t_detect = time.monotonic() - t0 - t_render
     per_frame = []
     for f, d in zip(frames, dets):
@@ -294,6 +299,8 @@ def main(argv=None) -> int:
     ap.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="the ONNX model")
     ap.add_argument("--threshold", type=float, default=0.5, help="detector score threshold")
     ap.add_argument("--iou-min", type=float, default=0.5, help="IoU for a detection to count")
+    ap.add_argument("--annotate", action="store_true",
+                    help="also write the detector's boxes drawn on each frame to OUT/annotated/")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     if args.frames < 1:
@@ -303,7 +310,7 @@ def main(argv=None) -> int:
     out = args.out or Path(tempfile.mkdtemp(prefix="aerograsp_cam_eval_"))
     try:
         s = evaluate(args.frames, out.resolve(), args.bin.resolve(), args.model.resolve(),
-                     args.threshold, args.iou_min)
+                     args.threshold, args.iou_min, args.annotate)
     except SetupError as exc:
         print(f"eval_camera_detection: {exc}", file=sys.stderr)
         return 2
