@@ -46,10 +46,11 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 - Matching: SqueezeDet's one best unclaimed anchor per GT by exact polygon IoU (candidates pre-ranked by the
   paper's IoU*, wrapped, top 160 computed exactly), nearest-anchor fallback; plus (ours) anchors with IoU >= 0.5
   (at most 6 per GT) as positives.
-- Schedule: SGD momentum 0.9, weight decay 1e-4, lr 0.01 with a linear warm-up (300 steps for the first 25, 100 after) (x0.5 every 10k),
-  per-tensor gradient clip 1.0, batch 20. 3 of 4 steps use 160x288 crops aligned to the stride (boxes whole
+- Schedule: SGD momentum 0.9, weight decay 1e-4, linear warm-up over the first 300 steps, per-tensor gradient
+  clip 1.0, batch 20; base lr by segment (from the run's log: each start/resume and its arguments):
+  {lr_segments} (train.py also halves it every 10k steps). 3 of 4 steps use 160x288 crops aligned to the stride (boxes whole
   inside), every 4th a full 240x424 frame; horizontal flips.
-- Steps: **{step}** ({ema} smoothed loss at the end). CPU only, one thread, on a shared 2-core machine.
+- Steps: **{step}** ({ema} smoothed loss at the end). CPU only ({threads} torch threads), at nice 19 on a shared 2-core machine.
 
 ## Data (synthetic only)
 - Rendered with MuJoCo (`training/gen_data.py`, seeds recorded per image): {n_train} training images in
@@ -88,6 +89,24 @@ is an upper bound; the goal (<= 20 ms median end-to-end on 2 cores in tract) is 
 """
 
 
+def run_segments(log_path: str, last_step: int) -> list[dict]:
+    """The run's (re)starts from its log's `# ... start|resume at step N, ... args {...}` lines."""
+    import ast
+    import re
+
+    segs = []
+    for line in open(log_path):
+        m = re.match(r"# \S+ \S+ (?:start|resume) at step (\d+), .*? args (\{.*\})\s*$", line)
+        if m:
+            a = ast.literal_eval(m.group(2))
+            segs.append(dict(step=int(m.group(1)), lr=a["lr"], threads=a.get("threads", 1)))
+    merged = []
+    for sg in segs:
+        if sg["step"] <= last_step and (not merged or (merged[-1]["lr"], merged[-1]["threads"]) != (sg["lr"], sg["threads"])):
+            merged.append(sg)
+    return merged
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--ckpt", required=True)
@@ -108,6 +127,16 @@ def main(argv=None) -> int:
     test_items = [it for f in test for it in json.load(open(f))["images"]][: ev["test_images"]]
     n_masked = sum(1 for it in test_items for v in it["angle_valid"] if not v)
 
+    segs = run_segments(os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt"), ck["step"])
+    lrs, ends = [], [sg["step"] for sg in segs[1:]] + [ck["step"]]
+    for sg, end in zip(segs, ends):
+        if not lrs or lrs[-1][0] != sg["lr"]:
+            lrs.append([sg["lr"], sg["step"], end])
+        else:
+            lrs[-1][2] = end
+    lr_segments = "; ".join(f"{lr:g} for steps {a}-{b}" for lr, a, b in lrs) or "0.01"
+    threads = "/".join(sorted({str(sg["threads"]) for sg in segs})) or "1"
+
     def lat(k):
         v = ev.get(k)
         return f"{v['median']} ({v['p99']})" if v else "not measured"
@@ -119,7 +148,7 @@ def main(argv=None) -> int:
         n_train=n_train, n_shards=len(shards), ck_images=ck.get("images"), n_masked=n_masked,
         n_test_boxes=ev["test_boxes"], n_test=ev["test_images"], ap50=ev["ap50_all_point"],
         ap25=ev["ap25_all_point"], th_med=ev["theta_err_deg_median"], th_p95=ev["theta_err_deg_p95"],
-        th_n=ev["theta_err_n"], notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
+        th_n=ev["theta_err_n"], lr_segments=lr_segments, threads=threads, notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
     )
     with open(args.out, "w") as f:
         f.write(text)
