@@ -259,6 +259,12 @@ def evaluate(n_frames: int, out_dir: Path, binary: Path, model: Path, threshold:
     hits = [r for r in visible if r["matched"]]
     theta = [r["theta_err_deg"] for r in hits if r["theta_err_deg"] is not None]
     fp = sum(r["false_positives"] for r in per_frame)
+    by_tilt: dict[str, dict] = {}
+    for r in visible:
+        t = by_tilt.setdefault(f"{r['pose']['bottle_tilt_deg']:g}",
+                               {"fully_visible_frames": 0, "detected": 0})
+        t["fully_visible_frames"] += 1
+        t["detected"] += int(r["matched"])
     summary = {
         "frames": len(per_frame),
         "fully_visible_frames": len(visible),
@@ -270,6 +276,7 @@ def evaluate(n_frames: int, out_dir: Path, binary: Path, model: Path, threshold:
         "matched_iou_median": _percentile([r["best_iou"] for r in hits], 50),
         "false_positives": fp,
         "false_positives_per_frame": fp / len(per_frame) if per_frame else None,
+        "by_tilt_deg": by_tilt,
         "iou_min": iou_min,
         "score_threshold": threshold,
         "binary": str(binary),
@@ -322,6 +329,8 @@ def main(argv=None) -> int:
         print(f"fully visible frames       {s['fully_visible_frames']}")
         print(f"detected (fully visible)   {s['detected_in_fully_visible']}"
               f"  rate {_fmt(None if rate is None else 100 * rate)} %  (IoU >= {s['iou_min']})")
+        print("  by bottle tilt           " + "  ".join(
+            f"{k}°: {v['detected']}/{v['fully_visible_frames']}" for k, v in s["by_tilt_deg"].items()))
         print(f"theta error (deg)          median {_fmt(s['theta_err_median_deg'])}  "
               f"p95 {_fmt(s['theta_err_p95_deg'])}  over {s['theta_matched_frames']} matches")
         print(f"false positives            {s['false_positives']}"

@@ -260,6 +260,10 @@ def test_eval_script_end_to_end_with_the_detector(daemon_bin, tmp_path):
     for k in ("theta_err_median_deg", "theta_err_p95_deg"):
         v = s[k]
         assert (v is None) == (s["theta_matched_frames"] == 0) and (v is None or 0 <= v <= 90)
+    tilts = s["by_tilt_deg"]
+    assert set(tilts) == {"0", "30", "60"}
+    assert sum(t["fully_visible_frames"] for t in tilts.values()) == s["fully_visible_frames"]
+    assert sum(t["detected"] for t in tilts.values()) == s["detected_in_fully_visible"]
     detail = json.loads((out / "frames.json").read_text())
     assert len(detail["frames"]) == 3
     assert sum(f["matched"] and f["truth"]["fully_visible"] for f in detail["frames"]) == \
