@@ -98,12 +98,20 @@ def main(argv=None) -> int:
     ema = None
     bar = tqdm(total=args.steps, initial=step, dynamic_ncols=True, mininterval=10, file=sys.stdout)
     t_last = time.time()
+    # The next batch is made on a worker thread while this one trains (PNG decoding and numpy release
+    # the GIL): s_data is now the wait for it. One worker, so `maker` is never used concurrently, and
+    # each batch still depends only on (seed, step), so a resumed run draws what it would have.
+    from concurrent.futures import ThreadPoolExecutor
+
+    prefetch = ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch")
+    pending = prefetch.submit(maker.make, step)
     while step < args.steps:
+        t0 = time.time()
+        batch = pending.result()
+        t_data = time.time() - t0
         if step % 50 == 0 and index.refresh():
             log.write(f"# step {step}: index now {len(index.items)} images\n")
-        t0 = time.time()
-        batch = maker.make(step)
-        t_data = time.time() - t0
+        pending = prefetch.submit(maker.make, step + 1)
         lr = lr_at(step, args.lr, args.warmup)
         for g in opt.param_groups:
             g["lr"] = lr
