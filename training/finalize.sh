@@ -12,5 +12,15 @@ cp training/runs/$RUN/last.pt training/runs/$RUN/eval/exported.pt
 nice -n 10 $PY training/export.py --ckpt training/runs/$RUN/eval/exported.pt 2>/dev/null | tail -1 > training/runs/$RUN/eval/export.json
 cat training/runs/$RUN/eval/export.json
 nice -n 10 $PY training/evaluate.py --max-images "$N" --bench --out training/runs/$RUN/eval/eval.json
+# the deployed path's latency (tract, with onnxruntime in the same run) and the SITL-frame check, when the
+# release binary exists; pause training first for figures worth quoting
+BIN=target/release/aerograsp
+EXTRA=""
+if [ -x "$BIN" ]; then
+  AEROGRASP_PYTHON=.venv/bin/python $BIN bench detect --json --iterations 100 > training/runs/$RUN/eval/tract_bench.json \
+    && EXTRA="--tract-bench training/runs/$RUN/eval/tract_bench.json"
+  .venv/bin/python sitl/eval_camera_detection.py --frames 60 --json --bin $BIN > training/runs/$RUN/eval/sitl_eval.json \
+    && EXTRA="$EXTRA --sitl-eval training/runs/$RUN/eval/sitl_eval.json"
+fi
 nice -n 10 $PY training/write_card.py --ckpt training/runs/$RUN/eval/exported.pt --eval training/runs/$RUN/eval/eval.json \
-  --export-json training/runs/$RUN/eval/export.json ${STATUS:+--status "$STATUS"} ${NOTES:+--notes "$NOTES"}
+  --export-json training/runs/$RUN/eval/export.json $EXTRA ${STATUS:+--status "$STATUS"} ${NOTES:+--notes "$NOTES"}

@@ -60,7 +60,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
   cube; 0, 1 or 2 bottles a frame (10 % none); procedural floor/wall/sky textures; random sun/fill/head
   lights and shadows; camera height 0.35-3 m, pitch down 20-90 deg, roll +-12 deg; up to 10 distractors
   (cans, boxes, sticks, leaves, stones); exposure, gamma, white balance, Gaussian and motion blur, noise, JPEG.
-- Labels: the bottle's 3D geometry projected; the box is aligned with the projected bottle axis; boxes with
+{sitl_line}- Labels: the bottle's 3D geometry projected; the box is aligned with the projected bottle axis; boxes with
   w/h < 1.2 (upright bottles seen from above) have their angle masked ({n_masked} of {n_test_boxes} test boxes).
 - Test split: {n_test} images, shard seeds 900000+ (training shards use 1000+; never shared).
 
@@ -73,10 +73,9 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 | onnxruntime latency 1 / 2 threads, median (p99) | {lat1} / {lat2} ms |
 
 {notes}
-Latency was measured with onnxruntime on the shared, loaded 2-core build machine (other jobs running), so it
-is an upper bound; the goal (<= 20 ms median end-to-end on 2 cores in tract) is measured by the Rust
-`bench detect`. The reference 3x3x567-head model measured 27 ms in tract at 2 threads unloaded.
+{latency}
 
+{sitl_eval}
 ## Limits
 - Synthetic data only: never seen a real photograph, a real D435 image, UAV-BD, motion of the drone, the
   arm/gripper in view, crushed/deformed bottles, real grass blades or clutter over a bottle, water, people;
@@ -114,6 +113,8 @@ def main(argv=None) -> int:
     ap.add_argument("--export-json", help="export.py's printed json, saved to a file")
     ap.add_argument("--status", default="early checkpoint, training in progress")
     ap.add_argument("--notes", default="", help="a paragraph on what the results mean, put under the table")
+    ap.add_argument("--tract-bench", help="`aerograsp bench detect --json` output, saved to a file")
+    ap.add_argument("--sitl-eval", help="sitl/eval_camera_detection.py --json output, saved to a file")
     ap.add_argument("--out", default=os.path.join(ROOT, "models", "MODEL_CARD.md"))
     args = ap.parse_args(argv)
     import torch
@@ -122,7 +123,18 @@ def main(argv=None) -> int:
     ev = json.load(open(args.eval))
     ex = json.load(open(args.export_json)) if args.export_json else {}
     shards = sorted(glob.glob(os.path.join(HERE, "data", "train", "shard_*", "labels.json")))
-    n_train = sum(len(json.load(open(f))["images"]) for f in shards)
+    n_train = sum(len(json.load(open(f))["images"]) for f in shards if "shard_sitl_" not in f)
+    sitl = [f for f in shards if "shard_sitl_" in f]
+    n_sitl = sum(len(json.load(open(f))["images"]) for f in sitl)
+    n_sitl_pos = sum(1 for f in sitl for it in json.load(open(f))["images"] if it["boxes"])
+    since = [ln.split()[2].rstrip(":") for ln in open(os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt"))
+             if ln.startswith("# step ") and "index now" in ln and int(ln.split()[5]) > n_train][:1]
+    sitl_line = (f"- Plus {n_sitl} images of the SITL world itself (`training/gen_sitl_data.py`, {len(sitl)} shards, "
+                 f"seeds 700000+): random poses around sitl's bottle on its cube, {n_sitl_pos} with the bottle fully "
+                 f"visible (labelled by `sitl/aerograsp_sitl/camera_truth.py`), the rest with no bottle in view; "
+                 f"partly visible frames dropped. In the run's index from step {since[-1] if since else '?'}.\n"
+                 if sitl else "")
+    shards = [f for f in shards if "shard_sitl_" not in f]
     test = sorted(glob.glob(os.path.join(HERE, "data", "test", "shard_*", "labels.json")))
     test_items = [it for f in test for it in json.load(open(f))["images"]][: ev["test_images"]]
     n_masked = sum(1 for it in test_items for v in it["angle_valid"] if not v)
@@ -137,6 +149,37 @@ def main(argv=None) -> int:
     lr_segments = "; ".join(f"{lr:g} for steps {a}-{b}" for lr, a, b in lrs) or "0.01"
     threads = "/".join(sorted({str(sg["threads"]) for sg in segs})) or "1"
 
+    latency = ("The onnxruntime latency above is Python's, measured while other jobs may run; the deployed path is "
+               "tract in Rust, measured by `aerograsp bench detect` (docs/detector-performance.md).")
+    if args.tract_bench:
+        tb = json.load(open(args.tract_bench))
+        rows = "".join(
+            f"| tract, {r['threads']} thread(s) | {r['preprocess']['median_ms']:.2f} | {r['inference']['median_ms']:.2f} "
+            f"({r['inference']['p99_ms']:.2f}) | {r['decode_nms']['median_ms']:.2f} | {r['total']['median_ms']:.2f} "
+            f"({r['total']['p99_ms']:.2f}) | "
+            + (f"{r['peer']['median_ms']:.2f} ({r['peer']['p99_ms']:.2f}) | {r['tract_over_ort']:.2f} |" if r.get("peer") else "- | - |")
+            + "\n" for r in tb["runs"])
+        latency = ("Latency of the deployed path, `aerograsp bench detect --json` (release build, "
+                   f"{tb['iterations']} iterations after {tb['warmup']} warm-up, the 2-core build VM with training paused; "
+                   "onnxruntime timed on the same file in the same run; ms, median (p99)):\n\n"
+                   "| engine | preprocess | inference | decode+NMS | total | onnxruntime inference | tract/ort |\n"
+                   "|---|---|---|---|---|---|---|\n" + rows +
+                   "\nWhere the time goes: docs/detector-performance.md.")
+    sitl_eval = ""
+    if args.sitl_eval:
+        se = json.load(open(args.sitl_eval))
+        sitl_eval = (
+            "\n## On SITL camera frames (`sitl/eval_camera_detection.py`)\n"
+            f"{se['frames']} frames of the simulator's camera from a deterministic pose grid (tilts 0/30/60 deg, "
+            f"distances 0.6-3 m; see sitl/README.md), {se['fully_visible_frames']} with the bottle fully visible; "
+            f"score >= {se['score_threshold']}, a hit at exact IoU >= {se['iou_min']}:\n\n"
+            "| metric | value |\n|---|---|\n"
+            f"| bottle detected in fully visible frames | {se['detected_in_fully_visible']} of {se['fully_visible_frames']} "
+            f"({100 * se['detection_rate']:.1f} %) |\n"
+            f"| theta error median / p95 (matched) | {se['theta_err_median_deg']:.2f} / {se['theta_err_p95_deg']:.2f} deg |\n"
+            f"| false positives per frame | {se['false_positives_per_frame']:.2f} |\n"
+        )
+
     def lat(k):
         v = ev.get(k)
         return f"{v['median']} ({v['p99']})" if v else "not measured"
@@ -145,7 +188,7 @@ def main(argv=None) -> int:
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
         min_score=ev["min_score"], dec_err=f'{ex["max_px_contract_vs_train_decode"]:.1e}' if ex else "?",
         sizes=", ".join(f"{w:g}x{h:g}" for w, h in ck["sizes_px"]), ema=round(ck.get("ema_loss") or 0, 3),
-        n_train=n_train, n_shards=len(shards), ck_images=ck.get("images"), n_masked=n_masked,
+        n_train=n_train, n_shards=len(shards), sitl_line=sitl_line, sitl_eval=sitl_eval, latency=latency, ck_images=ck.get("images"), n_masked=n_masked,
         n_test_boxes=ev["test_boxes"], n_test=ev["test_images"], ap50=ev["ap50_all_point"],
         ap25=ev["ap25_all_point"], th_med=ev["theta_err_deg_median"], th_p95=ev["theta_err_deg_p95"],
         th_n=ev["theta_err_n"], lr_segments=lr_segments, threads=threads, notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
