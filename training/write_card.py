@@ -160,7 +160,7 @@ def main(argv=None) -> int:
             + (f"{r['peer']['median_ms']:.2f} ({r['peer']['p99_ms']:.2f}) | {r['tract_over_ort']:.2f} |" if r.get("peer") else "- | - |")
             + "\n" for r in tb["runs"])
         latency = ("Latency of the deployed path, `aerograsp bench detect --json` (release build, "
-                   f"{tb['iterations']} iterations after {tb['warmup']} warm-up, the 2-core build VM with training paused; "
+                   f"{tb['iterations']} iterations after {tb['warmup']} warm-up, the shared 2-core build VM; "
                    "onnxruntime timed on the same file in the same run; ms, median (p99)):\n\n"
                    "| engine | preprocess | inference | decode+NMS | total | onnxruntime inference | tract/ort |\n"
                    "|---|---|---|---|---|---|---|\n" + rows +
