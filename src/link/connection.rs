@@ -1,25 +1,25 @@
 //! Opening the link's MAVLink connection, sending with our identity, and the one reader task.
 //!
-//! Two transports sit behind [`Transport`]:
-//! - `udpin:` / `udpout:` (PX4 SITL, and the companion computer's UDP link to PX4) use the link's
-//!   own UDP socket ([`super::udp`]): every datagram goes through the sans-IO
-//!   [`super::frame_scan::FrameScanner`], so garbage bytes, bad CRCs, unknown message ids,
-//!   truncated frames and bad signatures are all skipped *and counted* in [`LinkStats`].
-//! - `tcpin:` / `tcpout:` / `serial:` keep rust-mavlink 0.21's connection. Its frame decoder
-//!   drops bad-CRC frames, unknown ids and bad signatures before we see them, so on these
-//!   transports only CRC-valid frames whose payload fails to decode are counted (`malformed`,
-//!   `undecodable`); the other counters stay 0.
+//! Every transport of the link is its own, so that every byte that arrives goes through the
+//! sans-IO [`super::frame_scan::FrameScanner`] and garbage bytes, bad CRCs, unknown message ids,
+//! truncated frames and bad signatures are all skipped *and counted* in [`LinkStats`]:
+//! - `udpin:` / `udpout:` (PX4 SITL, and the companion computer's UDP link to PX4):
+//!   [`super::udp`], one scan per datagram;
+//! - `tcpin:` / `tcpout:` / `serial:` (the drone's `serial:/dev/ttyTHS2:921600`):
+//!   [`super::stream`], one continuous scan per connection.
 //!
-//! Both paths verify MAVLink 2 signatures with mavlink-core's `SigningData` when signing is on.
-//! The reader survives every read error and every byte of input.
+//! Framing, sequence numbers and MAVLink 2 signing (mavlink-core's `SigningData`) are shared
+//! ([`super::framer`]). The reader survives every read error and every byte of input.
 //!
-//! `udpin:` addresses are bound here with a std socket, so port 0 works and the bound address is
-//! known ([`Opened::local_addr`]) — the tests rely on that.
+//! `udpin:` and `tcpin:` addresses are bound at open, so port 0 works and the bound address is
+//! known (`Link::local_addr`) — the tests rely on that.
 //!
-//! Transport notes: `tcpin:` waits in `open` until one client connects (rust-mavlink accepts a
-//! single stream); a TCP peer that goes away is not reconnected (the reader logs the EOF and keeps
-//! polling). `udpin:` answers whoever last sent it a good frame, so nothing is sent before the
-//! autopilot's first packet — PX4 SITL speaks first on its onboard port, as it does here.
+//! Transport notes: `udpin:` answers whoever last sent it a good frame, so nothing is sent
+//! before the autopilot's first packet — PX4 SITL speaks first on its onboard port, as it does
+//! here. `tcpin:` does not wait for a client at start; it serves one client at a time and
+//! accepts the next when the current one leaves. `tcpout:` and `serial:` must connect (open) at
+//! start, and reconnect (reopen) with a backoff when the peer goes away. Until a peer is there,
+//! sends fail at once with "no peer yet".
 //!
 //! [`open`] (the crate's connection for any scheme) stays for the VIO input and the link bench.
 
@@ -29,11 +29,12 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use mavlink::dialects::common::MavMessage;
-use mavlink::error::MessageReadError;
-use mavlink::{AsyncConnectable, AsyncConnection, AsyncMavConnection, MavHeader, Message};
+use mavlink::{AsyncConnectable, AsyncConnection, MavHeader, Message};
 use tokio::sync::watch;
 
-use super::frame_scan::{FrameScanner, ScanCounts};
+use super::frame_scan::{Frame, FrameScanner, ScanCounts};
+use super::framer::Framer;
+use super::stream::StreamLink;
 use super::udp::UdpLink;
 use super::{LinkError, LinkStats};
 
@@ -53,12 +54,7 @@ pub async fn open(address: &str) -> Result<Opened, LinkError> {
         address: address.to_string(),
         source,
     };
-    let (scheme, rest) = address.split_once(':').ok_or_else(|| {
-        open_err(std::io::Error::new(
-            std::io::ErrorKind::InvalidInput,
-            format!("no scheme; expected one of {FORMS}"),
-        ))
-    })?;
+    let (scheme, rest) = address.split_once(':').ok_or_else(|| bad_scheme(address))?;
     let opened = match scheme {
         "udpin" => {
             let socket = UdpSocket::bind(rest).map_err(open_err)?;
@@ -77,20 +73,27 @@ pub async fn open(address: &str) -> Result<Opened, LinkError> {
                 local_addr: None,
             }
         }
-        other => {
-            return Err(open_err(std::io::Error::new(
-                std::io::ErrorKind::InvalidInput,
-                format!("unknown scheme '{other}'; expected one of {FORMS}"),
-            )))
-        }
+        _ => return Err(bad_scheme(address)),
     };
     Ok(opened)
 }
 
-/// The link's connection: its own UDP socket, or the crate's connection for TCP and serial.
+/// The error for an address without a scheme, or with one the link does not know.
+fn bad_scheme(address: &str) -> LinkError {
+    let why = match address.split_once(':') {
+        None => format!("no scheme; expected one of {FORMS}"),
+        Some((other, _)) => format!("unknown scheme '{other}'; expected one of {FORMS}"),
+    };
+    LinkError::Open {
+        address: address.to_string(),
+        source: std::io::Error::new(std::io::ErrorKind::InvalidInput, why),
+    }
+}
+
+/// The link's connection: its own UDP socket, or its own TCP or serial stream.
 pub(crate) enum Transport {
     Udp(UdpLink),
-    Crate(AsyncConnection<MavMessage>),
+    Stream(StreamLink),
 }
 
 fn scheme_of(address: &str) -> &str {
@@ -98,7 +101,7 @@ fn scheme_of(address: &str) -> &str {
 }
 
 /// Opens the link's connection for `address`, with signing when `signing` holds a key and a
-/// link id. Returns the transport and, for `udpin:`, the bound address.
+/// link id. Returns the transport and, for `udpin:` and `tcpin:`, the bound address.
 pub(crate) async fn open_link(
     address: &str,
     signing: Option<([u8; 32], u8)>,
@@ -124,13 +127,16 @@ pub(crate) async fn open_link(
             }
             Ok((Transport::Udp(udp), None))
         }
-        _ => {
-            let mut opened = open(address).await?;
+        ("tcpin" | "tcpout" | "serial", Some(_)) => {
+            let mut link = StreamLink::open(address).await.map_err(open_err)?;
             if let Some((key, link_id)) = signing {
-                enable_signing(&mut opened.conn, key, link_id);
+                link.enable_signing(key, link_id);
             }
-            Ok((Transport::Crate(opened.conn), opened.local_addr))
+            let local = link.local_addr();
+            Ok((Transport::Stream(link), local))
         }
+        // Anything else gets the crate's parse and its error naming the scheme.
+        _ => Err(bad_scheme(address)),
     }
 }
 
@@ -158,11 +164,6 @@ pub fn load_signing_key(path: &str) -> Result<[u8; 32], LinkError> {
     let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read: {e}")))?;
     <[u8; 32]>::try_from(bytes.as_slice())
         .map_err(|_| err(format!("holds {} bytes, must be exactly 32", bytes.len())))
-}
-
-/// Turns on MAVLink 2 signing: outgoing frames signed, unsigned incoming frames rejected.
-pub fn enable_signing(conn: &mut AsyncConnection<MavMessage>, key: [u8; 32], link_id: u8) {
-    conn.setup_signing(Some(mavlink::SigningConfig::new(key, link_id, true, false)));
 }
 
 #[derive(Debug, Default)]
@@ -203,7 +204,7 @@ impl StatsCounters {
     }
 
     /// Mirrors the scanner's cumulative counts (the reader owns the one scanner).
-    fn set_scan(&self, c: ScanCounts) {
+    pub(crate) fn set_scan(&self, c: ScanCounts) {
         self.skipped_bytes.store(c.skipped_bytes, Ordering::Relaxed);
         self.bad_crc.store(c.bad_crc, Ordering::Relaxed);
         self.unknown_id.store(c.unknown_id, Ordering::Relaxed);
@@ -243,15 +244,49 @@ impl Conn {
     pub(crate) async fn send(&self, msg: &MavMessage) -> Result<(), String> {
         let r = match &self.conn {
             Transport::Udp(u) => u.send(&self.header, msg).await.map_err(|e| e.to_string()),
-            Transport::Crate(c) => c.send(&self.header, msg).await.map_err(|e| e.to_string()),
+            Transport::Stream(s) => s.send(&self.header, msg).await.map_err(|e| e.to_string()),
         };
         match r {
-            Ok(0) => Err("no peer yet (udpin has not heard from the autopilot)".into()),
+            Ok(0) => Err(match &self.conn {
+                Transport::Udp(_) => "no peer yet (udpin has not heard from the autopilot)".into(),
+                Transport::Stream(s) => s.no_stream_reason(),
+            }),
             Ok(_) => {
                 self.stats.sent.fetch_add(1, Ordering::Relaxed);
                 Ok(())
             }
             Err(e) => Err(e),
+        }
+    }
+
+    /// Whether `frame`'s signature is acceptable; a bad one is counted and logged.
+    pub(crate) fn check_signature(&self, framer: &Framer, frame: &Frame) -> bool {
+        if framer.signature_ok(frame) {
+            return true;
+        }
+        self.stats.bad_signature.fetch_add(1, Ordering::Relaxed);
+        tracing::debug!(
+            msgid = frame.0.message_id(),
+            "link: frame with a bad or missing signature skipped"
+        );
+        false
+    }
+
+    /// Decodes an accepted frame and delivers it; an undecodable payload is counted.
+    pub(crate) async fn decode_and_deliver<D: Dispatch + ?Sized>(&self, sink: &D, frame: Frame) {
+        let raw = &frame.0;
+        let header = MavHeader {
+            system_id: raw.system_id(),
+            component_id: raw.component_id(),
+            sequence: raw.sequence(),
+        };
+        match MavMessage::parse(mavlink::MavlinkVersion::V2, raw.message_id(), raw.payload()) {
+            Ok(msg) => self.deliver(sink, header, msg).await,
+            Err(e) => {
+                self.stats.received.fetch_add(1, Ordering::Relaxed);
+                self.stats.undecodable.fetch_add(1, Ordering::Relaxed);
+                tracing::debug!("link: malformed frame skipped: {e}");
+            }
         }
     }
 
@@ -276,7 +311,7 @@ pub(crate) trait Dispatch: Send + Sync {
     fn dispatch(&self, header: MavHeader, msg: MavMessage) -> Option<MavMessage>;
 }
 
-/// Logs the first read error and then rarely: a dead TCP peer or a refused udpout repeats.
+/// Logs the first read error and then rarely: a refused udpout repeats.
 async fn on_io_error(io_errors: &mut u64, e: &(dyn std::fmt::Display + Sync)) {
     *io_errors += 1;
     if *io_errors == 1 || *io_errors % 100 == 0 {
@@ -293,7 +328,7 @@ pub(crate) async fn run_reader<D: Dispatch + ?Sized>(
 ) {
     match &conn.conn {
         Transport::Udp(udp) => read_udp(&conn, udp, &*sink, shutdown).await,
-        Transport::Crate(c) => read_crate(&conn, c, &*sink, shutdown).await,
+        Transport::Stream(s) => super::stream::run_reader(&conn, s, &*sink, shutdown).await,
     }
 }
 
@@ -331,12 +366,7 @@ async fn read_udp<D: Dispatch + ?Sized>(
         }
         let mut adopted = false;
         for frame in frames {
-            if !udp.signature_ok(&frame) {
-                conn.stats.bad_signature.fetch_add(1, Ordering::Relaxed);
-                tracing::debug!(
-                    msgid = frame.0.message_id(),
-                    "link: frame with a bad or missing signature skipped"
-                );
+            if !conn.check_signature(udp.framer(), &frame) {
                 continue;
             }
             if !adopted {
@@ -344,47 +374,7 @@ async fn read_udp<D: Dispatch + ?Sized>(
                 udp.heard_from(from);
                 adopted = true;
             }
-            let raw = &frame.0;
-            let header = MavHeader {
-                system_id: raw.system_id(),
-                component_id: raw.component_id(),
-                sequence: raw.sequence(),
-            };
-            match MavMessage::parse(mavlink::MavlinkVersion::V2, raw.message_id(), raw.payload()) {
-                Ok(msg) => conn.deliver(sink, header, msg).await,
-                Err(e) => {
-                    conn.stats.received.fetch_add(1, Ordering::Relaxed);
-                    conn.stats.undecodable.fetch_add(1, Ordering::Relaxed);
-                    tracing::debug!("link: malformed frame skipped: {e}");
-                }
-            }
-        }
-    }
-}
-
-async fn read_crate<D: Dispatch + ?Sized>(
-    conn: &Conn,
-    c: &AsyncConnection<MavMessage>,
-    sink: &D,
-    mut shutdown: watch::Receiver<bool>,
-) {
-    let mut io_errors: u64 = 0;
-    loop {
-        let r = tokio::select! {
-            r = c.try_recv() => r,
-            c = shutdown.changed() => {
-                if c.is_err() || *shutdown.borrow() { return; }
-                continue;
-            }
-        };
-        match r {
-            Ok((header, msg)) => conn.deliver(sink, header, msg).await,
-            Err(MessageReadError::Parse(e)) => {
-                conn.stats.received.fetch_add(1, Ordering::Relaxed);
-                conn.stats.undecodable.fetch_add(1, Ordering::Relaxed);
-                tracing::debug!("link: malformed frame skipped: {e}");
-            }
-            Err(MessageReadError::Io(e)) => on_io_error(&mut io_errors, &e).await,
+            conn.decode_and_deliver(sink, frame).await;
         }
     }
 }

@@ -9,10 +9,12 @@ pub mod bench;
 pub mod command;
 pub mod connection;
 pub mod frame_scan;
+mod framer;
 pub mod heartbeat;
 pub mod offboard;
 pub mod params;
 pub mod px4_mode;
+mod stream;
 pub mod telemetry;
 pub mod timesync;
 mod udp;
@@ -57,11 +59,7 @@ pub enum LinkEvent {
 }
 
 /// Counters of what the reader saw; for status and tests. Everything counted as bad was
-/// skipped; none of it is ever fatal.
-///
-/// On `udpin:` / `udpout:` every counter is live. On `tcpin:`, `tcpout:` and `serial:`
-/// rust-mavlink 0.21's own frame decoder drops bad-CRC frames, unknown ids and bad signatures
-/// before the reader sees them, so there only `undecodable` (and so `malformed`) can rise.
+/// skipped; none of it is ever fatal. Every counter is live on every transport.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct LinkStats {
     /// Frames that passed the CRC (and signature) check, decoded or not.
@@ -81,7 +79,8 @@ pub struct LinkStats {
     /// Frame starts whose message id the common dialect does not know (garbage that happens to
     /// hold a magic byte lands here too: without the id there is no CRC to check).
     pub unknown_id: u64,
-    /// Frame starts cut off by the end of their UDP datagram.
+    /// Frame starts cut off by the end of their UDP datagram, or by the end of their TCP or
+    /// serial connection.
     pub truncated: u64,
     /// Bytes outside any accepted frame (garbage, and every byte of a rejected frame).
     pub skipped_bytes: u64,
@@ -428,7 +427,7 @@ impl Link {
         self.inner.timesync_tx.subscribe()
     }
 
-    /// The bound local address when the link listens on UDP (`udpin:`), e.g. for port 0.
+    /// The bound local address when the link listens (`udpin:`, `tcpin:`), e.g. for port 0.
     pub fn local_addr(&self) -> Option<SocketAddr> {
         self.inner.local_addr
     }

@@ -10,19 +10,19 @@
 //! Each datagram is scanned on its own ([`FrameScanner::finish`] at its end): MAVLink senders put
 //! whole frames in a datagram, so a frame cut off at the end is truncated, not continued.
 //!
-//! Signing uses mavlink-core's own `SigningData` (the crate's connection uses the same), so
-//! signatures, timestamps and replay protection match the crate's path exactly. Outgoing frames
-//! are built and sent under one lock: a signed stream's timestamps must leave in order.
+//! Framing, sequence numbers and signing are [`Framer`]'s (shared with the TCP and serial
+//! transport). Outgoing frames are built and sent under one lock: a signed stream's timestamps
+//! must leave in order.
 
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Mutex;
 
 use mavlink::dialects::common::MavMessage;
-use mavlink::{MavHeader, SigningConfig, SigningData};
+use mavlink::MavHeader;
 use tokio::net::UdpSocket;
 
 use super::frame_scan::{Frame, FrameScanner};
+use super::framer::Framer;
 
 /// Largest UDP payload.
 const MAX_DATAGRAM: usize = 65_536;
@@ -32,8 +32,7 @@ pub(crate) struct UdpLink {
     /// Where replies go: fixed for udpout, the last good peer for udpin.
     peer: Mutex<Option<SocketAddr>>,
     follow_peer: bool,
-    signing: Option<SigningData>,
-    sequence: AtomicU8,
+    framer: Framer,
     send_lock: tokio::sync::Mutex<()>,
 }
 
@@ -69,8 +68,7 @@ impl UdpLink {
             socket,
             peer: Mutex::new(peer),
             follow_peer,
-            signing: None,
-            sequence: AtomicU8::new(0),
+            framer: Framer::new(),
             send_lock: tokio::sync::Mutex::new(()),
         }
     }
@@ -81,21 +79,15 @@ impl UdpLink {
 
     /// Signs what we send; unsigned incoming frames are rejected (`allow_unsigned` false).
     pub(crate) fn enable_signing(&mut self, key: [u8; 32], link_id: u8) {
-        self.signing = Some(SigningData::from_config(SigningConfig::new(
-            key, link_id, true, false,
-        )));
+        self.framer.enable_signing(key, link_id);
     }
 
     pub(crate) fn signing_enabled(&self) -> bool {
-        self.signing.is_some()
+        self.framer.signing_enabled()
     }
 
-    /// Whether a frame's signature (or its absence) is acceptable.
-    pub(crate) fn signature_ok(&self, frame: &Frame) -> bool {
-        match &self.signing {
-            Some(s) => s.verify_signature(&frame.0),
-            None => true,
-        }
+    pub(crate) fn framer(&self) -> &Framer {
+        &self.framer
     }
 
     /// Receives one datagram and returns its CRC-valid frames and its sender; what the scanner
@@ -133,13 +125,7 @@ impl UdpLink {
         let Some(dest) = *lock(&self.peer) else {
             return Ok(0);
         };
-        let header = MavHeader {
-            sequence: self.sequence.fetch_add(1, Ordering::Relaxed),
-            ..*header
-        };
-        let mut out = Vec::with_capacity(280);
-        mavlink::write_v2_msg_signed(&mut out, header, msg, self.signing.as_ref())
-            .map_err(|e| std::io::Error::other(e.to_string()))?;
+        let out = self.framer.frame(header, msg)?;
         let n = self.socket.send_to(&out, dest).await?;
         if n != out.len() {
             return Err(std::io::Error::new(
