@@ -1,7 +1,7 @@
-//! MAVLink 2 signing on the link, against an in-process rust-mavlink peer on real UDP sockets:
-//! a signed autopilot is heard, an unsigned one or one with another key is not (and its frames
-//! are counted as `bad_signature`), and a key file with loose permissions or the wrong size is
-//! refused before anything is opened.
+//! MAVLink 2 signing on the link, against an in-process rust-mavlink peer on real UDP and TCP
+//! sockets: a signed autopilot is heard, an unsigned one or one with another key is not (and its
+//! frames are counted as `bad_signature`), and a key file with loose permissions or the wrong
+//! size is refused before anything is opened.
 
 use std::io::Write;
 use std::os::unix::fs::PermissionsExt;
@@ -16,6 +16,10 @@ use mavlink::{AsyncMavConnection, MavHeader};
 use tokio::sync::watch;
 
 fn cfg(key_file: &str) -> LinkConfig {
+    cfg_at(key_file, "udpin:127.0.0.1:0")
+}
+
+fn cfg_at(key_file: &str, address: &str) -> LinkConfig {
     LinkConfig {
         heartbeat_hz: 1.0,
         link_timeout_s: 2.0,
@@ -25,7 +29,7 @@ fn cfg(key_file: &str) -> LinkConfig {
             key_file: key_file.into(),
             link_id: 3,
         },
-        ..common::link_cfg("udpin:127.0.0.1:0")
+        ..common::link_cfg(address)
     }
 }
 
@@ -47,9 +51,12 @@ fn heartbeat() -> MavMessage {
 /// Sends heartbeats (signed with `key` if given) to `port` until `stop`, and reports whether
 /// it heard a signed heartbeat back from the link.
 async fn autopilot(port: u16, key: Option<[u8; 32]>, dur: Duration) -> bool {
-    let mut conn = mavlink::connect_async::<MavMessage>(&format!("udpout:127.0.0.1:{port}"))
-        .await
-        .unwrap();
+    autopilot_at(&format!("udpout:127.0.0.1:{port}"), key, dur).await
+}
+
+/// [`autopilot`] over any of the crate's connections (`udpout:` or `tcpout:` to the link).
+async fn autopilot_at(address: &str, key: Option<[u8; 32]>, dur: Duration) -> bool {
+    let mut conn = mavlink::connect_async::<MavMessage>(address).await.unwrap();
     if let Some(k) = key {
         conn.setup_signing(Some(mavlink::SigningConfig::new(k, 1, true, false)));
     }
@@ -140,4 +147,33 @@ async fn loose_or_short_key_is_refused() {
         Err(e) => assert!(e.to_string().contains("exactly 32"), "{e}"),
         Ok(_) => panic!("a 16-byte key was accepted"),
     }
+}
+
+/// The same rules on the stream transport (`tcpin:`, one client at a time): an unsigned client
+/// is refused and counted, the next, signed, client is heard and verifies our signatures.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn signing_on_tcp_as_on_udp() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = [0x3cu8; 32];
+    let path = key_file(&dir, &key, 0o600);
+    let (_stop, rx) = watch::channel(false);
+    let link = Link::start(&cfg_at(&path, "tcpin:127.0.0.1:0"), &off(), rx)
+        .await
+        .expect("tcpin link with signing");
+    let to = format!("tcpout:{}", link.local_addr().expect("tcpin address"));
+
+    autopilot_at(&to, None, Duration::from_millis(800)).await;
+    let s = link.stats();
+    assert!(s.bad_signature > 0, "unsigned frames are counted: {s:?}");
+    assert_eq!(s.frames_received, 0, "{s:?}");
+    assert!(!link.telemetry().borrow().connected);
+
+    let heard = autopilot_at(&to, Some(key), Duration::from_millis(1500)).await;
+    link.wait_connected(Duration::from_millis(100))
+        .await
+        .expect("the signed client, served after the unsigned one left, is heard");
+    assert!(
+        heard,
+        "the link's heartbeat over TCP is signed with the key"
+    );
 }
