@@ -522,6 +522,43 @@ async fn tcpout_reconnects_after_the_autopilot_restarts() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serial_reopens_after_the_device_goes_away() {
+    // The link opens a stable name (as udev's /dev/serial/by-id/... links are) that points at
+    // whichever pty is the autopilot's end now.
+    let dir = tempfile::tempdir().unwrap();
+    let name = dir.path().join("ttyFC");
+    let mut first = Pty::open();
+    std::os::unix::fs::symlink(&first.slave_path, &name).unwrap();
+    let (link, _stop) = start(format!("serial:{}:921600", name.display())).await;
+    first.connect(&link).await;
+
+    // The autopilot reboots: its end of the line goes away, and comes back as another device.
+    drop(first);
+    let mut second = Pty::open();
+    let tmp = dir.path().join("ttyFC.new");
+    std::os::unix::fs::symlink(&second.slave_path, &tmp).unwrap();
+    std::fs::rename(&tmp, &name).unwrap();
+    let mut heard = second.listen();
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
+    let mut seen = false;
+    while !seen && tokio::time::Instant::now() < deadline {
+        // What is written before the link reopens the device is lost, as on a real line.
+        second.master.write_all(&v2(1, &position(-7.0))).unwrap();
+        seen = tokio::time::timeout(Duration::from_millis(200), async {
+            let mut t = link.telemetry();
+            let _ = t.wait_for(|t| t.p_ned_m.map(|p| p.z) == Some(-7.0)).await;
+        })
+        .await
+        .is_ok();
+    }
+    assert!(seen, "heard on the reopened device");
+    tokio::time::timeout(Duration::from_secs(3), heard.recv())
+        .await
+        .expect("our heartbeat on the reopened device")
+        .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn unreachable_stream_addresses_fail_start_naming_the_address() {
     // A port that was free a moment ago: nothing listens there.
     let port = std::net::TcpListener::bind("127.0.0.1:0")

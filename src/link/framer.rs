@@ -70,7 +70,6 @@ impl Framer {
 mod tests {
     use super::*;
     use crate::link::frame_scan::FrameScanner;
-    use mavlink::dialects::common::*;
 
     fn ours() -> MavHeader {
         MavHeader {

@@ -510,4 +510,39 @@ mod tests {
         assert_eq!(link.send(&h, &hb).await.unwrap(), 0);
         assert!(link.no_stream_reason().contains("has no client"));
     }
+
+    #[tokio::test]
+    async fn a_stuck_write_times_out_and_ends_only_its_stream() {
+        let link = StreamLink::open("tcpin:127.0.0.1:0").await.unwrap();
+        let hb = MavMessage::HEARTBEAT(crate::link::heartbeat::our_heartbeat());
+        let h = MavHeader::default();
+        let n = link.framer().frame(&h, &hb).unwrap().len();
+        // Room for two frames and a part of a third; nobody reads the other end.
+        let (w, _unread) = tokio::io::duplex(2 * n + n / 2);
+        let generation = link.install(Box::new(w)).await;
+        let broken = link.broken.subscribe();
+        for _ in 0..2 {
+            assert_eq!(link.send(&h, &hb).await.unwrap(), n);
+        }
+        let t0 = tokio::time::Instant::now();
+        let e = link.send(&h, &hb).await.unwrap_err();
+        assert_eq!(e.kind(), std::io::ErrorKind::TimedOut, "{e}");
+        assert!(e.to_string().contains("tcpin:127.0.0.1:0"), "{e}");
+        assert!(t0.elapsed() < SEND_TIMEOUT + ms(500), "{:?}", t0.elapsed());
+        assert_eq!(*broken.borrow(), generation, "the reader is told");
+        assert_eq!(link.send(&h, &hb).await.unwrap(), 0, "no stream now");
+
+        let (w, mut r) = tokio::io::duplex(4096);
+        assert_ne!(link.install(Box::new(w)).await, generation);
+        assert_eq!(link.send(&h, &hb).await.unwrap(), n);
+        let mut got = vec![0u8; n];
+        r.read_exact(&mut got).await.unwrap();
+        let mut scanner = FrameScanner::new();
+        scanner.push(&got);
+        let f = scanner
+            .next_frame()
+            .expect("a whole frame on the new stream");
+        // 0 measured n, 1 and 2 went out, 3 was cut off: numbering goes on across streams.
+        assert_eq!(f.0.sequence(), 4);
+    }
 }
