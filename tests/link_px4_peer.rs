@@ -1,5 +1,7 @@
 //! The link against a real pymavlink process playing PX4 (`tests/peers/px4_peer.py`), over real
-//! UDP sockets on OS-assigned ports. Each test starts its own link and its own peer.
+//! UDP sockets on OS-assigned ports; the last two tests run the same peer over TCP (pymavlink's
+//! `tcp:` client to the link's `tcpin:`) and over serial (the link and pymavlink each open one
+//! end of a null-modem cable made of two ptys). Each test starts its own link and its own peer.
 //!
 //! The peer needs Python with pymavlink: `$AEROGRASP_PYTHON`, else `<repo>/.venv/bin/python`.
 //! With neither, each test prints why and passes without running (nothing to test against).
@@ -40,6 +42,11 @@ impl Drop for Peer {
 
 impl Peer {
     async fn start(link_port: u16, extra: &[&str]) -> Option<Peer> {
+        Peer::start_at(&format!("127.0.0.1:{link_port}"), extra).await
+    }
+
+    /// The peer sending to `target` (HOST:PORT, or a device with `--transport serial`).
+    async fn start_at(target: &str, extra: &[&str]) -> Option<Peer> {
         let Some(py) = python() else {
             eprintln!("SKIP: no python with pymavlink (set AEROGRASP_PYTHON or create .venv)");
             return None;
@@ -48,7 +55,7 @@ impl Peer {
         let mut child = Command::new(py)
             .arg(script)
             .arg("--target")
-            .arg(format!("127.0.0.1:{link_port}"))
+            .arg(target)
             .arg("--duration")
             .arg("45")
             .args(extra)
@@ -609,4 +616,159 @@ async fn slow_vio_rate_measured_and_stale_detected() {
         .clone();
     assert!(s.last_age_s.unwrap() > 0.5);
     drop(shutdown);
+}
+
+/// Two raw ptys joined master to master by two copying threads: a serial cable between their
+/// slaves. The threads end when both ends of a side are closed (the master reads EIO).
+struct NullModem {
+    ends: [String; 2],
+    slave_fds: [libc::c_int; 2],
+}
+
+impl NullModem {
+    fn new() -> NullModem {
+        use std::os::fd::FromRawFd;
+        let mut masters = Vec::new();
+        let mut ends = Vec::new();
+        let mut slave_fds = Vec::new();
+        for _ in 0..2 {
+            unsafe {
+                let (mut m, mut s) = (0, 0);
+                let mut name = [0 as libc::c_char; 128];
+                let rc = libc::openpty(
+                    &mut m,
+                    &mut s,
+                    name.as_mut_ptr(),
+                    std::ptr::null(),
+                    std::ptr::null(),
+                );
+                assert_eq!(rc, 0, "openpty");
+                let mut tio: libc::termios = std::mem::zeroed();
+                libc::tcgetattr(s, &mut tio);
+                libc::cfmakeraw(&mut tio);
+                libc::tcsetattr(s, libc::TCSANOW, &tio);
+                let path = std::ffi::CStr::from_ptr(name.as_ptr());
+                ends.push(path.to_str().unwrap().to_string());
+                masters.push(std::fs::File::from_raw_fd(m));
+                slave_fds.push(s);
+            }
+        }
+        for (from, to) in [(0, 1), (1, 0)] {
+            let mut r = masters[from].try_clone().unwrap();
+            let mut w = masters[to].try_clone().unwrap();
+            std::thread::spawn(move || {
+                let _ = std::io::copy(&mut r, &mut w);
+            });
+        }
+        NullModem {
+            ends: [ends[0].clone(), ends[1].clone()],
+            slave_fds: [slave_fds[0], slave_fds[1]],
+        }
+    }
+}
+
+impl Drop for NullModem {
+    fn drop(&mut self) {
+        for fd in self.slave_fds {
+            unsafe { libc::close(fd) };
+        }
+    }
+}
+
+/// The peer over a stream transport: who the peer is, what it sent, and what the link counted.
+async fn stream_peer_rig(
+    cfg: LinkConfig,
+    peer_target: impl FnOnce(&Link) -> (String, &'static str),
+) -> Option<Rig> {
+    let (shutdown, rx) = watch::channel(false);
+    let link = Link::start(&cfg, &offboard_cfg(), rx)
+        .await
+        .expect("link starts");
+    let (target, transport) = peer_target(&link);
+    let peer = Peer::start_at(&target, &["--transport", transport, "--garbage-at", "2.0"]).await?;
+    link.wait_connected(Duration::from_secs(10))
+        .await
+        .expect("autopilot heartbeat");
+    Some(Rig {
+        link,
+        peer,
+        _shutdown: shutdown,
+    })
+}
+
+/// What every stream transport must do with the pymavlink peer: both heartbeats, telemetry,
+/// TIMESYNC answered both ways, a command acknowledged, and the peer's garbage counted.
+async fn peer_works_over_a_stream(mut r: Rig) {
+    let hb = r
+        .peer
+        .wait_for(|v| v["ev"] == "heartbeat", Duration::from_secs(5))
+        .await
+        .expect("our heartbeat reaches the peer");
+    assert_eq!(
+        (hb["sysid"].clone(), hb["compid"].clone()),
+        (1.into(), 191.into())
+    );
+    let mut t = r.link.telemetry();
+    let got = tokio::time::timeout(Duration::from_secs(5), t.wait_for(|t| t.p_ned_m.is_some()))
+        .await
+        .expect("telemetry within 5 s")
+        .expect("telemetry")
+        .p_ned_m;
+    assert_eq!(got, Some(Vector3::new(1.0, 2.0, -3.0)));
+    let reply = r
+        .peer
+        .wait_for(|v| v["ev"] == "timesync_reply", Duration::from_secs(5))
+        .await
+        .expect("our answer to the peer's TIMESYNC");
+    assert_eq!(reply["ours"], true);
+    r.link.arm(false).await.expect("arm acknowledged");
+    r.peer
+        .wait_for(|v| v["ev"] == "garbage_sent", Duration::from_secs(5))
+        .await
+        .expect("garbage sent");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let s = r.link.stats();
+    assert!(s.unknown_id >= 1, "the unknown-id start: {s:?}");
+    assert!(s.bad_crc >= 1, "the flipped CRC byte: {s:?}");
+    assert!(s.undecodable >= 1, "the out-of-range enum: {s:?}");
+    assert!(s.foreign >= 1, "sysid 42: {s:?}");
+    assert!(s.skipped_bytes >= 47, "{s:?}");
+    let mut ts = r.link.timesync();
+    tokio::time::timeout(Duration::from_secs(10), ts.wait_for(|s| s.converged))
+        .await
+        .expect("timesync converges within 10 s")
+        .expect("timesync channel");
+    assert!(r.link.telemetry().borrow().connected);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pymavlink_over_tcp() {
+    let cfg = LinkConfig {
+        address: "tcpin:127.0.0.1:0".into(),
+        ..link_cfg()
+    };
+    let Some(r) = stream_peer_rig(cfg, |link| {
+        let at = link.local_addr().expect("tcpin reports its address");
+        (at.to_string(), "tcp")
+    })
+    .await
+    else {
+        return;
+    };
+    peer_works_over_a_stream(r).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pymavlink_over_serial() {
+    let cable = NullModem::new();
+    let cfg = LinkConfig {
+        address: format!("serial:{}:921600", cable.ends[0]),
+        ..link_cfg()
+    };
+    let peer_end = cable.ends[1].clone();
+    let Some(r) = stream_peer_rig(cfg, move |_| (peer_end, "serial")).await else {
+        return;
+    };
+    peer_works_over_a_stream(r).await;
+    drop(cable);
 }

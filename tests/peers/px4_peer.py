@@ -49,7 +49,14 @@ def float_bits(f):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--target", required=True, help="daemon link address HOST:PORT")
+    ap.add_argument(
+        "--target", required=True,
+        help="daemon link address: HOST:PORT (udp, tcp) or a serial DEVICE (serial)",
+    )
+    ap.add_argument(
+        "--transport", choices=["udp", "tcp", "serial"], default="udp",
+        help="udp: send to the link's udpin; tcp: a client of its tcpin; serial: DEVICE, 921600 8N1",
+    )
     ap.add_argument("--vio-target", help="daemon VIO address HOST:PORT (send ODOMETRY there)")
     ap.add_argument("--vio-rate", type=float, default=30.0)
     ap.add_argument("--drop-first-command", action="store_true")
@@ -60,7 +67,13 @@ def main():
     ap.add_argument("--duration", type=float, default=60.0)
     a = ap.parse_args()
 
-    conn = mavutil.mavlink_connection("udpout:" + a.target, source_system=1, source_component=1)
+    if a.transport == "serial":
+        conn = mavutil.mavlink_connection(
+            a.target, baud=921600, source_system=1, source_component=1
+        )
+    else:
+        scheme = "udpout:" if a.transport == "udp" else "tcp:"
+        conn = mavutil.mavlink_connection(scheme + a.target, source_system=1, source_component=1)
     vio = None
     if a.vio_target:
         vio = mavutil.mavlink_connection(
