@@ -14,6 +14,12 @@
 //! [`FrameScanner::finish`]; only when a connection ends is its partial candidate dropped (and
 //! counted, `truncated`) with `finish`. The scanner, and so every counter, spans connections.
 //!
+//! A TCP stream that has been silent for [`TCP_IDLE_LIMIT`] is ended as well: a peer that
+//! vanished without closing (power cut, cable) never sends EOF, and on `tcpin:` it would
+//! otherwise hold the one client slot forever. PX4 is never silent that long (HEARTBEAT at
+//! 1 Hz). A silent serial line is not ended: the device is still there, and errors tell when
+//! it is not.
+//!
 //! Sending while no stream is up returns `Ok(0)` (as `udpin:` does without a peer). Whole frames
 //! are built and written under one lock, so signed timestamps leave in order; a write that
 //! fails or takes longer than [`SEND_TIMEOUT`] (a peer that stopped reading) ends the
@@ -41,6 +47,8 @@ const RECONNECT_MAX: Duration = Duration::from_secs(5);
 /// After the first, one failed reconnect in this many is logged.
 const LOG_EVERY: u64 = 10;
 const READ_CHUNK: usize = 4096;
+/// A TCP stream with nothing received for this long is taken for dead.
+pub(crate) const TCP_IDLE_LIMIT: Duration = Duration::from_secs(10);
 
 type Reader = Box<dyn AsyncRead + Send + Unpin>;
 type Writer = Box<dyn AsyncWrite + Send + Unpin>;
@@ -123,6 +131,8 @@ pub(crate) struct StreamLink {
     /// The generation whose write failed.
     broken: watch::Sender<u64>,
     framer: Framer,
+    /// End a stream after this long without a byte (TCP only).
+    idle_limit: Option<Duration>,
 }
 
 fn invalid(msg: String) -> std::io::Error {
@@ -156,6 +166,10 @@ impl StreamLink {
             other => return Err(invalid(format!("'{other}' is not a stream transport"))),
         };
         let (broken, _) = watch::channel(0);
+        let idle_limit = match endpoint {
+            Endpoint::Serial { .. } => None,
+            _ => Some(TCP_IDLE_LIMIT),
+        };
         Ok(Self {
             address: address.to_string(),
             endpoint,
@@ -166,6 +180,7 @@ impl StreamLink {
             }),
             broken,
             framer: Framer::new(),
+            idle_limit,
         })
     }
 
@@ -371,7 +386,7 @@ pub(crate) async fn run_reader<D: Dispatch + ?Sized>(
                 let r = backoff.on_failure();
                 if r.log {
                     tracing::warn!(
-                        "link: {}: cannot reconnect ({} tries so far): {e}; next try in {:.1} s",
+                        "link: {}: {e} ({} failures in a row); next try in {:.1} s",
                         link.address,
                         r.failures,
                         r.wait.as_secs_f64()
@@ -390,9 +405,15 @@ pub(crate) async fn run_reader<D: Dispatch + ?Sized>(
         }
         had_stream = true;
         let generation = link.install(writer).await;
+        // Far enough ahead to never fire when there is no limit.
+        let idle = link.idle_limit.unwrap_or(Duration::from_secs(86_400 * 365));
+        let mut silent_until = tokio::time::Instant::now() + idle;
         let why = loop {
             let r = tokio::select! {
                 r = reader.read(&mut buf) => r,
+                _ = tokio::time::sleep_until(silent_until) => {
+                    break format!("nothing received for {} s", idle.as_secs_f64());
+                }
                 true = async { broken.wait_for(|g| *g == generation).await.is_ok() } => {
                     break "a write failed".to_string()
                 }
@@ -407,6 +428,7 @@ pub(crate) async fn run_reader<D: Dispatch + ?Sized>(
             match r {
                 Ok(0) => break "closed by the peer".to_string(),
                 Ok(n) => {
+                    silent_until = tokio::time::Instant::now() + idle;
                     scanner.push(&buf[..n]);
                     let mut frames = Vec::new();
                     while let Some(f) = scanner.next_frame() {
@@ -544,5 +566,54 @@ mod tests {
             .expect("a whole frame on the new stream");
         // 0 measured n, 1 and 2 went out, 3 was cut off: numbering goes on across streams.
         assert_eq!(f.0.sequence(), 4);
+    }
+
+    struct Sink;
+    impl Dispatch for Sink {
+        fn dispatch(&self, _: MavHeader, _: MavMessage) -> Option<MavMessage> {
+            None
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_silent_tcp_client_is_let_go_for_the_next() {
+        use crate::link::connection::{self, Transport};
+        let mut link = StreamLink::open("tcpin:127.0.0.1:0").await.unwrap();
+        link.idle_limit = Some(ms(300));
+        let at = link.local_addr().unwrap();
+        let conn = std::sync::Arc::new(Conn::new(Transport::Stream(link), (1, 191), (1, 1)));
+        let (_stop, rx) = watch::channel(false);
+        tokio::spawn(connection::run_reader(
+            conn.clone(),
+            std::sync::Arc::new(Sink),
+            rx,
+        ));
+        let mut silent = TcpStream::connect(at).await.unwrap();
+        tokio::time::sleep(ms(50)).await;
+        let mut next = TcpStream::connect(at).await.unwrap();
+        let mut hb = Vec::new();
+        let msg = MavMessage::HEARTBEAT(crate::link::heartbeat::our_heartbeat());
+        let h = MavHeader {
+            system_id: 1,
+            component_id: 1,
+            sequence: 0,
+        };
+        mavlink::write_v2_msg(&mut hb, h, &msg).unwrap();
+        next.write_all(&hb).await.unwrap();
+        let mut byte = [0u8; 1];
+        let n = tokio::time::timeout(Duration::from_secs(3), silent.read(&mut byte))
+            .await
+            .expect("the silent client is closed")
+            .unwrap_or(0);
+        assert_eq!(n, 0, "EOF for the silent client");
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(3);
+        while conn.stats.snapshot().frames_received == 0 && tokio::time::Instant::now() < deadline {
+            tokio::time::sleep(ms(20)).await;
+        }
+        assert_eq!(
+            conn.stats.snapshot().frames_received,
+            1,
+            "the next is served"
+        );
     }
 }
