@@ -405,13 +405,12 @@ pub(crate) async fn run_reader<D: Dispatch + ?Sized>(
         }
         had_stream = true;
         let generation = link.install(writer).await;
-        // Far enough ahead to never fire when there is no limit.
-        let idle = link.idle_limit.unwrap_or(Duration::from_secs(86_400 * 365));
+        let idle = link.idle_limit.unwrap_or(Duration::ZERO);
         let mut silent_until = tokio::time::Instant::now() + idle;
         let why = loop {
             let r = tokio::select! {
                 r = reader.read(&mut buf) => r,
-                _ = tokio::time::sleep_until(silent_until) => {
+                _ = tokio::time::sleep_until(silent_until), if link.idle_limit.is_some() => {
                     break format!("nothing received for {} s", idle.as_secs_f64());
                 }
                 true = async { broken.wait_for(|g| *g == generation).await.is_ok() } => {
