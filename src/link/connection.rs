@@ -48,7 +48,9 @@ pub struct Opened {
 const FORMS: &str =
     "udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT, tcpout:HOST:PORT, serial:DEVICE:BAUD";
 
-/// Opens `address` (MAVLink 2 only on receive, MAVLink 2 on send).
+/// Opens `address` with rust-mavlink's own connection (MAVLink 2 only on receive, MAVLink 2 on
+/// send): what its decoder drops is not counted, and TCP and serial peers are not reconnected.
+/// For the VIO input and the link bench; the link itself uses [`open_link`].
 pub async fn open(address: &str) -> Result<Opened, LinkError> {
     let open_err = |source: std::io::Error| LinkError::Open {
         address: address.to_string(),
@@ -135,7 +137,6 @@ pub(crate) async fn open_link(
             let local = link.local_addr();
             Ok((Transport::Stream(link), local))
         }
-        // Anything else gets the crate's parse and its error naming the scheme.
         _ => Err(bad_scheme(address)),
     }
 }
@@ -418,6 +419,17 @@ mod tests {
             panic!("opened")
         };
         assert!(e.to_string().contains("no scheme"), "{e}");
+        for bad in [
+            "udp://:14540",
+            "nothing",
+            "tcpin:127.0.0.1:99999",
+            "serial:/dev/x:fast",
+        ] {
+            let Err(e) = open_link(bad, None).await else {
+                panic!("{bad} opened")
+            };
+            assert!(e.to_string().contains(&format!("'{bad}'")), "{e}");
+        }
     }
 
     #[tokio::test]
