@@ -11,11 +11,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use aerograsp::vision::frame::{Frame, FrameHeader};
-
 #[path = "common/daemon.rs"]
 mod daemon;
+#[path = "common/stub_frames.rs"]
+mod stub_frames;
 use daemon::{config_with, Daemon, READY_DEADLINE};
+use stub_frames::{bar_frame, BAR_DEPTH_M};
 
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -23,32 +24,9 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// A 424×240 frame with a bright bar (the stub model scores bright pixels) and depth 0.9 m.
+/// The stub's bar frame, encoded as the frame server sends it.
 fn frame(seq: u64) -> Vec<u8> {
-    let (w, h) = (424usize, 240usize);
-    let mut rgb = vec![90u8; w * h * 3];
-    for y in 60..90 {
-        for x in 100..180 {
-            rgb[(y * w + x) * 3..][..3].copy_from_slice(&[230, 240, 250]);
-        }
-    }
-    Frame {
-        header: FrameHeader {
-            seq,
-            stamp_us: seq * 33_000,
-            width: w as u32,
-            height: h as u32,
-            fx: 308.0,
-            fy: 308.0,
-            cx: 211.5,
-            cy: 119.5,
-            depth_scale: 0.001,
-        },
-        rgb,
-        depth: vec![900; w * h],
-    }
-    .encode()
-    .expect("test frame encodes")
+    bar_frame(seq).encode().expect("test frame encodes")
 }
 
 /// Serves frames at ~20 Hz to each client until `stop`; returns the port.
@@ -123,7 +101,7 @@ fn frames_from_the_stream_come_out_as_detections_in_status() {
     // A box inside the image is localized from the 0.9 m depth.
     let located: Vec<_> = dets.iter().filter(|d| !d["p_cam_m"].is_null()).collect();
     assert!(!located.is_empty(), "{last}");
-    assert!((located[0]["p_cam_m"][2].as_f64().unwrap() - 0.9).abs() < 1e-6);
+    assert!((located[0]["p_cam_m"][2].as_f64().unwrap() - BAR_DEPTH_M).abs() < 1e-6);
     assert!(last["total_ms"].as_f64().unwrap() > 0.0);
     stop.store(true, Ordering::Relaxed);
 }

@@ -5,10 +5,13 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use aerograsp::vision::detector::DetectorConfig;
-use aerograsp::vision::frame::{Frame, FrameHeader};
 use aerograsp::vision::pipeline::{run, FrameSourceConfig, VisionOutput};
 use tokio::io::AsyncWriteExt;
 use tokio::sync::watch;
+
+#[path = "common/stub_frames.rs"]
+mod stub_frames;
+use stub_frames::bar_frame as frame;
 
 fn stub() -> DetectorConfig {
     let model =
@@ -16,31 +19,6 @@ fn stub() -> DetectorConfig {
     DetectorConfig {
         model: Some(model),
         ..DetectorConfig::default()
-    }
-}
-
-fn frame(seq: u64) -> Frame {
-    let (w, h) = (424usize, 240usize);
-    let mut rgb = vec![90u8; w * h * 3];
-    for y in 60..90 {
-        for x in 100..180 {
-            rgb[(y * w + x) * 3..][..3].copy_from_slice(&[230, 240, 250]);
-        }
-    }
-    Frame {
-        header: FrameHeader {
-            seq,
-            stamp_us: seq * 33_000,
-            width: w as u32,
-            height: h as u32,
-            fx: 308.0,
-            fy: 308.0,
-            cx: 211.5,
-            cy: 119.5,
-            depth_scale: 0.001,
-        },
-        rgb,
-        depth: vec![900; w * h],
     }
 }
 
@@ -100,7 +78,7 @@ async fn tcp_frames_become_located_detections_and_reconnects_after_a_cut() {
             let t = d
                 .target
                 .expect("depth everywhere: every box inside the image is located");
-            assert!((t.p_cam_m[2] - 0.9).abs() < 1e-9);
+            assert!((t.p_cam_m[2] - stub_frames::BAR_DEPTH_M).abs() < 1e-9);
         }
     }
     let o = wait_for(&mut out_rx, 10).await;

@@ -27,8 +27,6 @@ pixel (row i, col j) covering [j, j+1] x [i, i+1] — the training labels' and t
 from __future__ import annotations
 
 import math
-import os
-import threading
 from dataclasses import dataclass
 from typing import Optional
 
@@ -37,6 +35,8 @@ import numpy as np
 import shapely
 from shapely.geometry import MultiPoint, Polygon
 from shapely.ops import unary_union
+
+from .world import OffscreenCamera
 
 ANGLE_MIN_ASPECT = 1.2
 MARGIN_PX = 2.0
@@ -228,47 +228,19 @@ def bottle_box(world, geom_ids: Optional[np.ndarray] = None) -> BottleBox:
     return BottleBox(cx, cy, w, h, theta, angle_valid, in_front, in_frame, visible, n_sil)
 
 
-class SegmentationRenderer:
+class SegmentationRenderer(OffscreenCamera):
     """Which geom each pixel of the D435 frame shows: MuJoCo's segmentation (ID-colour) pass from
-    the world's camera, with the scene options of world.RgbdRenderer (no sites, default geom
-    groups). Owns an offscreen GL context, usable only on the thread that created it."""
+    the world's camera, with the RGB-D renderer's scene options (world.OffscreenCamera). Usable
+    only on the thread that created it."""
 
     def __init__(self, world):
-        backend = os.environ.get("MUJOCO_GL", "egl").lower().strip() or "egl"
-        if backend == "egl":
-            from mujoco.egl import GLContext
-        elif backend == "osmesa":
-            from mujoco.osmesa import GLContext
-        else:
-            from mujoco.rendering.classic.gl_context import GLContext
-        self.model = world.model
-        self.width, self.height = world.cam_width, world.cam_height
-        self._thread = threading.get_ident()
-        self._ctx = GLContext(self.width, self.height)
-        self._ctx.make_current()
-        self._con = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._con)
-        self._scene = mujoco.MjvScene(self.model, maxgeom=500)
-        self._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        self._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        super().__init__(world, False, "camera truth: SegmentationRenderer")
         self._scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 1
         self._scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
-        self._cam = mujoco.MjvCamera()
-        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
-        self._cam.fixedcamid = self.model.camera("d435").id
-        self._opt = mujoco.MjvOption()
-        self._opt.sitegroup[:] = 0
-        self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
 
     def geom_ids(self, data: mujoco.MjData) -> np.ndarray:
         """(height, width) int32, rows top to bottom: the geom id each pixel shows, -1 for none."""
-        if threading.get_ident() != self._thread:
-            raise RuntimeError("camera truth: SegmentationRenderer used from a thread that did "
-                               "not create it")
-        self._ctx.make_current()
-        mujoco.mjv_updateScene(self.model, data, self._opt, None, self._cam,
-                               mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
-        mujoco.mjr_render(self._rect, self._scene, self._con)
+        self._draw(data)
         rgb = np.empty((self.height, self.width, 3), dtype=np.uint8)
         mujoco.mjr_readPixels(rgb, None, self._rect, self._con)
         seg = rgb.astype(np.int64)
@@ -281,13 +253,6 @@ class SegmentationRenderer:
         out = lut[np.clip(seg, 0, n)]
         out[seg > n] = -1
         return np.ascontiguousarray(out[::-1])
-
-    def close(self) -> None:
-        try:
-            self._ctx.make_current()
-            self._con.free()
-        finally:
-            self._ctx.free()
 
 
 class BottleTruth:

@@ -683,11 +683,13 @@ class World:
 _RENDERER_SEQ = itertools.count()
 
 
-class RgbdRenderer:
-    """An offscreen GL context + MuJoCo render context for the D435 camera, owned by the thread
-    that creates it. ``render(data)`` draws ``data`` and reads RGB and depth in one pass."""
+class OffscreenCamera:
+    """An offscreen GL context + MuJoCo render context looking through the world's D435 camera,
+    owned by the thread that creates it. The shared base of the RGB-D renderer here and the
+    segmentation renderer of camera_truth: one place for the backend choice and scene options
+    (no sites, default geom groups, no reflections)."""
 
-    def __init__(self, world: World):
+    def __init__(self, world: World, shadows: bool, what: str):
         # pick the backend ourselves: mujoco's own choice is frozen at its first import, which may
         # have happened before this module set MUJOCO_GL (headless machines need EGL or OSMesa)
         backend = os.environ.get("MUJOCO_GL", "egl").lower().strip() or "egl"
@@ -698,6 +700,7 @@ class RgbdRenderer:
         else:
             from mujoco.rendering.classic.gl_context import GLContext
 
+        self._what = what
         self.model = world.model
         self.width, self.height = world.cam_width, world.cam_height
         self._thread = threading.get_ident()
@@ -705,10 +708,9 @@ class RgbdRenderer:
         self._ctx.make_current()
         self._con = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._con)
-        self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self._scene = mujoco.MjvScene(self.model, maxgeom=500)
         # shadows and reflections double the cost of a frame on a software (llvmpipe) renderer
-        self._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 1 if world.camera_shadows else 0
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 1 if shadows else 0
         self._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
@@ -716,6 +718,30 @@ class RgbdRenderer:
         self._opt = mujoco.MjvOption()
         self._opt.sitegroup[:] = 0
         self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
+
+    def _draw(self, data: mujoco.MjData) -> None:
+        """Renders ``data`` into the offscreen buffer (read it with mjr_readPixels)."""
+        if threading.get_ident() != self._thread:
+            raise RuntimeError(f"{self._what} used from a thread that did not create it")
+        self._ctx.make_current()
+        mujoco.mjv_updateScene(self.model, data, self._opt, None, self._cam,
+                               mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
+        mujoco.mjr_render(self._rect, self._scene, self._con)
+
+    def close(self) -> None:
+        try:
+            self._ctx.make_current()
+            self._con.free()
+        finally:
+            self._ctx.free()
+
+
+class RgbdRenderer(OffscreenCamera):
+    """The D435's RGB and depth. ``render(data)`` draws ``data`` and reads both in one pass."""
+
+    def __init__(self, world: World):
+        super().__init__(world, world.camera_shadows, "world: RgbdRenderer")
+        self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         # D435 stereo: baseline 50 mm, ~0.08 px subpixel disparity error (RMS) at the depth
         # stream's focal length -> ~2 cm at 2 m; each renderer draws from its own seeded stream
         self._depth_noise_k = 0.08 / (world.fy_px * 0.050) if world.depth_noise else 0.0
@@ -730,12 +756,7 @@ class RgbdRenderer:
         self._d = float(np.float32(-0.5) * d_coef)
 
     def render(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
-        if threading.get_ident() != self._thread:
-            raise RuntimeError("world: RgbdRenderer used from a thread that did not create it")
-        self._ctx.make_current()
-        mujoco.mjv_updateScene(self.model, data, self._opt, None, self._cam,
-                               mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
-        mujoco.mjr_render(self._rect, self._scene, self._con)
+        self._draw(data)
         h, w = self.height, self.width
         rgb = np.empty((h, w, 3), dtype=np.uint8)
         zbuf = np.empty((h, w), dtype=np.float32)
@@ -749,9 +770,3 @@ class RgbdRenderer:
         return (np.ascontiguousarray(rgb[::-1]),
                 np.ascontiguousarray(depth_mm[::-1]).astype(np.uint16))
 
-    def close(self) -> None:
-        try:
-            self._ctx.make_current()
-            self._con.free()
-        finally:
-            self._ctx.free()
