@@ -504,7 +504,23 @@ async fn tcpout_reconnects_after_the_autopilot_restarts() {
     // The autopilot goes away entirely (connection and listener), then comes back.
     drop(ap);
     drop(listener);
-    tokio::time::sleep(Duration::from_millis(700)).await;
+    // While it is away, sends fail at once, saying why, instead of waiting for the peer.
+    let mut refused = None;
+    for _ in 0..50 {
+        let r = tokio::time::timeout(Duration::from_secs(2), link.send_message(&heartbeat()))
+            .await
+            .expect("a send while the peer is away does not block");
+        // A write that raced the peer's close may fail first with the socket's own error.
+        let e = r.err().map(|e| e.to_string()).unwrap_or_default();
+        if e.contains("no peer yet") {
+            refused = Some(e);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let refused = refused.expect("sends fail once the link has seen the peer go");
+    assert!(refused.contains("reconnecting"), "{refused}");
+    tokio::time::sleep(Duration::from_millis(300)).await;
     let listener = TcpListener::bind(at).await.expect("rebind the same port");
     let (mut ap, _) = tokio::time::timeout(Duration::from_secs(10), listener.accept())
         .await
