@@ -349,6 +349,9 @@ impl Offboard {
 
 /// The streamer task: one tick per period (missed ticks skipped, never bunched), sending the
 /// latest setpoint while streaming.
+/// After the first, one failed setpoint send in this many is logged.
+const SEND_FAILURE_LOG_EVERY: u64 = 100;
+
 pub(crate) async fn run_streamer(
     shared: Arc<OffboardShared>,
     conn: Arc<Conn>,
@@ -358,6 +361,9 @@ pub(crate) async fn run_streamer(
     let mut pid = PositionPid::from_config(&cfg);
     let mut generation = u64::MAX;
     let mut last_tick: Option<Instant> = None;
+    // Consecutive failed sends: a stream that is reconnecting fails every tick, so only the
+    // first failure of a run and one in SEND_FAILURE_LOG_EVERY are warned about.
+    let mut failures: u64 = 0;
     let mut ticker = tokio::time::interval(shared.period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     loop {
@@ -417,6 +423,10 @@ pub(crate) async fn run_streamer(
             .await
         {
             Ok(()) => {
+                if failures > 0 {
+                    tracing::info!("offboard: setpoints flow again after {failures} failed sends");
+                    failures = 0;
+                }
                 shared.sent.fetch_add(1, Ordering::Relaxed);
                 let mut s = shared.state.lock().unwrap_or_else(|p| p.into_inner());
                 let gap = s.last_sent.is_none_or(|l| now - l > shared.period * 3);
@@ -425,7 +435,12 @@ pub(crate) async fn run_streamer(
                 }
                 s.last_sent = Some(now);
             }
-            Err(e) => tracing::warn!("offboard: setpoint not sent: {e}"),
+            Err(e) => {
+                failures += 1;
+                if failures == 1 || failures % SEND_FAILURE_LOG_EVERY == 0 {
+                    tracing::warn!("offboard: setpoint not sent ({failures} in a row): {e}");
+                }
+            }
         }
     }
 }
