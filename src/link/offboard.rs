@@ -347,11 +347,11 @@ impl Offboard {
     }
 }
 
-/// The streamer task: one tick per period (missed ticks skipped, never bunched), sending the
-/// latest setpoint while streaming.
 /// After the first, one failed setpoint send in this many is logged.
 const SEND_FAILURE_LOG_EVERY: u64 = 100;
 
+/// The streamer task: one tick per period (missed ticks skipped, never bunched), sending the
+/// latest setpoint while streaming.
 pub(crate) async fn run_streamer(
     shared: Arc<OffboardShared>,
     conn: Arc<Conn>,
