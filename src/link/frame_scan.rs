@@ -2,8 +2,9 @@
 //! everything that was thrown away on the way.
 //!
 //! rust-mavlink 0.21 finds frame boundaries inside its connection and silently drops what does not
-//! check out (bad CRC, unknown message id); the link needs those counted (`LinkStats`), so the UDP
-//! transport feeds its datagrams through this scanner instead. The rules follow the crate's own
+//! check out (bad CRC, unknown message id); the link needs those counted (`LinkStats`), so its own
+//! transports feed what they receive through this scanner instead: each UDP datagram, and each
+//! TCP or serial read as one continuing stream. The rules follow the crate's own
 //! decoder so the two paths accept the same frames:
 //! - a candidate starts at a magic byte (0xFD MAVLink 2, 0xFE MAVLink 1); every other byte is
 //!   skipped;
@@ -16,8 +17,9 @@
 //! - CRC-valid MAVLink 1 frames are consumed and counted but not handed on: the link speaks
 //!   MAVLink 2 only, as the crate's connection does by default.
 //!
-//! [`FrameScanner::finish`] ends the input (the end of a UDP datagram): a candidate still waiting
-//! for bytes is then truncated, counted, and the bytes after its magic byte are scanned again.
+//! [`FrameScanner::finish`] ends the input (the end of a UDP datagram, or of a TCP or serial
+//! connection): a candidate still waiting for bytes is then truncated, counted, and the bytes
+//! after its magic byte are scanned again.
 
 use mavlink::dialects::common::MavMessage;
 use mavlink::{calculate_crc, MAVLinkV2MessageRaw, Message, MAV_STX, MAV_STX_V2};
