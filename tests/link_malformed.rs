@@ -10,11 +10,12 @@ use std::net::SocketAddr;
 use std::time::Duration;
 
 mod common;
+use common::wire::{ap, bad_crc, has_magic, v2, NOISE};
 
 use aerograsp::config::{LinkConfig, OffboardConfig};
 use aerograsp::link::{Link, LinkStats};
 use mavlink::dialects::common::*;
-use mavlink::{MAVLinkV1MessageRaw, MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
+use mavlink::{MAVLinkV1MessageRaw, MavlinkVersion, Message};
 use tokio::net::UdpSocket;
 use tokio::sync::watch;
 
@@ -42,38 +43,6 @@ fn position() -> MavMessage {
     })
 }
 
-fn ap(seq: u8) -> MavHeader {
-    MavHeader {
-        system_id: 1,
-        component_id: 1,
-        sequence: seq,
-    }
-}
-
-fn v2(seq: u8, msg: &MavMessage) -> Vec<u8> {
-    let mut raw = MAVLinkV2MessageRaw::new();
-    raw.serialize_message(ap(seq), msg);
-    raw.raw_bytes().to_vec()
-}
-
-fn has_magic(bytes: &[u8]) -> bool {
-    bytes.iter().any(|&b| b == 0xFD || b == 0xFE)
-}
-
-/// A heartbeat with its last CRC byte flipped; no magic byte inside, so exactly its length is
-/// skipped (the sequence number is picked so that holds).
-fn bad_crc_heartbeat() -> Vec<u8> {
-    (0..=255u8)
-        .map(|seq| {
-            let mut f = v2(seq, &heartbeat());
-            let last = f.len() - 1;
-            f[last] ^= 0x5A;
-            f
-        })
-        .find(|f| !has_magic(&f[1..]))
-        .expect("some sequence number gives a magic-free frame")
-}
-
 /// A CRC-valid heartbeat whose MAV_TYPE (payload byte 4) is out of range.
 fn undecodable_heartbeat() -> Vec<u8> {
     let mut f = v2(9, &heartbeat());
@@ -83,9 +52,6 @@ fn undecodable_heartbeat() -> Vec<u8> {
     f[crc_at..].copy_from_slice(&crc.to_le_bytes());
     f
 }
-
-/// Printable noise: no magic byte.
-const NOISE: &[u8] = b"$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47\r\n";
 
 /// Reads datagrams on `sock` until one holds a HEARTBEAT from the link (compid 191).
 async fn link_heartbeat(sock: &UdpSocket, within: Duration) -> bool {
@@ -136,7 +102,7 @@ async fn udpin_skips_and_counts_every_kind_of_bad_input() {
     assert_eq!(clean.malformed, 0, "{clean:?}");
     assert_eq!(clean.skipped_bytes, 0, "{clean:?}");
 
-    let bad_crc = bad_crc_heartbeat();
+    let bad_crc = bad_crc(&heartbeat());
     let truncated = v2(2, &heartbeat())[..12].to_vec();
     assert!(!has_magic(&truncated[1..]));
     // A frame start whose 3-byte message id (0x030201) is not in the common dialect.
@@ -204,7 +170,7 @@ async fn udpin_does_not_follow_a_sender_of_garbage() {
     autopilot.send_to(&v2(0, &heartbeat()), to).await.unwrap();
     link.wait_connected(Duration::from_secs(5)).await.unwrap();
     stranger.send_to(NOISE, to).await.unwrap();
-    stranger.send_to(&bad_crc_heartbeat(), to).await.unwrap();
+    stranger.send_to(&bad_crc(&heartbeat()), to).await.unwrap();
     stats_until(&link, |s| s.bad_crc == 1).await;
     assert!(
         link_heartbeat(&autopilot, Duration::from_secs(2)).await,
@@ -231,7 +197,7 @@ async fn udpout_counts_too() {
         .expect("udpout sends its heartbeat unasked")
         .unwrap();
     let mut d = NOISE.to_vec();
-    d.extend_from_slice(&bad_crc_heartbeat());
+    d.extend_from_slice(&bad_crc(&heartbeat()));
     d.extend_from_slice(&v2(3, &heartbeat()));
     autopilot.send_to(&d, from).await.unwrap();
     link.wait_connected(Duration::from_secs(3))
@@ -241,7 +207,7 @@ async fn udpout_counts_too() {
     assert_eq!(s.bad_crc, 1, "{s:?}");
     assert_eq!(
         s.skipped_bytes,
-        (NOISE.len() + bad_crc_heartbeat().len()) as u64
+        (NOISE.len() + bad_crc(&heartbeat()).len()) as u64
     );
 }
 

@@ -627,31 +627,14 @@ struct NullModem {
 
 impl NullModem {
     fn new() -> NullModem {
-        use std::os::fd::FromRawFd;
         let mut masters = Vec::new();
         let mut ends = Vec::new();
         let mut slave_fds = Vec::new();
         for _ in 0..2 {
-            unsafe {
-                let (mut m, mut s) = (0, 0);
-                let mut name = [0 as libc::c_char; 128];
-                let rc = libc::openpty(
-                    &mut m,
-                    &mut s,
-                    name.as_mut_ptr(),
-                    std::ptr::null(),
-                    std::ptr::null(),
-                );
-                assert_eq!(rc, 0, "openpty");
-                let mut tio: libc::termios = std::mem::zeroed();
-                libc::tcgetattr(s, &mut tio);
-                libc::cfmakeraw(&mut tio);
-                libc::tcsetattr(s, libc::TCSANOW, &tio);
-                let path = std::ffi::CStr::from_ptr(name.as_ptr());
-                ends.push(path.to_str().unwrap().to_string());
-                masters.push(std::fs::File::from_raw_fd(m));
-                slave_fds.push(s);
-            }
+            let (master, slave_fd, path) = common::pty::open_raw();
+            ends.push(path);
+            masters.push(master);
+            slave_fds.push(slave_fd);
         }
         for (from, to) in [(0, 1), (1, 0)] {
             let mut r = masters[from].try_clone().unwrap();

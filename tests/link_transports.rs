@@ -15,15 +15,15 @@
 //! rust-mavlink's own decoder, so neither side of a check is the link's scanner.
 
 use std::io::Write;
-use std::os::fd::FromRawFd;
 use std::time::Duration;
 
 mod common;
+use common::wire::{bad_crc, unknown_id_frame, v2, NOISE};
 
 use aerograsp::config::{LinkConfig, OffboardConfig};
 use aerograsp::link::{Link, LinkError, LinkStats};
 use mavlink::dialects::common::*;
-use mavlink::{AsyncMavConnection, MAVLinkV2MessageRaw, MavHeader, MavlinkVersion};
+use mavlink::{AsyncMavConnection, MavHeader, MavlinkVersion};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::watch;
@@ -90,29 +90,7 @@ async fn tcp_both_directions() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn serial_pty_both_directions() {
-    let (mut master, master_fd, slave_fd, slave_path) = unsafe {
-        let (mut m, mut s) = (0, 0);
-        let mut name = [0 as libc::c_char; 128];
-        let rc = libc::openpty(
-            &mut m,
-            &mut s,
-            name.as_mut_ptr(),
-            std::ptr::null(),
-            std::ptr::null(),
-        );
-        assert_eq!(rc, 0, "openpty");
-        // Raw from the start, so nothing we write is echoed or line-edited.
-        let mut tio: libc::termios = std::mem::zeroed();
-        libc::tcgetattr(s, &mut tio);
-        libc::cfmakeraw(&mut tio);
-        libc::tcsetattr(s, libc::TCSANOW, &tio);
-        let path = std::ffi::CStr::from_ptr(name.as_ptr())
-            .to_str()
-            .unwrap()
-            .to_string();
-        (std::fs::File::from_raw_fd(m), m, s, path)
-    };
-    let _ = master_fd;
+    let (mut master, slave_fd, slave_path) = common::pty::open_raw();
     let (_stop, rx) = watch::channel(false);
     let link = Link::start(&cfg(format!("serial:{slave_path}:921600")), &off(), rx)
         .await
@@ -164,51 +142,10 @@ fn position(z: f32) -> MavMessage {
     })
 }
 
-fn v2(seq: u8, msg: &MavMessage) -> Vec<u8> {
-    let mut raw = MAVLinkV2MessageRaw::new();
-    raw.serialize_message(
-        MavHeader {
-            sequence: seq,
-            ..AP
-        },
-        msg,
-    );
-    raw.raw_bytes().to_vec()
-}
-
-fn has_magic(bytes: &[u8]) -> bool {
-    bytes.iter().any(|&b| b == 0xFD || b == 0xFE)
-}
-
-/// A heartbeat with its last CRC byte flipped and no magic byte inside, so exactly its length
-/// is skipped (the sequence number is picked so that holds).
-fn bad_crc_heartbeat() -> Vec<u8> {
-    (0..=255u8)
-        .map(|seq| {
-            let mut f = v2(seq, &heartbeat());
-            let last = f.len() - 1;
-            f[last] ^= 0x5A;
-            f
-        })
-        .find(|f| !has_magic(&f[1..]))
-        .expect("some sequence number gives a magic-free frame")
-}
-
-/// A complete frame (9-byte payload, CRC) whose 3-byte message id 0x030201 is not in the
-/// common dialect.
-fn unknown_id_frame() -> Vec<u8> {
-    let mut f = vec![0xFD, 0x09, 0x00, 0x00, 0x07, 0x01, 0x01, 0x01, 0x02, 0x03];
-    f.extend_from_slice(&[0x55; 11]);
-    f
-}
-
-/// Printable noise: no magic byte.
-const NOISE: &[u8] = b"$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47\r\n";
-
 /// The fault sequence both stream tests send after the link is connected: garbage, a bad CRC
 /// and an unknown id between good frames. Returns the bytes and how many of them are skipped.
 fn faulty_stream() -> (Vec<u8>, u64) {
-    let bad = bad_crc_heartbeat();
+    let bad = bad_crc(&heartbeat());
     let unknown = unknown_id_frame();
     let mut bytes = Vec::new();
     for part in [
@@ -301,30 +238,11 @@ struct Pty {
 
 impl Pty {
     fn open() -> Pty {
-        unsafe {
-            let (mut m, mut s) = (0, 0);
-            let mut name = [0 as libc::c_char; 128];
-            let rc = libc::openpty(
-                &mut m,
-                &mut s,
-                name.as_mut_ptr(),
-                std::ptr::null(),
-                std::ptr::null(),
-            );
-            assert_eq!(rc, 0, "openpty");
-            let mut tio: libc::termios = std::mem::zeroed();
-            libc::tcgetattr(s, &mut tio);
-            libc::cfmakeraw(&mut tio);
-            libc::tcsetattr(s, libc::TCSANOW, &tio);
-            let slave_path = std::ffi::CStr::from_ptr(name.as_ptr())
-                .to_str()
-                .unwrap()
-                .to_string();
-            Pty {
-                master: std::fs::File::from_raw_fd(m),
-                slave_fd: s,
-                slave_path,
-            }
+        let (master, slave_fd, slave_path) = common::pty::open_raw();
+        Pty {
+            master,
+            slave_fd,
+            slave_path,
         }
     }
 

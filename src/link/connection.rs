@@ -21,7 +21,8 @@
 //! start, and reconnect (reopen) with a backoff when the peer goes away. Until a peer is there,
 //! sends fail at once with "no peer yet".
 //!
-//! [`open`] (the crate's connection for any scheme) stays for the VIO input and the link bench.
+//! The VIO input port uses the same transports ([`Conn::input`]); [`open`] (the crate's
+//! connection for any scheme) stays for the link bench's peer side.
 
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -50,7 +51,7 @@ const FORMS: &str =
 
 /// Opens `address` with rust-mavlink's own connection (MAVLink 2 only on receive, MAVLink 2 on
 /// send): what its decoder drops is not counted, and TCP and serial peers are not reconnected.
-/// For the VIO input and the link bench; the link itself uses [`open_link`].
+/// For the link bench's peer side; the link and the VIO input use [`open_link`].
 pub async fn open(address: &str) -> Result<Opened, LinkError> {
     let open_err = |source: std::io::Error| LinkError::Open {
         address: address.to_string(),
@@ -219,6 +220,8 @@ pub(crate) struct Conn {
     conn: Transport,
     header: MavHeader,
     target: (u8, u8),
+    /// An input port (VIO) takes every sender; the autopilot link only its autopilot.
+    any_sender: bool,
     pub(crate) stats: StatsCounters,
 }
 
@@ -232,7 +235,17 @@ impl Conn {
                 sequence: 0,
             },
             target,
+            any_sender: false,
             stats: StatsCounters::default(),
+        }
+    }
+
+    /// An input port: the same transports, scanning and counters, but messages from any
+    /// sender are dispatched (a VIO's ids are its own) and nothing is addressed to a target.
+    pub(crate) fn input(conn: Transport, ours: (u8, u8)) -> Self {
+        Self {
+            any_sender: true,
+            ..Self::new(conn, ours, (0, 0))
         }
     }
 
@@ -294,7 +307,9 @@ impl Conn {
     /// Counts, filters by sender and dispatches one decoded message; sends the reply, if any.
     async fn deliver<D: Dispatch + ?Sized>(&self, sink: &D, header: MavHeader, msg: MavMessage) {
         self.stats.received.fetch_add(1, Ordering::Relaxed);
-        if (header.system_id, header.component_id) != (self.target.0 as u32, self.target.1) {
+        if !self.any_sender
+            && (header.system_id, header.component_id) != (self.target.0 as u32, self.target.1)
+        {
             self.stats.foreign.fetch_add(1, Ordering::Relaxed);
             return;
         }
@@ -306,7 +321,8 @@ impl Conn {
     }
 }
 
-/// What the reader hands on: messages from the autopilot only. A returned message is sent at
+/// What the reader hands on: messages from the autopilot only (any sender on an input port,
+/// [`Conn::input`]). A returned message is sent at
 /// once from the reader (the TIMESYNC answer, which must not queue behind anything).
 pub(crate) trait Dispatch: Send + Sync {
     fn dispatch(&self, header: MavHeader, msg: MavMessage) -> Option<MavMessage>;

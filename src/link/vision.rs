@@ -4,8 +4,11 @@
 //! (estimator_type VIO) or VISION_POSITION_ESTIMATE. It also watches the VIO's rate and age
 //! (EKF2 silently stops fusing at ≤ 5 Hz) and feeds the delay estimator.
 //!
-//! [`VioConverter`] is the sans-IO core; [`spawn`] is the async shell. The forwarding happens in
-//! the receive task itself, so the VIO-in → aiding-out path is one decode, one conversion, one send.
+//! [`VioConverter`] is the sans-IO core; [`spawn`] is the async shell. The input port uses the
+//! link's own transports (`connection::Conn::input`), so its garbage, bad CRCs and unknown ids are
+//! counted too (`VioStatus::input`) and a TCP or serial VIO is reconnected. The reader stamps each
+//! ODOMETRY at arrival and hands it to the forward task through a short queue: the VIO-in →
+//! aiding-out path is one decode, one hand-over, one conversion, one send.
 
 use std::collections::VecDeque;
 use std::net::SocketAddr;
@@ -15,10 +18,11 @@ use std::time::{Duration, Instant};
 use mavlink::dialects::common::{
     MavEstimatorType, MavFrame, MavMessage, ODOMETRY_DATA, VISION_POSITION_ESTIMATE_DATA,
 };
-use mavlink::AsyncMavConnection;
+use mavlink::MavHeader;
 use nalgebra::{UnitQuaternion, Vector3};
-use tokio::sync::watch;
+use tokio::sync::{mpsc, watch};
 
+use super::connection::{open_link, run_reader, Conn, Dispatch};
 use super::{timesync, Link, LinkError};
 use crate::config::{VioConfig, VioInputFrame, VioOutput};
 use crate::estimation::{DelayEstimate, DelayEstimator, DelayEstimatorConfig};
@@ -40,6 +44,10 @@ pub struct VioStatus {
     pub delay_problem: Option<String>,
     /// Samples dropped as unusable (non-finite position or attitude).
     pub rejected: u64,
+    /// Samples dropped because the forward task was behind (the queue holds a few).
+    pub dropped_busy: u64,
+    /// What the input port's reader saw (frames, bad CRCs, garbage bytes, ...).
+    pub input: super::LinkStats,
 }
 
 pub struct VioHandle {
@@ -312,14 +320,48 @@ struct Shared {
     delay: DelayEstimator,
 }
 
-/// Opens the VIO address and starts forwarding. Returns once the socket is bound.
+/// How many received samples may wait for the forward task (at 30 Hz: 0.25 s).
+const QUEUE: usize = 8;
+
+/// The input port's reader hands each ODOMETRY on, stamped at arrival; everything else is
+/// ignored (a VIO may send its own heartbeat).
+struct VioSink {
+    tx: mpsc::Sender<(Instant, u64, ODOMETRY_DATA)>,
+    dropped_busy: std::sync::atomic::AtomicU64,
+}
+
+impl Dispatch for VioSink {
+    fn dispatch(&self, _header: MavHeader, msg: MavMessage) -> Option<MavMessage> {
+        if let MavMessage::ODOMETRY(odo) = msg {
+            // Stamped with our own clock, as PX4 expects: its mavlink receiver maps a companion
+            // stamp into its clock with its own timesync offset (`sync_stamp`) once that has
+            // converged, and uses the arrival time before. A stamp already in the autopilot's
+            // clock would be shifted twice. Arrival time, so EKF2_EV_DELAY covers
+            // capture→arrival, which is the lag the delay estimator measures.
+            let stamp_us = (timesync::mono_ns().max(0) / 1000) as u64;
+            if self.tx.try_send((Instant::now(), stamp_us, odo)).is_err() {
+                self.dropped_busy
+                    .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+        }
+        None
+    }
+}
+
+/// Opens the VIO address and starts forwarding. Returns once the port is bound (or connected).
 pub async fn spawn(
     cfg: &VioConfig,
     link: Link,
     shutdown: watch::Receiver<bool>,
 ) -> Result<VioHandle, LinkError> {
-    let opened = super::connection::open(&cfg.address).await?;
-    let conn = Arc::new(opened.conn);
+    let (transport, local_addr) = open_link(&cfg.address, None).await?;
+    // Nothing is ever sent on the input port; the identity is only what a reply would carry.
+    let conn = Arc::new(Conn::input(transport, (0, 0)));
+    let (tx, rx) = mpsc::channel(QUEUE);
+    let sink = Arc::new(VioSink {
+        tx,
+        dropped_busy: Default::default(),
+    });
     let epoch = Instant::now();
     let shared = Arc::new(Mutex::new(Shared {
         converter: VioConverter::new(cfg),
@@ -331,16 +373,12 @@ pub async fn spawn(
         delay: DelayEstimator::new(DelayEstimatorConfig::default()),
     }));
     let (status_tx, status_rx) = watch::channel(VioStatus::default());
-    tokio::spawn(receive(
-        conn,
-        link.clone(),
-        shared.clone(),
-        epoch,
-        shutdown.clone(),
-    ));
+    tokio::spawn(run_reader(conn.clone(), sink.clone(), shutdown.clone()));
+    tokio::spawn(forward(rx, link.clone(), shared.clone(), epoch));
     tokio::spawn(monitor(
         cfg.clone(),
         link,
+        Input { conn, sink },
         shared,
         status_tx,
         epoch,
@@ -349,49 +387,28 @@ pub async fn spawn(
     tracing::info!(address = %cfg.address, "vio: listening");
     Ok(VioHandle {
         status: status_rx,
-        local_addr: opened.local_addr,
+        local_addr,
     })
+}
+
+/// The input port as the monitor reads its counters.
+struct Input {
+    conn: Arc<Conn>,
+    sink: Arc<VioSink>,
 }
 
 fn lock(m: &Mutex<Shared>) -> std::sync::MutexGuard<'_, Shared> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-async fn receive(
-    conn: Arc<mavlink::AsyncConnection<MavMessage>>,
+/// Converts and forwards each received sample; ends when the reader (and its sink) is gone.
+async fn forward(
+    mut rx: mpsc::Receiver<(Instant, u64, ODOMETRY_DATA)>,
     link: Link,
     shared: Arc<Mutex<Shared>>,
     epoch: Instant,
-    mut shutdown: watch::Receiver<bool>,
 ) {
-    loop {
-        let r = tokio::select! {
-            r = conn.try_recv() => r,
-            c = shutdown.changed() => {
-                if c.is_err() || *shutdown.borrow() { return; }
-                continue;
-            }
-        };
-        let odo = match r {
-            Ok((_, MavMessage::ODOMETRY(o))) => o,
-            Ok(_) => continue,
-            Err(mavlink::error::MessageReadError::Parse(e)) => {
-                tracing::debug!("vio: malformed frame skipped: {e}");
-                continue;
-            }
-            Err(mavlink::error::MessageReadError::Io(e)) => {
-                tracing::warn!("vio: read error: {e}");
-                tokio::time::sleep(Duration::from_millis(50)).await;
-                continue;
-            }
-        };
-        let arrival = Instant::now();
-        // Stamped with our own clock, as PX4 expects: its mavlink receiver maps a companion stamp
-        // into its clock with its own timesync offset (`sync_stamp`) once that has converged, and
-        // uses the arrival time before. A stamp already in the autopilot's clock would be shifted
-        // twice. Arrival time, so EKF2_EV_DELAY covers capture→arrival, which is the lag the delay
-        // estimator measures.
-        let stamp = (timesync::mono_ns().max(0) / 1000) as u64;
+    while let Some((arrival, stamp, odo)) = rx.recv().await {
         let converted = {
             let mut s = lock(&shared);
             s.rate.push(arrival);
@@ -423,6 +440,7 @@ async fn receive(
 async fn monitor(
     cfg: VioConfig,
     link: Link,
+    input: Input,
     shared: Arc<Mutex<Shared>>,
     status_tx: watch::Sender<VioStatus>,
     epoch: Instant,
@@ -517,6 +535,11 @@ async fn monitor(
             delay,
             delay_problem: delay_problem.clone(),
             rejected,
+            dropped_busy: input
+                .sink
+                .dropped_busy
+                .load(std::sync::atomic::Ordering::Relaxed),
+            input: input.conn.stats.snapshot(),
         };
         status_tx.send_if_modified(|s| {
             let changed = *s != status;

@@ -3,6 +3,9 @@
 
 #![allow(dead_code)]
 
+pub mod pty;
+pub mod wire;
+
 use aerograsp::config::{LinkConfig, OffboardConfig, SigningConfig};
 use mavlink::dialects::common::*;
 
