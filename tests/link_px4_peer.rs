@@ -505,23 +505,30 @@ async fn params_bytewise_and_ekf2_preflight() {
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn malformed_bytes_counted_and_skipped() {
-    let Some(mut r) = rig(&["--garbage-at", "1.5"]).await else {
-        return;
-    };
+/// Waits for the peer's garbage burst (`--garbage-at`) and checks that each kind in it was
+/// skipped and counted; returns the stats after it.
+async fn garbage_counted(r: &mut Rig) -> link::LinkStats {
     r.peer
         .wait_for(|v| v["ev"] == "garbage_sent", Duration::from_secs(5))
         .await
         .expect("garbage sent");
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let before = r.link.stats();
-    assert!(before.malformed >= 3, "{before:?}");
-    assert!(before.unknown_id >= 1, "the truncated start: {before:?}");
-    assert!(before.bad_crc >= 1, "the flipped CRC byte: {before:?}");
-    assert!(before.undecodable >= 1, "the out-of-range enum: {before:?}");
-    assert!(before.skipped_bytes >= 47, "{before:?}");
-    assert!(before.foreign >= 1, "{before:?}");
+    let s = r.link.stats();
+    assert!(s.malformed >= 3, "{s:?}");
+    assert!(s.unknown_id >= 1, "the unknown-id start: {s:?}");
+    assert!(s.bad_crc >= 1, "the flipped CRC byte: {s:?}");
+    assert!(s.undecodable >= 1, "the out-of-range enum: {s:?}");
+    assert!(s.foreign >= 1, "sysid 42: {s:?}");
+    assert!(s.skipped_bytes >= 47, "{s:?}");
+    s
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_bytes_counted_and_skipped() {
+    let Some(mut r) = rig(&["--garbage-at", "1.5"]).await else {
+        return;
+    };
+    let before = garbage_counted(&mut r).await;
     // The reader survived: frames keep coming and commands still work.
     r.link
         .arm(false)
@@ -705,17 +712,7 @@ async fn peer_works_over_a_stream(mut r: Rig) {
         .expect("our answer to the peer's TIMESYNC");
     assert_eq!(reply["ours"], true);
     r.link.arm(false).await.expect("arm acknowledged");
-    r.peer
-        .wait_for(|v| v["ev"] == "garbage_sent", Duration::from_secs(5))
-        .await
-        .expect("garbage sent");
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    let s = r.link.stats();
-    assert!(s.unknown_id >= 1, "the unknown-id start: {s:?}");
-    assert!(s.bad_crc >= 1, "the flipped CRC byte: {s:?}");
-    assert!(s.undecodable >= 1, "the out-of-range enum: {s:?}");
-    assert!(s.foreign >= 1, "sysid 42: {s:?}");
-    assert!(s.skipped_bytes >= 47, "{s:?}");
+    garbage_counted(&mut r).await;
     let mut ts = r.link.timesync();
     tokio::time::timeout(Duration::from_secs(10), ts.wait_for(|s| s.converged))
         .await

@@ -395,14 +395,16 @@ async fn tcpin_serves_one_client_at_a_time_and_then_the_next() {
     let s = stats_until(&link, |s| s.truncated == 1).await;
     assert_eq!(s.truncated, 1, "{s:?}");
 
-    second.write_all(&v2(0, &position(-5.0))).await.unwrap();
+    heard_and_answered(&link, &mut second, 0, -5.0).await;
+}
+
+/// The peer on `tcp` sends a position with `z`: the link must hear it and keep sending back.
+async fn heard_and_answered(link: &Link, tcp: &mut TcpStream, seq: u8, z: f32) {
+    tcp.write_all(&v2(seq, &position(z))).await.unwrap();
+    assert!(position_seen(link, z as f64).await, "the peer is heard (z {z})");
     assert!(
-        position_seen(&link, -5.0).await,
-        "the second client is heard"
-    );
-    assert!(
-        tcp_hears_link(&mut second, Duration::from_secs(3)).await,
-        "the second client is answered"
+        tcp_hears_link(tcp, Duration::from_secs(3)).await,
+        "the peer is answered"
     );
 }
 
@@ -444,15 +446,7 @@ async fn tcpout_reconnects_after_the_autopilot_restarts() {
         .await
         .expect("the link reconnects")
         .unwrap();
-    ap.write_all(&v2(1, &position(-6.0))).await.unwrap();
-    assert!(
-        position_seen(&link, -6.0).await,
-        "heard on the new connection"
-    );
-    assert!(
-        tcp_hears_link(&mut ap, Duration::from_secs(3)).await,
-        "sends on the new connection"
-    );
+    heard_and_answered(&link, &mut ap, 1, -6.0).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
