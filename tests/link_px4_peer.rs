@@ -166,12 +166,23 @@ async fn rig(extra: &[&str]) -> Option<Rig> {
 }
 
 async fn rig_with(cfg: LinkConfig, extra: &[&str]) -> Option<Rig> {
+    rig_started(cfg, |link| {
+        let port = link.local_addr().expect("udpin reports its port").port();
+        Peer::start(port, extra)
+    })
+    .await
+}
+
+/// Starts the link, then the peer `start_peer` makes for it, and waits for the heartbeat.
+async fn rig_started<F: std::future::Future<Output = Option<Peer>>>(
+    cfg: LinkConfig,
+    start_peer: impl FnOnce(&Link) -> F,
+) -> Option<Rig> {
     let (shutdown, rx) = watch::channel(false);
     let link = Link::start(&cfg, &offboard_cfg(), rx)
         .await
         .expect("link starts");
-    let port = link.local_addr().expect("udpin reports its port").port();
-    let peer = Peer::start(port, extra).await?;
+    let peer = start_peer(&link).await?;
     link.wait_connected(Duration::from_secs(10))
         .await
         .expect("autopilot heartbeat");
@@ -670,20 +681,13 @@ async fn stream_peer_rig(
     cfg: LinkConfig,
     peer_target: impl FnOnce(&Link) -> (String, &'static str),
 ) -> Option<Rig> {
-    let (shutdown, rx) = watch::channel(false);
-    let link = Link::start(&cfg, &offboard_cfg(), rx)
-        .await
-        .expect("link starts");
-    let (target, transport) = peer_target(&link);
-    let peer = Peer::start_at(&target, &["--transport", transport, "--garbage-at", "2.0"]).await?;
-    link.wait_connected(Duration::from_secs(10))
-        .await
-        .expect("autopilot heartbeat");
-    Some(Rig {
-        link,
-        peer,
-        _shutdown: shutdown,
+    rig_started(cfg, |link| {
+        let (target, transport) = peer_target(link);
+        async move {
+            Peer::start_at(&target, &["--transport", transport, "--garbage-at", "2.0"]).await
+        }
     })
+    .await
 }
 
 /// What every stream transport must do with the pymavlink peer: both heartbeats, telemetry,

@@ -314,7 +314,16 @@ async fn tcp_skips_and_counts_garbage_bad_crc_and_unknown_ids() {
         position_seen(&link, -3.0).await,
         "a frame written byte by byte parses"
     );
-    let s = stats_until(&link, |s| {
+    faults_counted_exactly(&link, &clean, skipped).await;
+    assert!(
+        tcp_hears_link(&mut ap, Duration::from_secs(3)).await,
+        "the link still sends to the autopilot"
+    );
+}
+
+/// After [`faulty_stream`] and one good frame: exactly its faults counted, its 4 good frames in.
+async fn faults_counted_exactly(link: &Link, clean: &LinkStats, skipped: u64) {
+    let s = stats_until(link, |s| {
         s.frames_received >= clean.frames_received + 4 && s.skipped_bytes >= skipped
     })
     .await;
@@ -324,10 +333,6 @@ async fn tcp_skips_and_counts_garbage_bad_crc_and_unknown_ids() {
     assert_eq!(s.malformed, 2, "{s:?}");
     assert_eq!(s.truncated, 0, "{s:?}");
     assert_eq!(s.frames_received, clean.frames_received + 4, "{s:?}");
-    assert!(
-        tcp_hears_link(&mut ap, Duration::from_secs(3)).await,
-        "the link still sends to the autopilot"
-    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -349,15 +354,7 @@ async fn pty_skips_and_counts_garbage_bad_crc_and_unknown_ids() {
         position_seen(&link, -4.0).await,
         "a frame written byte by byte parses"
     );
-    let s = stats_until(&link, |s| {
-        s.frames_received >= clean.frames_received + 4 && s.skipped_bytes >= skipped
-    })
-    .await;
-    assert_eq!(s.bad_crc, 1, "{s:?}");
-    assert_eq!(s.unknown_id, 1, "{s:?}");
-    assert_eq!(s.skipped_bytes, skipped, "{s:?}");
-    assert_eq!(s.malformed, 2, "{s:?}");
-    assert_eq!(s.frames_received, clean.frames_received + 4, "{s:?}");
+    faults_counted_exactly(&link, &clean, skipped).await;
     tokio::time::timeout(Duration::from_secs(3), heard.recv())
         .await
         .expect("our heartbeat over the pty")
@@ -401,7 +398,10 @@ async fn tcpin_serves_one_client_at_a_time_and_then_the_next() {
 /// The peer on `tcp` sends a position with `z`: the link must hear it and keep sending back.
 async fn heard_and_answered(link: &Link, tcp: &mut TcpStream, seq: u8, z: f32) {
     tcp.write_all(&v2(seq, &position(z))).await.unwrap();
-    assert!(position_seen(link, z as f64).await, "the peer is heard (z {z})");
+    assert!(
+        position_seen(link, z as f64).await,
+        "the peer is heard (z {z})"
+    );
     assert!(
         tcp_hears_link(tcp, Duration::from_secs(3)).await,
         "the peer is answered"
