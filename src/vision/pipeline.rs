@@ -125,7 +125,12 @@ impl Pipeline {
                     }
                     Some(Err(e)) => {
                         stats.source_errors += 1;
-                        tracing::warn!("vision: {e}");
+                        // A camera that is not up yet fails once per reconnect period: say
+                        // it once, then rarely.
+                        if stats.source_errors == 1 || stats.source_errors % 60 == 0 {
+                            let n = stats.source_errors;
+                            tracing::warn!("vision: {e} ({n} source errors so far)");
+                        }
                     }
                     None => source_done = true,
                 },
