@@ -364,6 +364,28 @@ async fn pty_skips_and_counts_garbage_bad_crc_and_unknown_ids() {
 // ---- lifecycle tests ----
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stray_frame_start_does_not_hold_the_frames_behind_it() {
+    let (link, _stop) = start("tcpin:127.0.0.1:0".into()).await;
+    let to = link.local_addr().expect("tcpin reports its bound address");
+    let mut ap = TcpStream::connect(to).await.unwrap();
+    ap.write_all(&v2(0, &heartbeat())).await.unwrap();
+    link.wait_connected(Duration::from_secs(5))
+        .await
+        .expect("heartbeat over tcpin");
+    // A MAVLink 2 header promising a 255-byte payload, then one good frame, then the peer
+    // pauses: without a stall rule the good frame would wait for ~250 more bytes.
+    let mut bytes = vec![0xFD, 0xFF, 0x00, 0x00, 0x00, 0x01, 0x01, 0x21, 0x00, 0x00];
+    bytes.extend_from_slice(&v2(1, &position(-7.0)));
+    ap.write_all(&bytes).await.unwrap();
+    assert!(
+        position_seen(&link, -7.0).await,
+        "the frame behind the stray start arrives while the stream is quiet"
+    );
+    let s = link.stats();
+    assert_eq!(s.truncated, 1, "the stray start is counted: {s:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tcpin_serves_one_client_at_a_time_and_then_the_next() {
     // `start` fails the test if it blocks: no client exists yet.
     let (link, _stop) = start("tcpin:127.0.0.1:0".into()).await;

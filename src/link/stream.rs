@@ -14,6 +14,10 @@
 //! [`FrameScanner::finish`]; only when a connection ends is its partial candidate dropped (and
 //! counted, `truncated`) with `finish`. The scanner, and so every counter, spans connections.
 //!
+//! When the stream stops while a candidate is still incomplete (a stray magic byte whose length
+//! field promises more than comes), the candidate is resolved after [`STALL_FLUSH`] with
+//! `finish`, so good frames behind it are not held until enough unrelated bytes arrive.
+//!
 //! A TCP stream that has been silent for [`TCP_IDLE_LIMIT`] is ended as well: a peer that
 //! vanished without closing (power cut, cable) never sends EOF, and on `tcpin:` it would
 //! otherwise hold the one client slot forever. PX4 is never silent that long (HEARTBEAT at
@@ -38,6 +42,10 @@ use super::connection::{Conn, Dispatch};
 use super::frame_scan::{Frame, FrameScanner};
 use super::framer::Framer;
 
+/// A partial frame candidate that gets no byte for this long is resolved (`finish`): 280 bytes
+/// take 3 ms at 921600 baud and 49 ms at 57600, so a healthy sender never pauses that long
+/// inside a frame.
+const STALL_FLUSH: Duration = Duration::from_millis(150);
 /// How long a start-up `tcpout:` connect may take before it is an error.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
 /// The longest a sender waits for the stream (lock and write together).
@@ -407,9 +415,19 @@ pub(crate) async fn run_reader<D: Dispatch + ?Sized>(
         let generation = link.install(writer).await;
         let idle = link.idle_limit.unwrap_or(Duration::ZERO);
         let mut silent_until = tokio::time::Instant::now() + idle;
+        let mut stalled_at = tokio::time::Instant::now() + STALL_FLUSH;
         let why = loop {
             let r = tokio::select! {
                 r = reader.read(&mut buf) => r,
+                _ = tokio::time::sleep_until(stalled_at), if scanner.pending() > 0 => {
+                    // Bytes wait for a candidate that the stream stopped feeding: most likely a
+                    // stray magic byte with a long length field, with good frames behind it.
+                    // Resolve it now rather than when ~280 more bytes happen to arrive.
+                    let tail = scanner.finish();
+                    conn.stats.set_scan(scanner.counts());
+                    take_frames(conn, link, sink, tail).await;
+                    continue;
+                }
                 _ = tokio::time::sleep_until(silent_until), if link.idle_limit.is_some() => {
                     break format!("nothing received for {} s", idle.as_secs_f64());
                 }
@@ -428,6 +446,7 @@ pub(crate) async fn run_reader<D: Dispatch + ?Sized>(
                 Ok(0) => break "closed by the peer".to_string(),
                 Ok(n) => {
                     silent_until = tokio::time::Instant::now() + idle;
+                    stalled_at = tokio::time::Instant::now() + STALL_FLUSH;
                     scanner.push(&buf[..n]);
                     let mut frames = Vec::new();
                     while let Some(f) = scanner.next_frame() {
