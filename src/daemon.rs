@@ -519,6 +519,7 @@ struct VisionTask {
     model: PathBuf,
     source: String,
     latest: watch::Receiver<Option<VisionOutput>>,
+    stats: watch::Receiver<crate::vision::pipeline::VisionStats>,
     /// Set when the task has ended: why.
     ended: watch::Receiver<Option<String>>,
 }
@@ -533,6 +534,7 @@ fn spawn_vision(
     let (latest_tx, latest) = watch::channel(None);
     let (ended_tx, ended) = watch::channel(None);
     let model = pipeline.model_path().to_path_buf();
+    let stats = pipeline.stats();
     let reconnect = Duration::from_secs_f64(cfg.vision.reconnect_s);
     tokio::spawn(async move {
         let why = match pipeline.run(source, latest_tx, shutdown, reconnect).await {
@@ -552,6 +554,7 @@ fn spawn_vision(
         model,
         source: cfg.vision.source.clone(),
         latest,
+        stats,
         ended,
     }
 }
@@ -584,7 +587,7 @@ impl VisionTask {
             "source": self.source,
             "running": self.ended.borrow().is_none(),
             "ended": *self.ended.borrow(),
-            "stats": latest.as_ref().map(|o| o.stats),
+            "stats": *self.stats.borrow(),
             "last": last,
         })
     }

@@ -1,8 +1,9 @@
 //! Inline detection in the daemon: the real `aerograsp run` with `[vision] enabled`, frames over a
 //! real TCP socket from a frame server the test plays (AGF1, as the SITL camera serves them), the
 //! STAND-IN detector model (tests/fixtures/vision, not the trained one), and the detections read
-//! back through the control socket's `status`. Also: a bad model stops the daemon at start-up
-//! with the file named, before it touches the autopilot link.
+//! back through the control socket's `status`. Also: a camera that is down shows in `status`,
+//! and a bad model stops the daemon at start-up with the file named, before it touches the
+//! autopilot link.
 
 use std::io::Write;
 use std::net::TcpListener;
@@ -104,6 +105,27 @@ fn frames_from_the_stream_come_out_as_detections_in_status() {
     assert!((located[0]["p_cam_m"][2].as_f64().unwrap() - BAR_DEPTH_M).abs() < 1e-6);
     assert!(last["total_ms"].as_f64().unwrap() > 0.0);
     stop.store(true, Ordering::Relaxed);
+}
+
+#[test]
+fn a_camera_that_is_down_shows_in_status_as_source_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    // A port nobody listens on: bind one, note it, close it.
+    let port = TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let model = fixture("stub_detector.onnx");
+    let config = vision_config(dir.path(), &format!("tcp:127.0.0.1:{port}"), &model);
+    let daemon = Daemon::spawn_config(dir.path(), &config, &[]);
+    let status = daemon.wait_for("two failed connects", READY_DEADLINE, |s| {
+        s["vision"]["stats"]["source_errors"].as_u64().unwrap_or(0) >= 2
+    });
+    let v = &status["vision"];
+    assert_eq!(v["running"], true, "the task keeps trying: {v}");
+    assert!(v["last"].is_null(), "no frame, no detections: {v}");
+    assert_eq!(v["stats"]["frames_in"], 0, "{v}");
 }
 
 #[test]

@@ -67,6 +67,7 @@ pub struct Pipeline {
     worker: DetectorWorker,
     replies: mpsc::Receiver<DetectReply>,
     model: PathBuf,
+    stats: watch::Sender<VisionStats>,
 }
 
 impl Pipeline {
@@ -80,7 +81,14 @@ impl Pipeline {
             worker,
             replies,
             model,
+            stats: watch::channel(VisionStats::default()).0,
         })
+    }
+
+    /// The counters as they change, also before the first frame is done (a camera that is
+    /// down shows as `source_errors` here, while the output stays `None`).
+    pub fn stats(&self) -> watch::Receiver<VisionStats> {
+        self.stats.subscribe()
     }
 
     /// The model file that was loaded.
@@ -98,6 +106,7 @@ impl Pipeline {
         let Pipeline {
             worker,
             mut replies,
+            stats: stats_tx,
             ..
         } = self;
         let (frame_tx, mut frame_rx) = mpsc::channel::<Result<Frame, FrameError>>(2);
@@ -142,6 +151,7 @@ impl Pipeline {
                     None => return Err(VisionError::Worker("the detector thread stopped".into())),
                 },
             }
+            stats_tx.send_if_modified(|s| std::mem::replace(s, stats) != stats);
         }
         reader.abort();
         drop(frame_rx);
