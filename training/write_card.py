@@ -77,9 +77,13 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 
 {sitl_eval}
 ## Limits
-- Synthetic data only: never seen a real photograph, a real D435 image, UAV-BD, motion of the drone, the
-  arm/gripper in view, crushed/deformed bottles, real grass blades or clutter over a bottle, water, people;
-  its distractors (sticks, cans) are still often scored as bottles.
+- Synthetic data only: never seen a real photograph, a real D435 image, UAV-BD, motion blur from the drone,
+  the arm reaching into view (only the stowed gripper, in the SITL shards), crushed/deformed bottles, real
+  grass or clutter over a bottle, water, people; its distractors (sticks, cans) are still often scored as
+  bottles.
+- The SITL-frame figures are in-domain: the SITL shards and the evaluation grid are different draws of the
+  same simulated scene with its one bottle, so they say the pipeline works on the simulator's camera, not
+  that the detector generalizes.
 - Bottles are always fully inside the frame in training (no truncated bottles); behaviour on bottles cut by
   the image border is unknown. Bottles smaller than about 10 px are rare in the data.
 - {step} steps is far from converged (SqueezeDet trains for tens of thousands): treat detections as a smoke
