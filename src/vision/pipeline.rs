@@ -72,8 +72,10 @@ pub struct Pipeline {
 
 impl Pipeline {
     /// Loads the model on the detector's own thread (off the reactor).
-    pub async fn start(cfg: DetectorConfig) -> Result<Self, VisionError> {
+    pub async fn start(mut cfg: DetectorConfig) -> Result<Self, VisionError> {
+        // Resolved once here, and the worker loads exactly this file (no second search).
         let model = resolve_model_path(cfg.model.as_deref())?;
+        cfg.model = Some(model.clone());
         let (worker, replies) = tokio::task::spawn_blocking(move || DetectorWorker::spawn(cfg, 1))
             .await
             .map_err(|e| VisionError::Worker(format!("model loading task failed: {e}")))??;
