@@ -5,6 +5,8 @@ contract's reference decode + NMS (aerograsp_train.decode), and reports:
 - AP at IoU 0.5 (and 0.25) with exact polygon IoU, VOC all-point interpolation (not 11-point);
   a detection is a TP when IoU >= thr with a still-unmatched GT, greedy by score per image;
 - theta error (median, p95, degrees) of TPs at IoU 0.5 whose GT has a defined angle;
+- where it fails: recall at IoU 0.5 by bottle look, shape, tilt, box length and camera height, and
+  false positives per image at the operating threshold (`breakdown`);
 - optionally (--bench) onnxruntime latency, median and p99, at 1 and 2 threads.
 """
 
@@ -39,6 +41,43 @@ def voc_ap(scores, tps, n_gt: int) -> float:
     return float(np.sum((mrec[i + 1] - mrec[i]) * mpre[i + 1]))
 
 
+def _bucket(v: float, edges) -> str:
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        if lo <= v < hi:
+            return f"{lo:g}-{hi:g}"
+    return f">={edges[-1]:g}" if v >= edges[-1] else f"<{edges[0]:g}"
+
+
+def gt_attributes(box, bottle: dict | None, camera: dict | None) -> dict:
+    """The attributes a miss is counted under: the label's look/shape metadata and the box geometry."""
+    attrs = {"long_side_px": _bucket(max(box[2], box[3]), [0, 40, 80, 160, 1e9])}
+    if bottle:
+        attrs["look"] = bottle.get("look", "?")
+        attrs["kind"] = bottle.get("shape", {}).get("kind", "?")
+        attrs["tilt_deg"] = _bucket(float(bottle.get("tilt_deg", 0.0)), [0, 30, 60, 120, 150, 181])
+        attrs["on_cube"] = str(bool(bottle.get("on_cube", False))).lower()
+    if camera:
+        attrs["cam_height_m"] = _bucket(float(camera.get("height_m", 0.0)), [0, 0.75, 1.5, 3.01])
+    return attrs
+
+
+def breakdown(gt_records, fp_scores_per_image, threshold: float) -> dict:
+    """gt_records: (attrs dict, hit bool) per GT; fp_scores_per_image: list of FP score lists.
+
+    -> {"recall_by": {attr: {value: [hits, n]}}, "fp_per_image_at": threshold, "fp_per_image": x,
+        "images_with_fp": n}
+    """
+    by: dict = {}
+    for attrs, hit in gt_records:
+        for k, v in attrs.items():
+            h_n = by.setdefault(k, {}).setdefault(v, [0, 0])
+            h_n[0] += int(bool(hit))
+            h_n[1] += 1
+    fps = [sum(1 for s in scores if s >= threshold) for scores in fp_scores_per_image]
+    return dict(recall_by={k: dict(sorted(v.items())) for k, v in sorted(by.items())}, fp_per_image_at=threshold,
+                fp_per_image=round(sum(fps) / max(len(fps), 1), 3), images_with_fp=sum(1 for n in fps if n))
+
+
 def main(argv=None) -> int:
     import numpy as np
     import onnxruntime as ort
@@ -54,6 +93,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-images", type=int, default=500)
     ap.add_argument("--min-score", type=float, default=0.05)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--operating-score", type=float, default=0.5,
+                    help="the daemon's score_threshold: misses and false positives are counted there")
     ap.add_argument("--bench", action="store_true", help="also time onnxruntime at 1 and 2 threads")
     ap.add_argument("--out", help="write the JSON result here too")
     args = ap.parse_args(argv)
@@ -72,6 +113,7 @@ def main(argv=None) -> int:
     n_gt = 0
     th_err = []
     n_valid_gt = 0
+    gt_records, fp_scores = [], []
     for it in items:
         x = load_image(it["path"])[None]
         preds = sess.run(["preds"], {"image": x})[0]
@@ -80,8 +122,10 @@ def main(argv=None) -> int:
         n_gt += len(gts)
         n_valid_gt += int(it["valid"].sum())
         iou = np.array([[rotated_iou(b, g) for g in gts] for b in boxes]).reshape(len(boxes), len(gts))
+        hit_op = np.zeros(len(gts), dtype=bool)
         for thr, (sc, tp) in res.items():
             used = np.zeros(len(gts), dtype=bool)
+            fp_here = []
             for di in range(len(boxes)):
                 best, bj = -1.0, -1
                 for gj in range(len(gts)):
@@ -89,11 +133,20 @@ def main(argv=None) -> int:
                         best, bj = iou[di, gj], gj
                 sc.append(float(scores[di]))
                 tp.append(bj >= 0)
+                if bj < 0:
+                    fp_here.append(float(scores[di]))
+                elif thr == 0.5 and scores[di] >= args.operating_score:
+                    hit_op[bj] = True
                 if bj >= 0:
                     used[bj] = True
                     if thr == 0.5 and it["valid"][bj]:
                         b = canonical(*boxes[di])
                         th_err.append(float(np.degrees(angle_error(b[4], gts[bj][4]))))
+            if thr == 0.5:
+                fp_scores.append(fp_here)
+        bottles = it.get("bottles") or [None] * len(gts)
+        for gj in range(len(gts)):
+            gt_records.append((gt_attributes(gts[gj], bottles[gj], it.get("camera")), hit_op[gj]))
     out = dict(
         onnx=os.path.relpath(args.onnx, ROOT), test_images=len(items), test_boxes=n_gt,
         ap50_all_point=round(voc_ap(*res[0.5], n_gt), 4), ap25_all_point=round(voc_ap(*res[0.25], n_gt), 4),
@@ -101,6 +154,7 @@ def main(argv=None) -> int:
         theta_err_deg_p95=round(float(np.percentile(th_err, 95)), 2) if th_err else None,
         theta_err_n=len(th_err), angle_defined_gts=n_valid_gt, min_score=args.min_score,
         iou="exact polygon", nms=dict(top_n=D.TOP_N, iou=D.NMS_IOU),
+        breakdown=breakdown(gt_records, fp_scores, args.operating_score),
     )
     if args.bench:
         x = np.zeros((1, 3, 240, 424), dtype=np.float32)

@@ -1,7 +1,8 @@
 """Train Rotation-SqueezeDet on the rendered shards; resumes from training/runs/<run>/last.pt.
 
 Schedule (SqueezeDet/the paper): SGD momentum 0.9, weight decay 1e-4, lr 0.01 with a linear warm-up,
-halved every 10k steps, per-tensor gradient norm clip 1.0, batch 20. Logs to runs/<run>/log.txt;
+halved every 10k steps, per-tensor gradient norm clip 1.0, batch 20; bf16 autocast where the CPU has it;
+optionally a hard-negative confidence term (loss.py). Logs to runs/<run>/log.txt;
 new shards rendered while it runs are picked up every 50 steps.
 """
 
@@ -45,6 +46,10 @@ def main(argv=None) -> int:
     ap.add_argument("--ckpt-every", type=int, default=25)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--hard-neg", type=float, default=0.0,
+                    help="weight of the hard-negative confidence term (loss.py); 0 is SqueezeDet's loss alone")
+    ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
+                    help="bf16 autocast (fp32 master weights) where the CPU has AVX-512 BF16; auto picks it then")
     args = ap.parse_args(argv)
 
     import numpy as np
@@ -60,7 +65,9 @@ def main(argv=None) -> int:
     run_dir = os.path.join(HERE, "runs", args.run)
     os.makedirs(run_dir, exist_ok=True)
     last = os.path.join(run_dir, "last.pt")
-    model = RotationSqueezeDet()
+    model = RotationSqueezeDet().to(memory_format=torch.channels_last)
+    bf16 = args.precision == "bf16" or (args.precision == "auto" and torch.backends.mkldnn.is_available()
+                                        and torch.ops.mkldnn._is_mkldnn_bf16_supported())
     opt = torch.optim.SGD(model.parameters(), lr=args.lr, momentum=0.9, weight_decay=1e-4)
     step = 0
     if os.path.exists(last):
@@ -83,7 +90,7 @@ def main(argv=None) -> int:
     maker = BatchMaker(index, sizes, args.batch, args.seed, args.full_every)
     log = open(os.path.join(run_dir, "log.txt"), "a")
     log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {'resume' if resumed else 'start'} at step {step}, "
-              f"{len(index.items)} images, args {vars(args)}\n")
+              f"{len(index.items)} images, {'bf16' if bf16 else 'fp32'}, args {vars(args)}\n")
     log.flush()
     import signal
 
@@ -115,8 +122,13 @@ def main(argv=None) -> int:
         lr = lr_at(step, args.lr, args.warmup)
         for g in opt.param_groups:
             g["lr"] = lr
-        preds = model(torch.from_numpy(batch["image"]))
-        loss, parts = squeezedet_loss(preds, batch)
+        # channels_last + bf16 autocast: 0.67 -> 0.23 s for forward+backward of a crop batch on this
+        # 2-core AVX-512 BF16 machine (oneDNN); weights, BN statistics and the loss stay fp32.
+        image = torch.from_numpy(batch["image"]).contiguous(memory_format=torch.channels_last)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            preds = model(image)
+        preds = preds.float().contiguous()
+        loss, parts = squeezedet_loss(preds, batch, hard_neg=args.hard_neg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         for p in model.parameters():

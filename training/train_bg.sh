@@ -1,10 +1,14 @@
 #!/bin/sh
-# Start (or resume) the background training run r1 at the lowest priority.
+# Start (or resume) a background training run (RUN, default r1) at the lowest priority.
+# HARD_NEG (default 0) weights the hard-negative confidence term (aerograsp_train/loss.py).
 # THREADS (default 1) sets torch's intra-op threads; nice 19 lets builds and tests go first.
-# LR (default 0.01) is the base learning rate from this resume on (a step decay: resume with LR=0.001).
+# STEPS (default 60000) is where it stops; LR (default 0.01) is the base learning rate from this resume on (a step decay: resume with LR=0.001).
 cd "$(dirname "$0")"
 THREADS=${THREADS:-1}
 LR=${LR:-0.01}
+STEPS=${STEPS:-60000}
+RUN=${RUN:-r1}
+HARD_NEG=${HARD_NEG:-0}
 export OMP_NUM_THREADS=$THREADS MKL_NUM_THREADS=$THREADS
-mkdir -p runs/r1
-exec nice -n 19 .venv/bin/python train.py --run r1 --steps 20000 --threads "$THREADS" --lr "$LR" >> runs/r1/stdout.txt 2>&1
+mkdir -p runs/$RUN
+exec nice -n 19 .venv/bin/python train.py --run "$RUN" --steps "$STEPS" --threads "$THREADS" --lr "$LR" --hard-neg "$HARD_NEG" >> "runs/$RUN/stdout.txt" 2>&1

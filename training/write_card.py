@@ -43,6 +43,8 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 - Loss: SqueezeDet (KITTI coefficients): 5 x squared deltas over positives / N_obj with the angle residual
   wrapped (periodic, period pi) and masked for angle-free boxes; confidence (sigmoid - IoU(pred, GT))^2
   x 75 / N_obj on positives, sigmoid^2 x 100 / (N_anchor - N_obj) on negatives; no class term.
+  Plus (ours) a hard-negative term: its weight x the mean sigmoid^2 of each image's 3 x n_pos (at least 8)
+  highest-scoring negatives (SSD's 3:1 mining; aerograsp_train/loss.py). Weight by segment: {hard_segments}.
 - Matching: SqueezeDet's one best unclaimed anchor per GT by exact polygon IoU (candidates pre-ranked by the
   paper's IoU*, wrapped, top 160 computed exactly), nearest-anchor fallback; plus (ours) anchors with IoU >= 0.5
   (at most 6 per GT) as positives.
@@ -51,6 +53,8 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
   {lr_segments} (train.py also halves it every 10k steps). 3 of 4 steps use 160x288 crops aligned to the stride (boxes whole
   inside), every 4th a full 240x424 frame; horizontal flips.
 - Steps: **{step}** ({ema} smoothed loss at the end). CPU only ({threads} torch threads), at nice 19 on a shared 2-core machine.
+  Precision by segment: {precision_segments} (bf16: torch autocast on AVX-512 BF16 with fp32 master weights,
+  BN statistics and loss, channels-last; 2.9x faster a step here).
 
 ## Data (synthetic only)
 - Rendered with MuJoCo (`training/gen_data.py`, seeds recorded per image): {n_train} training images in
@@ -75,6 +79,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 {notes}
 {latency}
 
+{failures}
 {sitl_eval}
 ## Limits
 - Synthetic data only: never seen a real photograph, a real D435 image, UAV-BD, motion blur from the drone,
@@ -93,21 +98,57 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 
 
 def run_segments(log_path: str, last_step: int) -> list[dict]:
-    """The run's (re)starts from its log's `# ... start|resume at step N, ... args {...}` lines."""
+    """The run's (re)starts from its log's `# ... start|resume at step N, ... args {...}` lines.
+
+    A segment is a stretch with the same base lr, threads, hard-negative weight and precision (logs
+    older than the bf16 change carry no precision token: fp32).
+    """
     import ast
     import re
 
     segs = []
     for line in open(log_path):
-        m = re.match(r"# \S+ \S+ (?:start|resume) at step (\d+), .*? args (\{.*\})\s*$", line)
+        m = re.match(r"# \S+ \S+ (?:start|resume) at step (\d+), (.*?)args (\{.*\})\s*$", line)
         if m:
-            a = ast.literal_eval(m.group(2))
-            segs.append(dict(step=int(m.group(1)), lr=a["lr"], threads=a.get("threads", 1)))
+            a = ast.literal_eval(m.group(3))
+            prec = "bf16" if re.search(r"\bbf16\b", m.group(2)) else "fp32"
+            segs.append(dict(step=int(m.group(1)), lr=a["lr"], threads=a.get("threads", 1),
+                             hard_neg=a.get("hard_neg", 0.0), precision=prec))
+    key = lambda sg: (sg["lr"], sg["threads"], sg["hard_neg"], sg["precision"])  # noqa: E731
     merged = []
     for sg in segs:
-        if sg["step"] <= last_step and (not merged or (merged[-1]["lr"], merged[-1]["threads"]) != (sg["lr"], sg["threads"])):
+        if sg["step"] <= last_step and (not merged or key(merged[-1]) != key(sg)):
             merged.append(sg)
     return merged
+
+
+def _spans(segs: list[dict], last_step: int, field: str) -> list[list]:
+    """[value, from, to] for each run of equal `field` over the segments."""
+    out, ends = [], [sg["step"] for sg in segs[1:]] + [last_step]
+    for sg, end in zip(segs, ends):
+        if not out or out[-1][0] != sg[field]:
+            out.append([sg[field], sg["step"], end])
+        else:
+            out[-1][2] = end
+    return out
+
+
+def failure_table(bd: dict) -> str:
+    """Markdown for evaluate.py's breakdown: recall at the operating threshold by attribute."""
+    if not bd:
+        return ""
+    names = {"long_side_px": "box long side (px)", "cam_height_m": "camera height (m)", "tilt_deg": "bottle tilt (deg)",
+             "look": "look", "kind": "shape", "on_cube": "on the cube"}
+    rows = []
+    for attr in ["long_side_px", "cam_height_m", "tilt_deg", "look", "kind", "on_cube"]:
+        vals = bd.get("recall_by", {}).get(attr)
+        if vals:
+            rows.append(f"| {names[attr]} | " + ", ".join(f"{v}: {h}/{n}" for v, (h, n) in vals.items()) + " |")
+    return ("\n## Where it fails (test split)\n"
+            f"Bottles found (IoU >= 0.5, score >= {bd['fp_per_image_at']}) out of those present, by attribute:\n\n"
+            "| attribute | found / present |\n|---|---|\n" + "\n".join(rows) +
+            f"\n\nFalse positives at score >= {bd['fp_per_image_at']}: {bd['fp_per_image']} an image "
+            f"({bd['images_with_fp']} images with at least one).\n")
 
 
 def main(argv=None) -> int:
@@ -144,13 +185,9 @@ def main(argv=None) -> int:
     n_masked = sum(1 for it in test_items for v in it["angle_valid"] if not v)
 
     segs = run_segments(os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt"), ck["step"])
-    lrs, ends = [], [sg["step"] for sg in segs[1:]] + [ck["step"]]
-    for sg, end in zip(segs, ends):
-        if not lrs or lrs[-1][0] != sg["lr"]:
-            lrs.append([sg["lr"], sg["step"], end])
-        else:
-            lrs[-1][2] = end
-    lr_segments = "; ".join(f"{lr:g} for steps {a}-{b}" for lr, a, b in lrs) or "0.01"
+    lr_segments = "; ".join(f"{lr:g} for steps {a}-{b}" for lr, a, b in _spans(segs, ck["step"], "lr")) or "0.01"
+    hard = [f"{w:g} for steps {a}-{b}" for w, a, b in _spans(segs, ck["step"], "hard_neg")]
+    prec = [f"{p} for steps {a}-{b}" for p, a, b in _spans(segs, ck["step"], "precision")]
     threads = "/".join(sorted({str(sg["threads"]) for sg in segs})) or "1"
 
     latency = ("The onnxruntime latency above is Python's, measured while other jobs may run; the deployed path is "
@@ -195,7 +232,8 @@ def main(argv=None) -> int:
         n_train=n_train, n_shards=len(shards), sitl_line=sitl_line, sitl_eval=sitl_eval, latency=latency, ck_images=ck.get("images"), n_masked=n_masked,
         n_test_boxes=ev["test_boxes"], n_test=ev["test_images"], ap50=ev["ap50_all_point"],
         ap25=ev["ap25_all_point"], th_med=ev["theta_err_deg_median"], th_p95=ev["theta_err_deg_p95"],
-        th_n=ev["theta_err_n"], lr_segments=lr_segments, threads=threads, notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
+        th_n=ev["theta_err_n"], lr_segments=lr_segments, hard_segments="; ".join(hard) or "0",
+        precision_segments="; ".join(prec) or "fp32", failures=failure_table(ev.get("breakdown")), threads=threads, notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
     )
     with open(args.out, "w") as f:
         f.write(text)

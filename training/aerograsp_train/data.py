@@ -49,7 +49,8 @@ class ShardIndex:
             for it in meta["images"]:
                 self.items.append(dict(path=os.path.join(d, it["file"]),
                                        boxes=np.array(it["boxes"], dtype=np.float64).reshape(-1, 5),
-                                       valid=np.array(it["angle_valid"], dtype=bool)))
+                                       valid=np.array(it["angle_valid"], dtype=bool),
+                                       bottles=it.get("bottles"), camera=it.get("camera")))
             self.shards.add(d)
             new += 1
         return new

@@ -7,6 +7,11 @@
   + 100 * sum_neg sigmoid^2 / (N_anchors - N_obj); the IoU target is exact (polygon) and carries no
   gradient, as in SqueezeDet where it is assigned to a variable.
 - no class term (one class).
+- optional (ours), hard negatives: hard_neg * sum over the 3*n_pos(i) (at least 8) highest-scoring
+  negatives of each image i of sigmoid^2 / sum_i of that count. SqueezeDet's negative term spreads 100
+  over ~29k anchors an image, so a background anchor scoring 0.8 costs almost nothing; at step 9174
+  3.7 such background boxes an image scored >= 0.5 and they, not misses, kept AP@0.5 at 0.32.
+  This is SSD's 3:1 hard-negative mining applied to SqueezeDet's squared confidence loss.
 N_obj counts the positives of the whole batch.
 """
 
@@ -46,7 +51,24 @@ def pair_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(a[:, 2] * a[:, 3] + b[:, 2] * b[:, 3] - inter, 1e-9)
 
 
-def squeezedet_loss(preds: torch.Tensor, batch: dict):
+def hard_negative_term(conf: torch.Tensor, pos: torch.Tensor, ratio: int = 3, min_per_image: int = 8) -> torch.Tensor:
+    """Mean sigmoid^2 over each image's ratio*n_pos (>= min_per_image) highest-scoring negatives."""
+    B = conf.shape[0]
+    c = conf.reshape(B, -1)
+    neg = c.masked_fill(pos.reshape(B, -1) > 0, -1.0)  # positives sort last
+    n_pos = pos.reshape(B, -1).sum(1)
+    total, count = conf.new_zeros(()), 0
+    for i in range(B):
+        k = int(min(max(ratio * int(n_pos[i]), min_per_image), c.shape[1] - int(n_pos[i])))
+        if k <= 0:
+            continue
+        top = torch.topk(neg[i], k).values
+        total = total + (top.clamp(min=0) ** 2).sum()
+        count += k
+    return total / max(count, 1)
+
+
+def squeezedet_loss(preds: torch.Tensor, batch: dict, hard_neg: float = 0.0):
     B, C, fh, fw = preds.shape
     p = preds.view(B, K, 6, fh, fw)
     delta = p[:, :, :5].permute(0, 1, 3, 4, 2)  # B,K,fh,fw,5
@@ -74,5 +96,10 @@ def squeezedet_loss(preds: torch.Tensor, batch: dict):
     conf_pos = 75.0 * (pos * (conf - iou_t) ** 2).sum() / n_obj
     conf_neg = 100.0 * ((1 - pos) * conf ** 2).sum() / (pos.numel() - n_obj)
     total = bbox + conf_pos + conf_neg
-    return total, dict(bbox=bbox.item(), conf_pos=conf_pos.item(), conf_neg=conf_neg.item(),
+    parts = {}
+    if hard_neg > 0:
+        hard = hard_neg * hard_negative_term(conf, pos)
+        total = total + hard
+        parts["conf_hard"] = hard.item()
+    return total, dict(bbox=bbox.item(), conf_pos=conf_pos.item(), conf_neg=conf_neg.item(), **parts,
                        mean_iou=float(iou_t[pos > 0].mean()) if len(idx[0]) else 0.0, n_obj=n_obj)

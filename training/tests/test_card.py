@@ -32,3 +32,25 @@ def test_restarts_after_the_exported_step_are_left_out(tmp_path):
     log = _log(tmp_path, [("start", 0, 0.01, 1), ("resume", 4600, 0.001, 2)])
     segs = write_card.run_segments(log, last_step=4000)
     assert [(s["step"], s["lr"]) for s in segs] == [(0, 0.01)]
+
+
+def test_precision_and_hard_negative_weight_start_segments_of_their_own(tmp_path):
+    p = tmp_path / "log.txt"
+    a = "{'run': 'r2', 'lr': 0.001, 'threads': 1, 'hard_neg': %s}"
+    p.write_text("\n".join([
+        f"# 2026-12-13 13:57:48 resume at step 9174, 22000 images, args {a % 0.0}".replace(", 'hard_neg': 0.0", ""),
+        f"# 2026-12-13 14:57:48 resume at step 9221, 22000 images, bf16, args {a % 0.0}",
+        f"# 2026-12-13 15:57:48 resume at step 9500, 22000 images, bf16, args {a % 10.0}",
+        f"# 2026-12-13 16:57:48 resume at step 9608, 22000 images, bf16, args {a % 10.0}",
+    ]) + "\n")
+    segs = write_card.run_segments(str(p), last_step=12000)
+    assert [(s["step"], s["precision"], s["hard_neg"]) for s in segs] == [(9174, "fp32", 0.0), (9221, "bf16", 0.0),
+                                                                        (9500, "bf16", 10.0)]
+    assert write_card._spans(segs, 12000, "precision") == [["fp32", 9174, 9221], ["bf16", 9221, 12000]]
+
+
+def test_failure_table_lists_recall_by_attribute():
+    t = write_card.failure_table({"recall_by": {"long_side_px": {"0-40": [204, 338]}, "look": {"glass": [1, 2]}},
+                                  "fp_per_image_at": 0.5, "fp_per_image": 5.83, "images_with_fp": 486})
+    assert "| box long side (px) | 0-40: 204/338 |" in t and "| look | glass: 1/2 |" in t
+    assert "5.83 an image" in t

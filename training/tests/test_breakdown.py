@@ -1,0 +1,38 @@
+"""evaluate.py's failure breakdown: misses and false positives counted under the right attributes."""
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import evaluate as E  # noqa: E402
+
+BOTTLE = {"look": "glass", "shape": {"kind": "wine"}, "tilt_deg": 95.0, "on_cube": True}
+CAMERA = {"height_m": 2.2}
+
+
+def test_attributes_of_a_labelled_bottle():
+    a = E.gt_attributes([100.0, 50.0, 30.0, 8.0, 1.0], BOTTLE, CAMERA)
+    assert a == {"long_side_px": "0-40", "look": "glass", "kind": "wine", "tilt_deg": "60-120",
+                 "on_cube": "true", "cam_height_m": "1.5-3.01"}
+
+
+def test_box_size_uses_the_long_side_and_buckets_are_half_open():
+    assert E.gt_attributes([0, 0, 8.0, 40.0, 0], None, None) == {"long_side_px": "40-80"}
+    assert E.gt_attributes([0, 0, 39.99, 8.0, 0], None, None) == {"long_side_px": "0-40"}
+    assert E._bucket(180.0, [0, 30, 60, 120, 150, 181]) == "150-181"
+
+
+def test_recall_and_false_positives_are_counted_per_attribute():
+    recs = [({"look": "glass", "long_side_px": "0-40"}, True), ({"look": "glass", "long_side_px": "40-80"}, False),
+            ({"look": "clear", "long_side_px": "0-40"}, False)]
+    b = E.breakdown(recs, [[0.9, 0.4], [], [0.55, 0.6, 0.2]], threshold=0.5)
+    assert b["recall_by"]["look"] == {"clear": [0, 1], "glass": [1, 2]}
+    assert b["recall_by"]["long_side_px"] == {"0-40": [1, 2], "40-80": [0, 1]}
+    assert b["fp_per_image"] == 1.0  # 3 scores >= 0.5 over 3 images
+    assert b["images_with_fp"] == 2
+
+
+def test_no_images_is_not_a_division_by_zero():
+    b = E.breakdown([], [], threshold=0.5)
+    assert b["fp_per_image"] == 0.0 and b["recall_by"] == {}
