@@ -78,6 +78,17 @@ def breakdown(gt_records, fp_scores_per_image, threshold: float) -> dict:
                 fp_per_image=round(sum(fps) / max(len(fps), 1), 3), images_with_fp=sum(1 for n in fps if n))
 
 
+def theta_by_aspect(errors_deg, aspects, edges=(1.0, 1.5, 2.0, 3.0, 1e9)) -> dict:
+    """theta error median / p95 / n by the GT's w/h: a near-round box has a weakly defined angle."""
+    import numpy as np
+
+    groups: dict = {}
+    for e, a in zip(errors_deg, aspects):
+        groups.setdefault(_bucket(a, list(edges)), []).append(e)
+    return {k: dict(median=round(float(np.median(v)), 2), p95=round(float(np.percentile(v, 95)), 2), n=len(v))
+            for k, v in sorted(groups.items())}
+
+
 def main(argv=None) -> int:
     import numpy as np
     import onnxruntime as ort
@@ -111,7 +122,7 @@ def main(argv=None) -> int:
         return 1
     res = {0.5: ([], []), 0.25: ([], [])}
     n_gt = 0
-    th_err = []
+    th_err, th_aspect = [], []
     n_valid_gt = 0
     gt_records, fp_scores = [], []
     for it in items:
@@ -142,6 +153,7 @@ def main(argv=None) -> int:
                     if thr == 0.5 and it["valid"][bj]:
                         b = canonical(*boxes[di])
                         th_err.append(float(np.degrees(angle_error(b[4], gts[bj][4]))))
+                        th_aspect.append(float(gts[bj][2] / max(gts[bj][3], 1e-9)))
             if thr == 0.5:
                 fp_scores.append(fp_here)
         bottles = it.get("bottles") or [None] * len(gts)
@@ -155,6 +167,7 @@ def main(argv=None) -> int:
         theta_err_n=len(th_err), angle_defined_gts=n_valid_gt, min_score=args.min_score,
         iou="exact polygon", nms=dict(top_n=D.TOP_N, iou=D.NMS_IOU),
         breakdown=breakdown(gt_records, fp_scores, args.operating_score),
+        theta_by_aspect=theta_by_aspect(th_err, th_aspect),
     )
     if args.bench:
         x = np.zeros((1, 3, 240, 424), dtype=np.float32)

@@ -36,3 +36,8 @@ def test_recall_and_false_positives_are_counted_per_attribute():
 def test_no_images_is_not_a_division_by_zero():
     b = E.breakdown([], [], threshold=0.5)
     assert b["fp_per_image"] == 0.0 and b["recall_by"] == {}
+
+
+def test_theta_error_is_grouped_by_aspect():
+    t = E.theta_by_aspect([1.0, 3.0, 20.0], [1.3, 1.4, 5.0])
+    assert t == {"1-1.5": {"median": 2.0, "p95": 2.9, "n": 2}, "3-1e+09": {"median": 20.0, "p95": 20.0, "n": 1}}
