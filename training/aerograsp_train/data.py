@@ -84,13 +84,14 @@ def crop_offsets(boxes: np.ndarray, crop_hw=CROP_HW, full_hw=A.IMAGE_HW) -> list
 class Matcher:
     """Anchor polygons for one input size, and the SqueezeDet matching against them."""
 
-    def __init__(self, sizes_px, hw, extra_pos_iou=0.5, max_extra=6):
+    def __init__(self, sizes_px, hw, extra_pos_iou=0.5, max_extra=6, near_iou=0.3):
         self.fh, self.fw = A.grid_size(*hw)
         self.anchors = A.train_anchors(sizes_px, self.fh, self.fw).reshape(-1, 5)
         self.polys = shapely.polygons(corners(self.anchors))
         self.radius = 0.5 * np.hypot(self.anchors[:, 2], self.anchors[:, 3])
         self.extra_pos_iou = extra_pos_iou
         self.max_extra = max_extra
+        self.near_iou = near_iou
         self.n_exact = 160
 
     def ious(self, box) -> tuple[np.ndarray, np.ndarray]:
@@ -115,14 +116,18 @@ class Matcher:
         return cand, inter / np.maximum(union, 1e-9)
 
     def match(self, boxes: np.ndarray, valid: np.ndarray):
-        """-> pos (N_anchor,) bool, target (N_anchor,5), theta_mask (N_anchor,), gt index (N_anchor,) (-1 none)."""
+        """-> pos (N_anchor,) bool, target (N_anchor,5), theta_mask (N_anchor,), gt index (N_anchor,) (-1 none),
+        near (N_anchor,) bool: not positive but IoU >= near_iou with some GT (kept out of hard-negative mining,
+        where they would fight the positives beside them; NMS removes them at inference)."""
         n = len(self.anchors)
         pos = np.zeros(n, dtype=bool)
         tgt = np.zeros((n, 5), dtype=np.float32)
         tmask = np.zeros(n, dtype=np.float32)
         gti = np.full(n, -1, dtype=np.int64)
+        near = np.zeros(n, dtype=bool)
         for gi, (b, v) in enumerate(zip(boxes, valid)):
             cand, iou = self.ious(b)
+            near[cand[iou >= self.near_iou]] = True
             order = np.argsort(-iou)
             chosen = []
             for j in order:
@@ -143,7 +148,7 @@ class Matcher:
                 tgt[a] = [(b[0] - an[0]) / an[2], (b[1] - an[1]) / an[3], np.log(b[2] / an[2]), np.log(b[3] / an[3]),
                           wrap_residual(b[4] - an[4])]
                 tmask[a] = float(v)
-        return pos, tgt, tmask, gti
+        return pos, tgt, tmask, gti, near & ~pos
 
 
 def flip_boxes(boxes: np.ndarray, width: int) -> np.ndarray:
@@ -169,7 +174,7 @@ class BatchMaker:
         full = self.full_every > 0 and step % self.full_every == self.full_every - 1
         m = self.m_full if full else self.m_crop
         hw = A.IMAGE_HW if full else CROP_HW
-        imgs, poss, tgts, tms, gts = [], [], [], [], []
+        imgs, poss, tgts, tms, gts, nears = [], [], [], [], [], []
         tries = 0
         while len(imgs) < self.batch:
             tries += 1
@@ -190,7 +195,8 @@ class BatchMaker:
                 boxes = boxes.copy()
                 boxes[:, 0] -= ox
                 boxes[:, 1] -= oy
-            pos, tgt, tm, gti = m.match(boxes, valid)
+            pos, tgt, tm, gti, near = m.match(boxes, valid)
+            nears.append(near)
             imgs.append(np.ascontiguousarray(img))
             poss.append(pos)
             tgts.append(tgt)
@@ -206,6 +212,7 @@ class BatchMaker:
             pos=grid(poss),
             target=grid(tgts, (5,)),
             theta_mask=grid(tms),
+            near=grid(nears),
             gt=gts,
             anchors=m.anchors.reshape(k, fh, fw, 5),
             full=full,

@@ -8,7 +8,9 @@
   gradient, as in SqueezeDet where it is assigned to a variable.
 - no class term (one class).
 - optional (ours), hard negatives: hard_neg * sum over the 3*n_pos(i) (at least 8) highest-scoring
-  negatives of each image i of sigmoid^2 / sum_i of that count. SqueezeDet's negative term spreads 100
+  background anchors of each image i of sigmoid^2 / sum_i of that count. Background: neither positive
+  nor "near" (IoU >= 0.3 with a GT; those sit beside the positives, look the same, and NMS removes them;
+  a first try that mined them too kept the term at ~3.5 while pulling the positives' scores down). SqueezeDet's negative term spreads 100
   over ~29k anchors an image, so a background anchor scoring 0.8 costs almost nothing; at step 9174
   3.7 such background boxes an image scored >= 0.5 and they, not misses, kept AP@0.5 at 0.32.
   This is SSD's 3:1 hard-negative mining applied to SqueezeDet's squared confidence loss.
@@ -51,15 +53,20 @@ def pair_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(a[:, 2] * a[:, 3] + b[:, 2] * b[:, 3] - inter, 1e-9)
 
 
-def hard_negative_term(conf: torch.Tensor, pos: torch.Tensor, ratio: int = 3, min_per_image: int = 8) -> torch.Tensor:
-    """Mean sigmoid^2 over each image's ratio*n_pos (>= min_per_image) highest-scoring negatives."""
+def hard_negative_term(conf: torch.Tensor, pos: torch.Tensor, near: torch.Tensor | None = None, ratio: int = 3,
+                       min_per_image: int = 8) -> torch.Tensor:
+    """Mean sigmoid^2 over each image's ratio*n_pos (>= min_per_image) highest-scoring background anchors."""
     B = conf.shape[0]
     c = conf.reshape(B, -1)
-    neg = c.masked_fill(pos.reshape(B, -1) > 0, -1.0)  # positives sort last
+    excluded = pos.reshape(B, -1) > 0
+    if near is not None:
+        excluded = excluded | (near.reshape(B, -1) > 0)
+    neg = c.masked_fill(excluded, -1.0)  # excluded anchors sort last
     n_pos = pos.reshape(B, -1).sum(1)
+    n_free = (~excluded).sum(1)
     total, count = conf.new_zeros(()), 0
     for i in range(B):
-        k = int(min(max(ratio * int(n_pos[i]), min_per_image), c.shape[1] - int(n_pos[i])))
+        k = int(min(max(ratio * int(n_pos[i]), min_per_image), int(n_free[i])))
         if k <= 0:
             continue
         top = torch.topk(neg[i], k).values
@@ -98,7 +105,8 @@ def squeezedet_loss(preds: torch.Tensor, batch: dict, hard_neg: float = 0.0):
     total = bbox + conf_pos + conf_neg
     parts = {}
     if hard_neg > 0:
-        hard = hard_neg * hard_negative_term(conf, pos)
+        near = torch.from_numpy(batch["near"]) if "near" in batch else None
+        hard = hard_neg * hard_negative_term(conf, pos, near)
         total = total + hard
         parts["conf_hard"] = hard.item()
     return total, dict(bbox=bbox.item(), conf_pos=conf_pos.item(), conf_neg=conf_neg.item(), **parts,

@@ -24,7 +24,10 @@ def test_grid_of_the_contract_input():
 def test_targets_decode_back_to_the_gt_and_best_anchor_overlaps():
     m = Matcher(SIZES, (240, 424))
     gts = np.array([[200.0, 120.0, 60.0, 20.0, 2.9], [50.0, 40.0, 14.0, 12.5, 0.4]])
-    pos, tgt, tmask, gti = m.match(gts, np.array([True, False]))
+    pos, tgt, tmask, gti, near = m.match(gts, np.array([True, False]))
+    assert not (near & pos).any() and near.sum() > 0
+    for a in np.nonzero(near)[0][:20]:
+        assert max(rotated_iou(m.anchors[a], g) for g in gts) >= 0.3 - 1e-6
     assert pos.sum() >= 2
     for a in np.nonzero(pos)[0]:
         an, t, g = m.anchors[a], tgt[a], gts[gti[a]]
