@@ -41,6 +41,25 @@ def voc_ap(scores, tps, n_gt: int) -> float:
     return float(np.sum((mrec[i + 1] - mrec[i]) * mpre[i + 1]))
 
 
+def best_f1(scores, tps, n_gt: int) -> dict:
+    """The score threshold with the best F1 on the PR curve (where to set the daemon's score_threshold)."""
+    import numpy as np
+
+    if n_gt == 0 or len(scores) == 0:
+        return dict(threshold=None, f1=0.0, precision=0.0, recall=0.0)
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    sc = np.asarray(scores, dtype=np.float64)[order]
+    tp = np.asarray(tps, dtype=np.float64)[order]
+    ctp, cfp = np.cumsum(tp), np.cumsum(1 - tp)
+    rec, prec = ctp / n_gt, ctp / np.maximum(ctp + cfp, 1e-9)
+    f1 = 2 * prec * rec / np.maximum(prec + rec, 1e-9)
+    # a threshold keeps every detection scoring at least it, so only the last of equal scores counts
+    last = np.r_[sc[1:] != sc[:-1], True]
+    i = int(np.argmax(np.where(last, f1, -1)))
+    return dict(threshold=round(float(sc[i]), 3), f1=round(float(f1[i]), 4), precision=round(float(prec[i]), 4),
+                recall=round(float(rec[i]), 4))
+
+
 def _bucket(v: float, edges) -> str:
     for lo, hi in zip(edges[:-1], edges[1:]):
         if lo <= v < hi:
@@ -168,6 +187,7 @@ def main(argv=None) -> int:
         iou="exact polygon", nms=dict(top_n=D.TOP_N, iou=D.NMS_IOU),
         breakdown=breakdown(gt_records, fp_scores, args.operating_score),
         theta_by_aspect=theta_by_aspect(th_err, th_aspect),
+        best_f1_at_iou50=best_f1(*res[0.5], n_gt),
     )
     if args.bench:
         x = np.zeros((1, 3, 240, 424), dtype=np.float32)

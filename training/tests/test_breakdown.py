@@ -41,3 +41,11 @@ def test_no_images_is_not_a_division_by_zero():
 def test_theta_error_is_grouped_by_aspect():
     t = E.theta_by_aspect([1.0, 3.0, 20.0], [1.3, 1.4, 5.0])
     assert t == {"1-1.5": {"median": 2.0, "p95": 2.9, "n": 2}, "3-1e+09": {"median": 20.0, "p95": 20.0, "n": 1}}
+
+
+def test_best_f1_threshold_keeps_ties_together():
+    # scores 0.9 TP, 0.8 FP, 0.8 TP, 0.3 TP; 4 GTs. At 0.8: 2 TP of 3 kept, recall 0.5 -> F1 0.571;
+    # at 0.3: 3 of 4 kept, recall 0.75, precision 0.75 -> F1 0.75 (best); never splits the 0.8 pair.
+    b = E.best_f1([0.9, 0.8, 0.8, 0.3], [True, False, True, True], n_gt=4)
+    assert b == {"threshold": 0.3, "f1": 0.75, "precision": 0.75, "recall": 0.75}
+    assert E.best_f1([0.9], [True], n_gt=0)["threshold"] is None
