@@ -63,7 +63,7 @@ def best_f1(scores, tps, n_gt: int) -> dict:
 def _bucket(v: float, edges) -> str:
     for lo, hi in zip(edges[:-1], edges[1:]):
         if lo <= v < hi:
-            return f"{lo:g}-{hi:g}"
+            return f"{lo:g}+" if hi >= 1e8 else f"{lo:g}-{hi:g}"
     return f">={edges[-1]:g}" if v >= edges[-1] else f"<{edges[0]:g}"
 
 
@@ -80,6 +80,15 @@ def gt_attributes(box, bottle: dict | None, camera: dict | None) -> dict:
     return attrs
 
 
+def _bucket_order(item):
+    """Numeric buckets ("40-80", "160+") by their lower bound, names alphabetically after them."""
+    head = item[0].split("-")[0].rstrip("+")
+    try:
+        return (0, float(head), "")
+    except ValueError:
+        return (1, 0.0, item[0])
+
+
 def breakdown(gt_records, fp_scores_per_image, threshold: float) -> dict:
     """gt_records: (attrs dict, hit bool) per GT; fp_scores_per_image: list of FP score lists.
 
@@ -93,7 +102,8 @@ def breakdown(gt_records, fp_scores_per_image, threshold: float) -> dict:
             h_n[0] += int(bool(hit))
             h_n[1] += 1
     fps = [sum(1 for s in scores if s >= threshold) for scores in fp_scores_per_image]
-    return dict(recall_by={k: dict(sorted(v.items())) for k, v in sorted(by.items())}, fp_per_image_at=threshold,
+    return dict(recall_by={k: dict(sorted(v.items(), key=_bucket_order)) for k, v in sorted(by.items())},
+                fp_per_image_at=threshold,
                 fp_per_image=round(sum(fps) / max(len(fps), 1), 3), images_with_fp=sum(1 for n in fps if n))
 
 
@@ -105,7 +115,7 @@ def theta_by_aspect(errors_deg, aspects, edges=(1.0, 1.5, 2.0, 3.0, 1e9)) -> dic
     for e, a in zip(errors_deg, aspects):
         groups.setdefault(_bucket(a, list(edges)), []).append(e)
     return {k: dict(median=round(float(np.median(v)), 2), p95=round(float(np.percentile(v, 95)), 2), n=len(v))
-            for k, v in sorted(groups.items())}
+            for k, v in sorted(groups.items(), key=_bucket_order)}
 
 
 def main(argv=None) -> int:
