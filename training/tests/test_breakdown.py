@@ -29,8 +29,8 @@ def test_recall_and_false_positives_are_counted_per_attribute():
     b = E.breakdown(recs, [[0.9, 0.4], [], [0.55, 0.6, 0.2]], threshold=0.5)
     assert b["recall_by"]["look"] == {"clear": [0, 1], "glass": [1, 2]}
     assert b["recall_by"]["long_side_px"] == {"0-40": [1, 2], "40-80": [0, 1]}
-    b = E.breakdown([({"long_side_px": "160+"}, True), ({"long_side_px": "40-80"}, True)], [], 0.5)
-    assert list(b["recall_by"]["long_side_px"]) == ["40-80", "160+"]
+    ordered = E.breakdown([({"long_side_px": "160+"}, True), ({"long_side_px": "40-80"}, True)], [], 0.5)
+    assert list(ordered["recall_by"]["long_side_px"]) == ["40-80", "160+"]
     assert b["fp_per_image"] == 1.0  # 3 scores >= 0.5 over 3 images
     assert b["images_with_fp"] == 2
 
