@@ -5,6 +5,7 @@ contract's reference decode + NMS (aerograsp_train.decode), and reports:
 - AP at IoU 0.5 (and 0.25) with exact polygon IoU, VOC all-point interpolation (not 11-point);
   a detection is a TP when IoU >= thr with a still-unmatched GT, greedy by score per image;
 - theta error (median, p95, degrees) of TPs at IoU 0.5 whose GT has a defined angle;
+- AP@0.5 by the GT's long side (< 40, 40-80, >= 80 px) with COCO's ignore rule for the others;
 - where it fails: recall at IoU 0.5 by bottle look, shape, tilt, box length and camera height, and
   false positives per image at the operating threshold (`breakdown`);
 - optionally (--bench) onnxruntime latency, median and p99, at 1 and 2 threads.
@@ -80,6 +81,37 @@ def gt_attributes(box, bottle: dict | None, camera: dict | None) -> dict:
     return attrs
 
 
+SIZE_RANGES = {"long_side_lt_40px": (0.0, 40.0), "long_side_40_80px": (40.0, 80.0), "long_side_ge_80px": (80.0, 1e9)}
+
+
+def match_in_range(iou, scores, det_long, gt_long, lo: float, hi: float, thr: float = 0.5):
+    """COCO's area-range rule with the box's long side: GTs outside [lo, hi) are ignored, a detection
+    matching an ignored GT is dropped, and so is an unmatched detection whose own size is outside.
+
+    iou (D, G) for one image with detections best first -> ([(score, tp)], number of GTs in range).
+    """
+    n_d, n_g = len(scores), len(gt_long)
+    ignored = [not (lo <= gt_long[g] < hi) for g in range(n_g)]
+    used = [False] * n_g
+    out = []
+    for d in range(n_d):
+        pick = -1
+        for want_ignored in (False, True):  # a GT in range first, as COCO
+            best = thr
+            for g in range(n_g):
+                if not used[g] and ignored[g] == want_ignored and iou[d][g] >= best:
+                    best, pick = iou[d][g], g
+            if pick >= 0:
+                break
+        if pick >= 0:
+            used[pick] = True
+            if not ignored[pick]:
+                out.append((float(scores[d]), True))
+        elif lo <= det_long[d] < hi:
+            out.append((float(scores[d]), False))
+    return out, sum(1 for x in ignored if not x)
+
+
 def _bucket_order(item):
     """Numeric buckets ("40-80", "160+") by their lower bound, names alphabetically after them."""
     head = item[0].split("-")[0].rstrip("+")
@@ -133,6 +165,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-images", type=int, default=500)
     ap.add_argument("--min-score", type=float, default=0.05)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--nms-iou", type=float, default=None, help="NMS IoU threshold (default: decode.NMS_IOU)")
     ap.add_argument("--operating-score", type=float, default=0.5,
                     help="the daemon's score_threshold: misses and false positives are counted there")
     ap.add_argument("--bench", action="store_true", help="also time onnxruntime at 1 and 2 threads")
@@ -140,6 +173,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     anchors = D.load_anchors(args.anchors)
+    nms_iou = D.NMS_IOU if args.nms_iou is None else args.nms_iou
     so = ort.SessionOptions()
     so.intra_op_num_threads = args.threads
     so.inter_op_num_threads = 1
@@ -154,10 +188,11 @@ def main(argv=None) -> int:
     th_err, th_aspect = [], []
     n_valid_gt = 0
     gt_records, fp_scores = [], []
+    by_size = {k: ([], [], [0]) for k in SIZE_RANGES}
     for it in items:
         x = load_image(it["path"])[None]
         preds = sess.run(["preds"], {"image": x})[0]
-        boxes, scores = D.detect(preds, anchors, min_score=args.min_score)
+        boxes, scores = D.detect(preds, anchors, min_score=args.min_score, nms_iou=nms_iou)
         gts = it["boxes"]
         n_gt += len(gts)
         n_valid_gt += int(it["valid"].sum())
@@ -185,6 +220,12 @@ def main(argv=None) -> int:
                         th_aspect.append(float(gts[bj][2] / max(gts[bj][3], 1e-9)))
             if thr == 0.5:
                 fp_scores.append(fp_here)
+        for k, (lo, hi) in SIZE_RANGES.items():
+            pairs, n_in = match_in_range(iou, scores, np.maximum(boxes[:, 2], boxes[:, 3]) if len(boxes) else [],
+                                         np.maximum(gts[:, 2], gts[:, 3]) if len(gts) else [], lo, hi)
+            by_size[k][0].extend(p[0] for p in pairs)
+            by_size[k][1].extend(p[1] for p in pairs)
+            by_size[k][2][0] += n_in
         bottles = it.get("bottles") or [None] * len(gts)
         for gj in range(len(gts)):
             gt_records.append((gt_attributes(gts[gj], bottles[gj], it.get("camera")), hit_op[gj]))
@@ -194,10 +235,11 @@ def main(argv=None) -> int:
         theta_err_deg_median=round(float(np.median(th_err)), 2) if th_err else None,
         theta_err_deg_p95=round(float(np.percentile(th_err, 95)), 2) if th_err else None,
         theta_err_n=len(th_err), angle_defined_gts=n_valid_gt, min_score=args.min_score,
-        iou="exact polygon", nms=dict(top_n=D.TOP_N, iou=D.NMS_IOU),
+        iou="exact polygon", nms=dict(top_n=D.TOP_N, iou=nms_iou),
         breakdown=breakdown(gt_records, fp_scores, args.operating_score),
         theta_by_aspect=theta_by_aspect(th_err, th_aspect),
         best_f1_at_iou50=best_f1(*res[0.5], n_gt),
+        ap50_by_size={k: dict(ap=round(voc_ap(sc, tp, n[0]), 4), gts=n[0]) for k, (sc, tp, n) in by_size.items()},
     )
     if args.bench:
         x = np.zeros((1, 3, 240, 424), dtype=np.float32)

@@ -74,6 +74,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 | AP@0.5, exact polygon IoU, VOC all-point | {ap50} |
 | AP@0.25, same | {ap25} |
 | theta error median / p95 (TPs at IoU 0.5, angle defined) | {th_med} / {th_p95} deg (n = {th_n}) |
+{size_rows}
 | onnxruntime latency 1 / 2 threads, median (p99) | {lat1} / {lat2} ms |
 
 {notes}
@@ -131,6 +132,13 @@ def _spans(segs: list[dict], last_step: int, field: str) -> list[list]:
         else:
             out[-1][2] = end
     return out
+
+
+def size_rows(by_size: dict | None) -> str:
+    """Table rows for AP@0.5 by the GT's long side (evaluate.py, COCO's ignore rule for the other sizes)."""
+    names = {"long_side_lt_40px": "< 40 px", "long_side_40_80px": "40-80 px", "long_side_ge_80px": ">= 80 px"}
+    return "\n".join(f"| AP@0.5, bottles with a long side {names.get(k, k)} ({v['gts']} GTs; others ignored as COCO does) "
+                     f"| {v['ap']} |" for k, v in (by_size or {}).items())
 
 
 def failure_table(bd: dict, theta: dict | None = None, best: dict | None = None) -> str:
@@ -237,7 +245,7 @@ def main(argv=None) -> int:
         n_train=n_train, n_shards=len(shards), sitl_line=sitl_line, sitl_eval=sitl_eval, latency=latency, ck_images=ck.get("images"), n_masked=n_masked,
         n_test_boxes=ev["test_boxes"], n_test=ev["test_images"], ap50=ev["ap50_all_point"],
         ap25=ev["ap25_all_point"], th_med=ev["theta_err_deg_median"], th_p95=ev["theta_err_deg_p95"],
-        th_n=ev["theta_err_n"], lr_segments=lr_segments, hard_segments="; ".join(hard) or "0",
+        th_n=ev["theta_err_n"], size_rows=size_rows(ev.get("ap50_by_size")), lr_segments=lr_segments, hard_segments="; ".join(hard) or "0",
         precision_segments="; ".join(prec) or "fp32", failures=failure_table(ev.get("breakdown"), ev.get("theta_by_aspect"), ev.get("best_f1_at_iou50")), threads=threads, notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
     )
     with open(args.out, "w") as f:

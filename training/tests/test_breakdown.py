@@ -51,3 +51,21 @@ def test_best_f1_threshold_keeps_ties_together():
     b = E.best_f1([0.9, 0.8, 0.8, 0.3], [True, False, True, True], n_gt=4)
     assert b == {"threshold": 0.3, "f1": 0.75, "precision": 0.75, "recall": 0.75}
     assert E.best_f1([0.9], [True], n_gt=0)["threshold"] is None
+
+
+def test_size_range_ignores_other_sizes_as_coco_does():
+    # GT 0 small (30 px), GT 1 large (100 px). Det 0 hits GT 1, det 1 hits GT 0, det 2 is a small FP,
+    # det 3 a large FP.
+    iou = [[0.0, 0.8], [0.7, 0.0], [0.0, 0.0], [0.0, 0.0]]
+    scores = [0.9, 0.8, 0.7, 0.6]
+    det_long, gt_long = [100, 30, 25, 120], [30, 100]
+    large, n_large = E.match_in_range(iou, scores, det_long, gt_long, 80, 1e9)
+    assert (large, n_large) == ([(0.9, True), (0.6, False)], 1)  # the small hit and small FP are dropped
+    small, n_small = E.match_in_range(iou, scores, det_long, gt_long, 0, 40)
+    assert (small, n_small) == ([(0.8, True), (0.7, False)], 1)
+
+
+def test_size_range_prefers_a_gt_in_range():
+    # one detection overlapping an ignored GT better than a GT in range: it is the in-range GT's TP
+    pairs, n = E.match_in_range([[0.9, 0.6]], [0.5], [50], [100, 50], 40, 80)
+    assert (pairs, n) == ([(0.5, True)], 1)
