@@ -24,6 +24,15 @@ def lr_at(step: int, base: float, warmup: int) -> float:
     return base * w * (0.5 ** (step // 10000))
 
 
+def bf16_supported(torch) -> bool:
+    """Whether oneDNN runs bf16 natively here (AVX-512 BF16 / AMX); the probe is a private torch op, so a
+    torch without it means no."""
+    try:
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 def save(path: str, obj) -> None:
     import torch
 
@@ -66,8 +75,7 @@ def main(argv=None) -> int:
     os.makedirs(run_dir, exist_ok=True)
     last = os.path.join(run_dir, "last.pt")
     model = RotationSqueezeDet().to(memory_format=torch.channels_last)
-    bf16 = args.precision == "bf16" or (args.precision == "auto" and torch.backends.mkldnn.is_available()
-                                        and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    bf16 = args.precision == "bf16" or (args.precision == "auto" and bf16_supported(torch))
     opt = torch.optim.SGD(model.parameters(), lr=args.lr, momentum=0.9, weight_decay=1e-4)
     step = 0
     if os.path.exists(last):
