@@ -84,14 +84,18 @@ def gt_attributes(box, bottle: dict | None, camera: dict | None) -> dict:
 SIZE_RANGES = {"long_side_lt_40px": (0.0, 40.0), "long_side_40_80px": (40.0, 80.0), "long_side_ge_80px": (80.0, 1e9)}
 
 
-def match_in_range(iou, scores, det_long, gt_long, lo: float, hi: float, thr: float = 0.5):
-    """COCO's area-range rule with the box's long side: GTs outside [lo, hi) are ignored, a detection
+def match_detections(iou, thr: float, det_long=None, gt_long=None, lo: float = 0.0, hi: float = float("inf")):
+    """Greedy matching of one image's detections (best first) to its GTs: each takes the unused GT of
+    highest IoU >= thr (the first of equal ones). With a size range [lo, hi) of the long side, COCO's
+    area-range rule: GTs outside are ignored (matched only when no GT in range is), a detection
     matching an ignored GT is dropped, and so is an unmatched detection whose own size is outside.
 
-    iou (D, G) for one image with detections best first -> ([(score, tp)], number of GTs in range).
+    iou (D, G) -> (per detection: the GT index, -1 for a false positive, None when dropped;
+    number of GTs in range).
     """
-    n_d, n_g = len(scores), len(gt_long)
-    ignored = [not (lo <= gt_long[g] < hi) for g in range(n_g)]
+    n_d = len(iou)
+    n_g = len(iou[0]) if n_d else (len(gt_long) if gt_long is not None else 0)
+    ignored = [gt_long is not None and not (lo <= gt_long[g] < hi) for g in range(n_g)]
     used = [False] * n_g
     out = []
     for d in range(n_d):
@@ -99,17 +103,22 @@ def match_in_range(iou, scores, det_long, gt_long, lo: float, hi: float, thr: fl
         for want_ignored in (False, True):  # a GT in range first, as COCO
             best = thr
             for g in range(n_g):
-                if not used[g] and ignored[g] == want_ignored and iou[d][g] >= best:
+                if not used[g] and ignored[g] == want_ignored and iou[d][g] >= thr and (pick < 0 or iou[d][g] > best):
                     best, pick = iou[d][g], g
             if pick >= 0:
                 break
         if pick >= 0:
             used[pick] = True
-            if not ignored[pick]:
-                out.append((float(scores[d]), True))
-        elif lo <= det_long[d] < hi:
-            out.append((float(scores[d]), False))
+            out.append(None if ignored[pick] else pick)
+        else:
+            out.append(-1 if det_long is None or lo <= det_long[d] < hi else None)
     return out, sum(1 for x in ignored if not x)
+
+
+def match_in_range(iou, scores, det_long, gt_long, lo: float, hi: float, thr: float = 0.5):
+    """(score, is TP) of the detections `match_detections` keeps for the size range, and its GT count."""
+    matched, n_in = match_detections(iou, thr, det_long, gt_long, lo, hi)
+    return [(float(scores[d]), m >= 0) for d, m in enumerate(matched) if m is not None], n_in
 
 
 def _bucket_order(item):
@@ -199,22 +208,17 @@ def main(argv=None) -> int:
         iou = np.array([[rotated_iou(b, g) for g in gts] for b in boxes]).reshape(len(boxes), len(gts))
         hit_op = np.zeros(len(gts), dtype=bool)
         for thr, (sc, tp) in res.items():
-            used = np.zeros(len(gts), dtype=bool)
+            matched, _ = match_detections(iou, thr)
             fp_here = []
-            for di in range(len(boxes)):
-                best, bj = -1.0, -1
-                for gj in range(len(gts)):
-                    if not used[gj] and iou[di, gj] >= thr and iou[di, gj] > best:
-                        best, bj = iou[di, gj], gj
+            for di, bj in enumerate(matched):
                 sc.append(float(scores[di]))
                 tp.append(bj >= 0)
                 if bj < 0:
                     fp_here.append(float(scores[di]))
-                elif thr == 0.5 and scores[di] >= args.operating_score:
-                    hit_op[bj] = True
-                if bj >= 0:
-                    used[bj] = True
-                    if thr == 0.5 and it["valid"][bj]:
+                    continue
+                if thr == 0.5:
+                    hit_op[bj] |= bool(scores[di] >= args.operating_score)
+                    if it["valid"][bj]:
                         b = canonical(*boxes[di])
                         th_err.append(float(np.degrees(angle_error(b[4], gts[bj][4]))))
                         th_aspect.append(float(gts[bj][2] / max(gts[bj][3], 1e-9)))

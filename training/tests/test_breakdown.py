@@ -69,3 +69,10 @@ def test_size_range_prefers_a_gt_in_range():
     # one detection overlapping an ignored GT better than a GT in range: it is the in-range GT's TP
     pairs, n = E.match_in_range([[0.9, 0.6]], [0.5], [50], [100, 50], 40, 80)
     assert (pairs, n) == ([(0.5, True)], 1)
+
+
+def test_plain_matching_takes_the_best_unused_gt_and_the_first_of_ties():
+    iou = [[0.6, 0.9], [0.7, 0.95], [0.5, 0.5], [0.55, 0.55]]
+    matched, n = E.match_detections(iou, 0.5)
+    assert (matched, n) == ([1, 0, -1, -1], 2)
+    assert E.match_detections([[0.6, 0.6]], 0.5)[0] == [0]
