@@ -24,16 +24,22 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 
 
+def pr_curve(scores, tps, n_gt: int):
+    """Detections by score, best first (stable) -> (scores, precision, recall) after each one."""
+    import numpy as np
+
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    tp = np.asarray(tps, dtype=np.float64)[order]
+    ctp, cfp = np.cumsum(tp), np.cumsum(1 - tp)
+    return np.asarray(scores, dtype=np.float64)[order], ctp / np.maximum(ctp + cfp, 1e-9), ctp / n_gt
+
+
 def voc_ap(scores, tps, n_gt: int) -> float:
     import numpy as np
 
     if n_gt == 0 or len(scores) == 0:
         return 0.0
-    order = np.argsort(-np.asarray(scores), kind="stable")
-    tp = np.asarray(tps, dtype=np.float64)[order]
-    ctp, cfp = np.cumsum(tp), np.cumsum(1 - tp)
-    rec = ctp / n_gt
-    prec = ctp / np.maximum(ctp + cfp, 1e-9)
+    _, prec, rec = pr_curve(scores, tps, n_gt)
     mrec = np.concatenate([[0.0], rec, [1.0]])
     mpre = np.concatenate([[0.0], prec, [0.0]])
     for i in range(len(mpre) - 2, -1, -1):
@@ -48,11 +54,7 @@ def best_f1(scores, tps, n_gt: int) -> dict:
 
     if n_gt == 0 or len(scores) == 0:
         return dict(threshold=None, f1=0.0, precision=0.0, recall=0.0)
-    order = np.argsort(-np.asarray(scores), kind="stable")
-    sc = np.asarray(scores, dtype=np.float64)[order]
-    tp = np.asarray(tps, dtype=np.float64)[order]
-    ctp, cfp = np.cumsum(tp), np.cumsum(1 - tp)
-    rec, prec = ctp / n_gt, ctp / np.maximum(ctp + cfp, 1e-9)
+    sc, prec, rec = pr_curve(scores, tps, n_gt)
     f1 = 2 * prec * rec / np.maximum(prec + rec, 1e-9)
     # a threshold keeps every detection scoring at least it, so only the last of equal scores counts
     last = np.r_[sc[1:] != sc[:-1], True]

@@ -44,7 +44,8 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
   wrapped (periodic, period pi) and masked for angle-free boxes; confidence (sigmoid - IoU(pred, GT))^2
   x 75 / N_obj on positives, sigmoid^2 x 100 / (N_anchor - N_obj) on negatives; no class term.
   Plus (ours) a hard-negative term: its weight x the mean sigmoid^2 of each image's 3 x n_pos (at least 8)
-  highest-scoring negatives (SSD's 3:1 mining; aerograsp_train/loss.py). Weight by segment: {hard_segments}.
+  highest-scoring background anchors, i.e. neither positive nor within IoU 0.3 of a GT (SSD's 3:1 mining;
+  aerograsp_train/loss.py). Weight by segment: {hard_segments}.
 - Matching: SqueezeDet's one best unclaimed anchor per GT by exact polygon IoU (candidates pre-ranked by the
   paper's IoU*, wrapped, top 160 computed exactly), nearest-anchor fallback; plus (ours) anchors with IoU >= 0.5
   (at most 6 per GT) as positives.
