@@ -150,15 +150,25 @@ def breakdown(gt_records, fp_scores_per_image, threshold: float) -> dict:
                 fp_per_image=round(sum(fps) / max(len(fps), 1), 3), images_with_fp=sum(1 for n in fps if n))
 
 
-def theta_by_aspect(errors_deg, aspects, edges=(1.0, 1.5, 2.0, 3.0, 1e9)) -> dict:
-    """theta error median / p95 / n by the GT's w/h: a near-round box has a weakly defined angle."""
+def theta_by(errors_deg, values, edges) -> dict:
+    """theta error median / p95 / n grouped by a GT attribute into [edges[i], edges[i+1]) buckets."""
     import numpy as np
 
     groups: dict = {}
-    for e, a in zip(errors_deg, aspects):
+    for e, a in zip(errors_deg, values):
         groups.setdefault(_bucket(a, list(edges)), []).append(e)
     return {k: dict(median=round(float(np.median(v)), 2), p95=round(float(np.percentile(v, 95)), 2), n=len(v))
             for k, v in sorted(groups.items(), key=_bucket_order)}
+
+
+def theta_by_aspect(errors_deg, aspects, edges=(1.0, 1.5, 2.0, 3.0, 1e9)) -> dict:
+    """By the GT's w/h: a near-round box has a weakly defined angle."""
+    return theta_by(errors_deg, aspects, edges)
+
+
+def theta_by_size(errors_deg, long_sides_px, edges=(0.0, 40.0, 80.0, 1e9)) -> dict:
+    """By the GT's long side in px, the ranges of ap50_by_size: at stride 16 a 30 px bottle spans two cells."""
+    return theta_by(errors_deg, long_sides_px, edges)
 
 
 def main(argv=None) -> int:
@@ -196,7 +206,7 @@ def main(argv=None) -> int:
         return 1
     res = {0.5: ([], []), 0.25: ([], [])}
     n_gt = 0
-    th_err, th_aspect = [], []
+    th_err, th_aspect, th_size = [], [], []
     n_valid_gt = 0
     gt_records, fp_scores = [], []
     by_size = {k: ([], [], [0]) for k in SIZE_RANGES}
@@ -224,6 +234,7 @@ def main(argv=None) -> int:
                         b = canonical(*boxes[di])
                         th_err.append(float(np.degrees(angle_error(b[4], gts[bj][4]))))
                         th_aspect.append(float(gts[bj][2] / max(gts[bj][3], 1e-9)))
+                        th_size.append(float(max(gts[bj][2], gts[bj][3])))
             if thr == 0.5:
                 fp_scores.append(fp_here)
         for k, (lo, hi) in SIZE_RANGES.items():
@@ -244,6 +255,7 @@ def main(argv=None) -> int:
         iou="exact polygon", nms=dict(top_n=D.TOP_N, iou=nms_iou),
         breakdown=breakdown(gt_records, fp_scores, args.operating_score),
         theta_by_aspect=theta_by_aspect(th_err, th_aspect),
+        theta_by_size_px=theta_by_size(th_err, th_size),
         best_f1_at_iou50=best_f1(*res[0.5], n_gt),
         ap50_by_size={k: dict(ap=round(voc_ap(sc, tp, n[0]), 4), gts=n[0]) for k, (sc, tp, n) in by_size.items()},
     )

@@ -45,6 +45,12 @@ def test_theta_error_is_grouped_by_aspect():
     assert t == {"1-1.5": {"median": 2.0, "p95": 2.9, "n": 2}, "3+": {"median": 20.0, "p95": 20.0, "n": 1}}
 
 
+def test_theta_error_is_grouped_by_long_side_in_the_ap_size_ranges():
+    t = E.theta_by_size([8.0, 2.0, 4.0, 1.0], [25.0, 39.9, 40.0, 300.0])
+    assert list(t) == ["0-40", "40-80", "80+"]
+    assert t["0-40"] == {"median": 5.0, "p95": 7.7, "n": 2} and t["40-80"]["n"] == 1 and t["80+"]["median"] == 1.0
+
+
 def test_best_f1_threshold_keeps_ties_together():
     # scores 0.9 TP, 0.8 FP, 0.8 TP, 0.3 TP; 4 GTs. At 0.8: 2 TP of 3 kept, recall 0.5 -> F1 0.571;
     # at 0.3: 3 of 4 kept, recall 0.75, precision 0.75 -> F1 0.75 (best); never splits the 0.8 pair.

@@ -54,3 +54,6 @@ def test_failure_table_lists_recall_by_attribute():
                                   "fp_per_image_at": 0.5, "fp_per_image": 5.83, "images_with_fp": 486})
     assert "| box long side (px) | 0-40: 204/338 |" in t and "| look | glass: 1/2 |" in t
     assert "5.83 an image" in t
+    t = write_card.failure_table({"recall_by": {}, "fp_per_image_at": 0.5, "fp_per_image": 0.0, "images_with_fp": 0},
+                                 theta_size={"0-40": {"median": 6.4, "p95": 34.7, "n": 147}})
+    assert "long side in px (median / p95 deg, n): 0-40: 6.4 / 34.7 (147)" in t
