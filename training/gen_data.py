@@ -2,7 +2,8 @@
 
 Each shard is training/data/<split>/shard_NNNNN/ with JPEGs and labels.json (written last, atomically,
 so a shard with labels.json is done and is skipped on a rerun). Seeds: shard s of split `train` uses
-seed 1000 + s, of split `test` 900000 + s, so test images never share a seed with training ones.
+seed 1000 + s, of split `test` 900000 + s, so test images never share a seed with training ones; split
+`val` (800000 + s) is where post-processing settings are chosen, so the test split is only reported on.
 Image i of a shard uses rng([shard_seed, i]); the shard seed also draws that shard's textures.
 """
 
@@ -16,7 +17,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-SPLIT_SEED = {"train": 1000, "test": 900000}
+SPLIT_SEED = {"train": 1000, "val": 800000, "test": 900000}
 
 
 def render_shard(out_dir: str, split: str, shard: int, n: int) -> int:

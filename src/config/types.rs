@@ -136,5 +136,6 @@ pub struct VisionConfig {
     pub top_n: usize,
     pub nms_iou: f64,
     pub iou: String,
+    pub vote: bool,
     pub reconnect_s: f64,
 }

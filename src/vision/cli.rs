@@ -47,6 +47,9 @@ pub struct DetectArgs {
     /// Anchors decoded per image (best scores first).
     #[arg(long, default_value_t = 64)]
     pub top_n: usize,
+    /// Keep NMS's boxes as they are: no box voting (on by default, as in config.toml).
+    #[arg(long)]
+    pub no_vote: bool,
     /// tract threads.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
@@ -115,6 +118,7 @@ fn config(args: &DetectArgs) -> Result<DetectorConfig, String> {
             top_n: args.top_n,
             nms_iou: args.nms_iou,
             iou: args.iou,
+            vote: !args.no_vote,
         },
     })
 }

@@ -7,7 +7,8 @@
 //! score are broken by the lower id, as in the Python reference, so both pick the same top-N.
 //!
 //! Order of work, for speed: only the confidence plane is read for all 29,484 anchors; the best
-//! `top_n` logits (sigmoid is monotonic) are then thresholded, decoded and handed to NMS. Boxes are
+//! `top_n` logits (sigmoid is monotonic) are then thresholded, decoded and handed to NMS (and the
+//! survivors to box voting, `vote.rs`). Boxes are
 //! normalized (w = long side, θ in [0, π)) and not clipped to the image: clipping an oriented box
 //! changes its shape, and a bottle cut by the border still has its true centre outside.
 
@@ -20,6 +21,7 @@ use super::error::VisionError;
 use super::iou::IouKind;
 use super::nms::nms_into;
 use super::obb::{wrap_pi, Obb};
+use super::vote::vote_in_place;
 
 pub const SIZES: usize = 9;
 pub const ANGLES: usize = 9;
@@ -45,6 +47,9 @@ pub struct DecodeConfig {
     /// NMS drops a box that overlaps a kept one by more than this (SqueezeDet's NMS_THRESH = 0.4).
     pub nms_iou: f64,
     pub iou: IouKind,
+    /// Box voting after NMS (`vote.rs`): each kept box becomes the score-weighted mean of the
+    /// candidates overlapping it by more than `nms_iou`.
+    pub vote: bool,
 }
 
 impl Default for DecodeConfig {
@@ -54,6 +59,7 @@ impl Default for DecodeConfig {
             top_n: 64,
             nms_iou: 0.4,
             iou: IouKind::Exact,
+            vote: true,
         }
     }
 }
@@ -229,7 +235,8 @@ impl Decoder {
         .normalized()
     }
 
-    /// Top-N by score, threshold, decode, NMS. `preds` is the flat NCHW tensor.
+    /// Top-N by score, threshold, decode, NMS, then box voting when `cfg.vote`. `preds` is the flat
+    /// NCHW tensor.
     pub fn decode(
         &mut self,
         preds: &[f32],
@@ -280,6 +287,9 @@ impl Decoder {
             }
         }
         nms_into(&self.boxes, cfg.nms_iou, cfg.iou, &mut self.kept);
+        if cfg.vote {
+            vote_in_place(&mut self.kept, &self.boxes, cfg.nms_iou, cfg.iou);
+        }
         Ok(&self.kept)
     }
 }

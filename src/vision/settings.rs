@@ -125,6 +125,7 @@ pub fn from_config(v: &VisionConfig) -> Result<(FrameSourceConfig, DetectorConfi
                 top_n: v.top_n,
                 nms_iou: v.nms_iou,
                 iou: parse_iou(&v.iou)?,
+                vote: v.vote,
             },
         },
     ))

@@ -4,7 +4,8 @@ Written from the contract by the vision author, separately from both the Rust de
 training author's `training/aerograsp_train/decode.py`; the cross-check compares the Rust
 pipeline with each. Same post-processing as the Rust side: top-N by score (ties: lower anchor id
 first, id = k*Fh*Fw + i*Fw + j), keep score >= threshold, normalize (w = long side, θ in [0, π)),
-greedy NMS (only kept boxes suppress) with the exact polygon IoU (shapely) or the paper's IoU*.
+greedy NMS (only kept boxes suppress) with the exact polygon IoU (shapely) or the paper's IoU*, then
+box voting (each kept box := score-weighted mean of the candidates overlapping it by > nms_iou).
 """
 
 from __future__ import annotations
@@ -53,7 +54,19 @@ def normalize(b):
     return [cx, cy, w, h, 0.0 if t >= math.pi else t]
 
 
-def decode(preds, anchors: dict, threshold=0.5, top_n=64, nms_iou=0.4, iou="exact"):
+def vote(center, pool, nms_iou: float, f):
+    """The score-weighted mean box of the (box, score, id) candidates in `pool` overlapping `center`."""
+    voters = [(b, s) for b, s, _ in pool if f(center, b) > nms_iou]
+    sw = sum(s for _, s in voters)
+    mean = lambda g: sum(s * g(b) for b, s in voters) / sw  # noqa: E731
+    # theta and theta + pi are one box: average the doubled angle as a unit vector
+    ss, sc = mean(lambda b: math.sin(2 * b[4])) * sw, mean(lambda b: math.cos(2 * b[4])) * sw
+    t = 0.5 * math.atan2(ss, sc) if math.hypot(ss, sc) > 1e-9 * sw else center[4]
+    return normalize([mean(lambda b: b[0]), mean(lambda b: b[1]), math.exp(mean(lambda b: math.log(max(b[2], 1e-9)))),
+                      math.exp(mean(lambda b: math.log(max(b[3], 1e-9)))), t])
+
+
+def decode(preds, anchors: dict, threshold=0.5, top_n=64, nms_iou=0.4, iou="exact", voting=True):
     """preds (1, 486, Fh, Fw) -> list of (box [cx, cy, w, h, theta], score, anchor id), best first."""
     fh, fw = anchors["grid"]
     ih, iw = anchors["input"]
@@ -87,6 +100,8 @@ def decode(preds, anchors: dict, threshold=0.5, top_n=64, nms_iou=0.4, iou="exac
     for cand in out:
         if all(f(k[0], cand[0]) <= nms_iou for k in kept):
             kept.append(cand)
+    if voting:
+        kept = [(vote(b, out, nms_iou, f), s, a) for b, s, a in kept]
     return kept
 
 

@@ -104,10 +104,10 @@ def scene(path: Path, seed: int, w: int = 424, h: int = 240) -> np.ndarray:
     return np.asarray(Image.open(path).convert("RGB"))
 
 
-def run_detect(binary: Path, model: Path, images: list[Path], threshold: float, iou: str) -> dict:
+def run_detect(binary: Path, model: Path, images: list[Path], threshold: float, iou: str, voting: bool = True) -> dict:
     r = subprocess.run(
         [str(binary), "detect", "--json", "--model", str(model), "--threshold", str(threshold), "--iou", iou,
-         *map(str, images)],
+         *([] if voting else ["--no-vote"]), *map(str, images)],
         capture_output=True, text=True, timeout=300,
     )
     assert r.returncode == 0, r.stderr
@@ -135,27 +135,28 @@ def assert_same(rust: list[dict], ref: list[tuple[list[float], float]], what: st
         assert abs(rb["score"] - score) < 1e-3, f"{what}: score {rb['score']} vs {score}"
 
 
-@pytest.mark.parametrize("iou", ["exact", "approx"])
+@pytest.mark.parametrize("iou,voting", [("exact", True), ("approx", True), ("exact", False)],
+                         ids=["exact", "approx", "exact-no-vote"])
 @pytest.mark.parametrize("name,model,threshold", models(), ids=[m[0] for m in models()])
-def test_rust_pipeline_matches_onnxruntime_and_reference(binary, tmp_path, name, model, threshold, iou):
+def test_rust_pipeline_matches_onnxruntime_and_reference(binary, tmp_path, name, model, threshold, iou, voting):
     anchors = json.loads((model.parent / "anchors.json").read_text())
     paths, arrays = [], []
     for seed in range(4):
         p = tmp_path / f"scene{seed}.png"
         arrays.append(scene(p, seed))
         paths.append(p)
-    report = run_detect(binary, model, paths, threshold, iou)
+    report = run_detect(binary, model, paths, threshold, iou, voting)
     sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
     train = training_decode() if iou == "exact" else None
     total = 0
     for p, rgb, res in zip(paths, arrays, report["images"]):
         assert res["error"] is None and not res["resized"]
         preds = sess.run(None, {sess.get_inputs()[0].name: ref_decode.preprocess(rgb, anchors)})[0]
-        ref = ref_decode.decode(preds, anchors, threshold=threshold, iou=iou)
+        ref = ref_decode.decode(preds, anchors, threshold=threshold, iou=iou, voting=voting)
         assert_same(res["detections"], [(b, s) for b, s, _ in ref], f"{name}/{p.name} vs ref_decode")
         assert [d["anchor"] for d in res["detections"]] == [a for _, _, a in ref]
         if train is not None:
-            boxes, scores = train.detect(preds, anchors, min_score=threshold, top_n=64, nms_iou=0.4)
+            boxes, scores = train.detect(preds, anchors, min_score=threshold, top_n=64, nms_iou=0.4, vote=voting)
             assert_same(res["detections"], list(zip(boxes.tolist(), scores.tolist())),
                         f"{name}/{p.name} vs training decode.py")
         total += len(res["detections"])

@@ -3,7 +3,8 @@
 The Rust cross-check imports this with the test venv (numpy, onnxruntime, shapely; no torch), so
 nothing here may import torch. Post-processing (ours; the contract fixes only the decode):
 keep the TOP_N highest scores (SqueezeDet's TOP_N_DETECTION = 64), drop scores below `min_score`,
-then greedy NMS (a box suppressed by a kept box only) with exact rotated polygon IoU > `nms_iou`.
+then greedy NMS (a box suppressed by a kept box only) with exact rotated polygon IoU > `nms_iou`,
+then box voting (`vote_boxes`, as Rust `vision::vote`).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import math
 
 import numpy as np
 
-from .geometry import rotated_iou
+from .geometry import canonical, rotated_iou
 
 TOP_N = 64
 NMS_IOU = 0.4
@@ -82,8 +83,29 @@ def nms(boxes, scores, nms_iou: float = NMS_IOU):
     return np.array(keep, dtype=np.int64)
 
 
-def detect(preds, anchors: dict, min_score: float = MIN_SCORE, top_n: int = TOP_N, nms_iou: float = NMS_IOU):
-    """Full post-processing: decode, top-N, score threshold, NMS. Returns (boxes (M,5), scores (M,))."""
+def vote_boxes(boxes, scores, keep, vote_iou: float):
+    """Box voting: each kept box -> the score-weighted mean of the boxes overlapping it by > vote_iou
+    (itself included). Centre arithmetic, sides geometric, theta the doubled-angle circular mean (1 and
+    179 deg average to 0, not 90); voters at right angles to each other leave the kept box's theta.
+    """
+    cb = np.stack(canonical(*np.asarray(boxes, dtype=np.float64).T), axis=1)
+    out = np.empty((len(keep), 5))
+    for n, k in enumerate(keep):
+        m = np.array([rotated_iou(cb[k], c) > vote_iou for c in cb])
+        wt = scores[m]
+        sw = wt.sum()
+        v = cb[m]
+        ssin, scos = np.sum(wt * np.sin(2 * v[:, 4])), np.sum(wt * np.cos(2 * v[:, 4]))
+        th = (0.5 * math.atan2(ssin, scos)) % math.pi if math.hypot(ssin, scos) > 1e-9 * sw else cb[k, 4]
+        sides = np.exp(np.sum(wt[:, None] * np.log(np.maximum(v[:, 2:4], 1e-9)), axis=0) / sw)
+        out[n] = np.stack(canonical(np.sum(wt * v[:, 0]) / sw, np.sum(wt * v[:, 1]) / sw, sides[0], sides[1], th))
+    return out
+
+
+def detect(preds, anchors: dict, min_score: float = MIN_SCORE, top_n: int = TOP_N, nms_iou: float = NMS_IOU,
+           vote: bool = True):
+    """Full post-processing: decode, top-N, score threshold, NMS, box voting (unless vote=False).
+    Returns (boxes (M,5), scores (M,))."""
     boxes, scores = decode_all(preds, anchors)
     top = np.argsort(-scores, kind="stable")[:top_n]
     top = top[scores[top] >= min_score]
@@ -91,6 +113,8 @@ def detect(preds, anchors: dict, min_score: float = MIN_SCORE, top_n: int = TOP_
     keep = nms(b, s, nms_iou)
     if len(keep) == 0:
         return np.zeros((0, 5)), np.zeros((0,))
+    if vote:
+        return vote_boxes(b, s, keep, nms_iou), s[keep]
     return b[keep], s[keep]
 
 

@@ -85,3 +85,20 @@ def test_voc_ap_all_point():
     assert evaluate.voc_ap([0.9, 0.8], [True, True], 2) == pytest.approx(1.0)
     assert evaluate.voc_ap([0.9, 0.8], [False, True], 2) == pytest.approx(0.25)
     assert evaluate.voc_ap([], [], 3) == 0.0
+
+
+def test_vote_averages_overlapping_boxes_by_score_and_across_the_theta_seam():
+    # 178 and 4 deg, weights 3:1, 4 px apart: one direction near 179.5 deg (not ~135), centre 1 px over.
+    boxes = np.array([[100.0, 50.0, 40.0, 10.0, math.radians(178)], [104.0, 50.0, 10.0, 40.0, math.radians(94)]])
+    scores = np.array([0.75, 0.25])
+    v = D.vote_boxes(boxes, scores, [0], 0.4)[0]
+    assert abs(v[0] - 101.0) < 1e-9 and abs(v[2] - 40.0) < 1e-9 and abs(v[3] - 10.0) < 1e-9
+    t = 0.5 * math.degrees(math.atan2(0.75 * math.sin(math.radians(356)) + 0.25 * math.sin(math.radians(8)),
+                                      0.75 * math.cos(math.radians(356)) + 0.25 * math.cos(math.radians(8)))) % 180
+    assert abs(math.degrees(v[4]) - t) < 1e-9 and 178 < t < 180
+
+
+def test_vote_leaves_boxes_without_overlapping_voters_alone():
+    boxes = np.array([[100.0, 50.0, 40.0, 10.0, 0.3], [300.0, 50.0, 40.0, 10.0, 1.0]])
+    v = D.vote_boxes(boxes, np.array([0.9, 0.8]), [0, 1], 0.4)
+    np.testing.assert_allclose(v, boxes, atol=1e-12)
