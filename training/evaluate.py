@@ -132,6 +132,28 @@ def _bucket_order(item):
         return (1, 0.0, item[0])
 
 
+FP_KINDS = ("background", "duplicate", "off_target")
+
+
+def fp_kinds(iou, matched, scores, threshold: float, touch: float = 0.1) -> dict:
+    """One image's false positives at score >= threshold, by what they sit on:
+    "duplicate": a second box on a bottle another detection found; "off_target": on a bottle nobody found
+    but with IoU < the match threshold (the box is off); "background": IoU <= touch with every bottle
+    (a distractor, a texture). Decides whether misses or look-alikes cost the AP.
+    """
+    found = {j for j in matched if j is not None and j >= 0}
+    out = dict.fromkeys(FP_KINDS, 0)
+    for d, j in enumerate(matched):
+        if j != -1 or scores[d] < threshold:
+            continue
+        row = list(iou[d]) if len(iou) else []
+        if not row or max(row) <= touch:
+            out["background"] += 1
+        else:
+            out["duplicate" if int(max(range(len(row)), key=row.__getitem__)) in found else "off_target"] += 1
+    return out
+
+
 def breakdown(gt_records, fp_scores_per_image, threshold: float) -> dict:
     """gt_records: (attrs dict, hit bool) per GT; fp_scores_per_image: list of FP score lists.
 
@@ -210,6 +232,7 @@ def main(argv=None) -> int:
     th_err, th_aspect, th_size = [], [], []
     n_valid_gt = 0
     gt_records, fp_scores = [], []
+    fp_kind_counts = dict.fromkeys(FP_KINDS, 0)
     by_size = {k: ([], [], [0]) for k in SIZE_RANGES}
     for it in items:
         x = load_image(it["path"])[None]
@@ -238,6 +261,8 @@ def main(argv=None) -> int:
                         th_size.append(float(max(gts[bj][2], gts[bj][3])))
             if thr == 0.5:
                 fp_scores.append(fp_here)
+                for k, v in fp_kinds(iou, matched, scores, args.operating_score).items():
+                    fp_kind_counts[k] += v
         for k, (lo, hi) in SIZE_RANGES.items():
             pairs, n_in = match_in_range(iou, scores, np.maximum(boxes[:, 2], boxes[:, 3]) if len(boxes) else [],
                                          np.maximum(gts[:, 2], gts[:, 3]) if len(gts) else [], lo, hi)
@@ -254,7 +279,7 @@ def main(argv=None) -> int:
         theta_err_deg_p95=round(float(np.percentile(th_err, 95)), 2) if th_err else None,
         theta_err_n=len(th_err), angle_defined_gts=n_valid_gt, min_score=args.min_score,
         iou="exact polygon", nms=dict(top_n=D.TOP_N, iou=nms_iou, vote=not args.no_vote),
-        breakdown=breakdown(gt_records, fp_scores, args.operating_score),
+        breakdown=dict(breakdown(gt_records, fp_scores, args.operating_score), fp_kinds=fp_kind_counts),
         theta_by_aspect=theta_by_aspect(th_err, th_aspect),
         theta_by_size_px=theta_by_size(th_err, th_size),
         best_f1_at_iou50=best_f1(*res[0.5], n_gt),

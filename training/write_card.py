@@ -157,7 +157,11 @@ def failure_table(bd: dict, theta: dict | None = None, best: dict | None = None,
             f"Bottles found (IoU >= 0.5, score >= {bd['fp_per_image_at']}) out of those present, by attribute:\n\n"
             "| attribute | found / present |\n|---|---|\n" + "\n".join(rows) +
             f"\n\nFalse positives at score >= {bd['fp_per_image_at']}: {bd['fp_per_image']} an image "
-            f"({bd['images_with_fp']} images with at least one).\n"
+            f"({bd['images_with_fp']} images with at least one)"
+            + (f"; by what they sit on: {bd['fp_kinds']['background']} on background (IoU <= 0.1 with every bottle: "
+               f"distractors, textures), {bd['fp_kinds']['duplicate']} duplicates of a found bottle, "
+               f"{bd['fp_kinds']['off_target']} on a missed bottle with the box off" if bd.get("fp_kinds") else "")
+            + ".\n"
             + ("\ntheta error by the GT's aspect w/h (median / p95 deg, n): "
                + "; ".join(f"{k}: {v['median']} / {v['p95']} ({v['n']})" for k, v in theta.items()) + "\n"
                if theta else "")

@@ -82,3 +82,12 @@ def test_plain_matching_takes_the_best_unused_gt_and_the_first_of_ties():
     matched, n = E.match_detections(iou, 0.5)
     assert (matched, n) == ([1, 0, -1, -1], 2)
     assert E.match_detections([[0.6, 0.6]], 0.5)[0] == [0]
+
+
+def test_false_positives_are_sorted_by_what_they_sit_on():
+    # GT 0 found by det 0; det 1 is a second box on GT 0; det 2 touches GT 1 (never found) at IoU 0.3;
+    # det 3 overlaps nothing; det 4 is background but below the threshold.
+    iou = [[0.9, 0.0], [0.45, 0.0], [0.0, 0.3], [0.05, 0.0], [0.0, 0.0]]
+    k = E.fp_kinds(iou, [0, -1, -1, -1, -1], [0.9, 0.8, 0.7, 0.6, 0.2], threshold=0.5)
+    assert k == {"background": 1, "duplicate": 1, "off_target": 1}
+    assert E.fp_kinds([[], []], [-1, -1], [0.9, 0.9], threshold=0.5) == {"background": 2, "duplicate": 0, "off_target": 0}
