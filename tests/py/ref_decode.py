@@ -58,6 +58,8 @@ def vote(center, pool, nms_iou: float, f):
     """The score-weighted mean box of the (box, score, id) candidates in `pool` overlapping `center`."""
     voters = [(b, s) for b, s, _ in pool if f(center, b) > nms_iou]
     sw = sum(s for _, s in voters)
+    if not sw > 0:
+        return center
     mean = lambda g: sum(s * g(b) for b, s in voters) / sw  # noqa: E731
     # theta and theta + pi are one box: average the doubled angle as a unit vector
     ss, sc = mean(lambda b: math.sin(2 * b[4])) * sw, mean(lambda b: math.cos(2 * b[4])) * sw

@@ -94,6 +94,9 @@ def vote_boxes(boxes, scores, keep, vote_iou: float):
         m = np.array([rotated_iou(cb[k], c) > vote_iou for c in cb])
         wt = scores[m]
         sw = wt.sum()
+        if not sw > 0:  # all voters scored 0 (a threshold of 0 on saturated logits): nothing to weigh
+            out[n] = np.stack(canonical(*cb[k]))
+            continue
         v = cb[m]
         ssin, scos = np.sum(wt * np.sin(2 * v[:, 4])), np.sum(wt * np.cos(2 * v[:, 4]))
         th = (0.5 * math.atan2(ssin, scos)) % math.pi if math.hypot(ssin, scos) > 1e-9 * sw else cb[k, 4]
