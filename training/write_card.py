@@ -22,7 +22,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
   float32 1x486x14x26, channel `k*6 + f`, f = (v_x, v_y, v_w, v_h, v_theta, conf_logit) — exactly
   docs/CONTRACTS.md "Detector model". `models/anchors.json`: the 9 k-means sizes x 9 angles, grid, mean/std.
 - Reference decode + NMS: `training/aerograsp_train/decode.py` (numpy). Post-processing used for the
-  figures below: top 64 scores, score >= {min_score}, greedy NMS at exact polygon IoU 0.4.
+  figures below: top 64 scores, score >= {min_score}, greedy NMS at exact polygon IoU 0.4{voting}.
 
 ## Model
 - Backbone: torchvision `squeezenet1_1(weights=None).features`, from scratch (no ImageNet weights), BatchNorm
@@ -248,7 +248,9 @@ def main(argv=None) -> int:
 
     text = TEMPLATE.format(
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
-        min_score=ev["min_score"], dec_err=f'{ex["max_px_contract_vs_train_decode"]:.1e}' if ex else "?",
+        min_score=ev["min_score"],
+        voting=(", then box voting (each kept box := the score-weighted mean of the candidates overlapping it by more "
+                "than 0.4; training/README.md)") if ev.get("nms", {}).get("vote") else "", dec_err=f'{ex["max_px_contract_vs_train_decode"]:.1e}' if ex else "?",
         sizes=", ".join(f"{w:g}x{h:g}" for w, h in ck["sizes_px"]), ema=round(ck.get("ema_loss") or 0, 3),
         n_train=n_train, n_shards=len(shards), sitl_line=sitl_line, sitl_eval=sitl_eval, latency=latency, ck_images=ck.get("images"), n_masked=n_masked,
         n_test_boxes=ev["test_boxes"], n_test=ev["test_images"], ap50=ev["ap50_all_point"],
