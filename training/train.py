@@ -57,6 +57,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--hard-neg", type=float, default=0.0,
                     help="weight of the hard-negative confidence term (loss.py); 0 is SqueezeDet's loss alone")
+    ap.add_argument("--clip-norm", type=float, default=1.0,
+                    help="clip each parameter's gradient to this norm (SqueezeDet's MAX_GRAD_NORM = 1, per variable); "
+                         "0 turns clipping off")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                     help="bf16 autocast (fp32 master weights) where the CPU has AVX-512 BF16; auto picks it then")
     args = ap.parse_args(argv)
@@ -139,9 +142,10 @@ def main(argv=None) -> int:
         loss, parts = squeezedet_loss(preds, batch, hard_neg=args.hard_neg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        for p in model.parameters():
-            if p.grad is not None:
-                torch.nn.utils.clip_grad_norm_([p], 1.0)
+        if args.clip_norm > 0:
+            for p in model.parameters():
+                if p.grad is not None:
+                    torch.nn.utils.clip_grad_norm_([p], args.clip_norm)
         opt.step()
         step += 1
         lv = float(loss)

@@ -2,6 +2,7 @@
 # Start (or resume) a background training run (RUN, default r1) at the lowest priority.
 # HARD_NEG (default 0) weights the hard-negative confidence term (aerograsp_train/loss.py).
 # THREADS (default 1) sets torch's intra-op threads; nice 19 lets builds and tests go first.
+# CLIP (default 1, SqueezeDet's) clips each parameter's gradient norm; 0 turns it off.
 # STEPS (default 60000) is where it stops; LR (default 0.01) is the base learning rate from this resume on (a step decay: resume with LR=0.001).
 cd "$(dirname "$0")"
 THREADS=${THREADS:-1}
@@ -9,6 +10,7 @@ LR=${LR:-0.01}
 STEPS=${STEPS:-60000}
 RUN=${RUN:-r1}
 HARD_NEG=${HARD_NEG:-0}
+CLIP=${CLIP:-1}
 export OMP_NUM_THREADS=$THREADS MKL_NUM_THREADS=$THREADS
 mkdir -p runs/$RUN
-exec nice -n 19 .venv/bin/python train.py --run "$RUN" --steps "$STEPS" --threads "$THREADS" --lr "$LR" --hard-neg "$HARD_NEG" >> "runs/$RUN/stdout.txt" 2>&1
+exec nice -n 19 .venv/bin/python train.py --run "$RUN" --steps "$STEPS" --threads "$THREADS" --lr "$LR" --hard-neg "$HARD_NEG" --clip-norm "$CLIP" >> "runs/$RUN/stdout.txt" 2>&1

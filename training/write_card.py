@@ -50,7 +50,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
   paper's IoU*, wrapped, top 160 computed exactly), nearest-anchor fallback; plus (ours) anchors with IoU >= 0.5
   (at most 6 per GT) as positives.
 - Schedule: SGD momentum 0.9, weight decay 1e-4, linear warm-up over the first 300 steps, per-tensor gradient
-  clip 1.0, batch 20; base lr by segment (from the run's log: each start/resume and its arguments):
+  clip by segment: {clip_segments} (SqueezeDet's 1.0; 0 = off), batch 20; base lr by segment (from the run's log: each start/resume and its arguments):
   {lr_segments} (train.py also halves it every 10k steps). 3 of 4 steps use 160x288 crops aligned to the stride (boxes whole
   inside), every 4th a full 240x424 frame; horizontal flips.
 - Steps: **{step}** ({ema} smoothed loss at the end). CPU only ({threads} torch threads), at nice 19 on a shared 2-core machine.
@@ -102,8 +102,8 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 def run_segments(log_path: str, last_step: int) -> list[dict]:
     """The run's (re)starts from its log's `# ... start|resume at step N, ... args {...}` lines.
 
-    A segment is a stretch with the same base lr, threads, hard-negative weight and precision (logs
-    older than the bf16 change carry no precision token: fp32).
+    A segment is a stretch with the same base lr, threads, hard-negative weight, gradient clip and precision
+    (logs older than the bf16 change carry no precision token: fp32; older than --clip-norm: clip 1).
     """
     import ast
     import re
@@ -115,8 +115,8 @@ def run_segments(log_path: str, last_step: int) -> list[dict]:
             a = ast.literal_eval(m.group(3))
             prec = "bf16" if re.search(r"\bbf16\b", m.group(2)) else "fp32"
             segs.append(dict(step=int(m.group(1)), lr=a["lr"], threads=a.get("threads", 1),
-                             hard_neg=a.get("hard_neg", 0.0), precision=prec))
-    key = lambda sg: (sg["lr"], sg["threads"], sg["hard_neg"], sg["precision"])  # noqa: E731
+                             hard_neg=a.get("hard_neg", 0.0), clip=a.get("clip_norm", 1.0), precision=prec))
+    key = lambda sg: (sg["lr"], sg["threads"], sg["hard_neg"], sg["clip"], sg["precision"])  # noqa: E731
     merged = []
     for sg in segs:
         if sg["step"] <= last_step and (not merged or key(merged[-1]) != key(sg)):
@@ -209,6 +209,7 @@ def main(argv=None) -> int:
     lr_segments = "; ".join(f"{lr:g} for steps {a}-{b}" for lr, a, b in _spans(segs, ck["step"], "lr")) or "0.01"
     hard = [f"{w:g} for steps {a}-{b}" for w, a, b in _spans(segs, ck["step"], "hard_neg")]
     prec = [f"{p} for steps {a}-{b}" for p, a, b in _spans(segs, ck["step"], "precision")]
+    clip = [f"{c:g} for steps {a}-{b}" for c, a, b in _spans(segs, ck["step"], "clip")]
     threads = "/".join(sorted({str(sg["threads"]) for sg in segs})) or "1"
 
     latency = ("The onnxruntime latency above is Python's, measured while other jobs may run; the deployed path is "
@@ -255,7 +256,7 @@ def main(argv=None) -> int:
         n_train=n_train, n_shards=len(shards), sitl_line=sitl_line, sitl_eval=sitl_eval, latency=latency, ck_images=ck.get("images"), n_masked=n_masked,
         n_test_boxes=ev["test_boxes"], n_test=ev["test_images"], ap50=ev["ap50_all_point"],
         ap25=ev["ap25_all_point"], th_med=ev["theta_err_deg_median"], th_p95=ev["theta_err_deg_p95"],
-        th_n=ev["theta_err_n"], size_rows=size_rows(ev.get("ap50_by_size")), lr_segments=lr_segments, hard_segments="; ".join(hard) or "0",
+        th_n=ev["theta_err_n"], size_rows=size_rows(ev.get("ap50_by_size")), lr_segments=lr_segments, hard_segments="; ".join(hard) or "0", clip_segments="; ".join(clip) or "1",
         precision_segments="; ".join(prec) or "fp32", failures=failure_table(ev.get("breakdown"), ev.get("theta_by_aspect"), ev.get("best_f1_at_iou50"), ev.get("theta_by_size_px")), threads=threads, notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
     )
     with open(args.out, "w") as f:

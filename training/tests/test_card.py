@@ -49,6 +49,18 @@ def test_precision_and_hard_negative_weight_start_segments_of_their_own(tmp_path
     assert write_card._spans(segs, 12000, "precision") == [["fp32", 9174, 9221], ["bf16", 9221, 12000]]
 
 
+def test_a_gradient_clip_change_starts_a_segment_and_old_logs_read_as_clip_1(tmp_path):
+    p = tmp_path / "log.txt"
+    a = "{'run': 'r5', 'lr': 0.003, 'threads': 1, 'hard_neg': 10.0%s}"
+    p.write_text("\n".join([
+        f"# 2026-12-13 21:00:00 resume at step 22501, 20000 images, bf16, args {a % ''}",
+        "# 2026-12-13 23:10:00 resume at step 28000, 20000 images, bf16, args " + a % ", 'clip_norm': 10.0",
+    ]) + "\n")
+    segs = write_card.run_segments(str(p), last_step=30000)
+    assert [(s["step"], s["clip"]) for s in segs] == [(22501, 1.0), (28000, 10.0)]
+    assert write_card._spans(segs, 30000, "clip") == [[1.0, 22501, 28000], [10.0, 28000, 30000]]
+
+
 def test_failure_table_lists_recall_by_attribute():
     t = write_card.failure_table({"recall_by": {"long_side_px": {"0-40": [204, 338]}, "look": {"glass": [1, 2]}},
                                   "fp_per_image_at": 0.5, "fp_per_image": 5.83, "images_with_fp": 486})
