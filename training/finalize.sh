@@ -1,5 +1,5 @@
 #!/bin/sh
-# Export the latest checkpoint of run $1 (default r1) to models/, evaluate it on N test images ($2,
+# Export the latest checkpoint of run $1 (default r1; env CKPT for another) to models/, evaluate it on N test images ($2,
 # default 300) and write models/MODEL_CARD.md (env STATUS, NOTES: the card's status line and notes). Training may keep running meanwhile.
 set -e
 cd "$(dirname "$0")/.."
@@ -8,7 +8,8 @@ N=${2:-300}
 export OMP_NUM_THREADS=1 MUJOCO_GL=egl
 PY=training/.venv/bin/python
 mkdir -p training/runs/$RUN/eval
-cp training/runs/$RUN/last.pt training/runs/$RUN/eval/exported.pt
+# CKPT picks another checkpoint of the run (one chosen on the validation split, say); default last.pt
+cp "${CKPT:-training/runs/$RUN/last.pt}" training/runs/$RUN/eval/exported.pt
 nice -n 10 $PY training/export.py --ckpt training/runs/$RUN/eval/exported.pt 2>/dev/null | tail -1 > training/runs/$RUN/eval/export.json
 cat training/runs/$RUN/eval/export.json
 nice -n 10 $PY training/evaluate.py --max-images "$N" --bench --out training/runs/$RUN/eval/eval.json
