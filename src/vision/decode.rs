@@ -7,10 +7,10 @@
 //! score are broken by the lower id, as in the Python reference, so both pick the same top-N.
 //!
 //! Order of work, for speed: only the confidence plane is read for all 29,484 anchors; the best
-//! `top_n` logits (sigmoid is monotonic) are then thresholded, decoded and handed to NMS (and the
-//! survivors to box voting, `vote.rs`). Boxes are
-//! normalized (w = long side, θ in [0, π)) and not clipped to the image: clipping an oriented box
-//! changes its shape, and a bottle cut by the border still has its true centre outside.
+//! `top_n` logits (sigmoid is monotonic) are then thresholded, decoded and handed to NMS, and NMS's
+//! survivors to box voting (`vote.rs`). Boxes are normalized (w = long side, θ in [0, π)) and not
+//! clipped to the image: clipping an oriented box changes its shape, and a bottle cut by the border
+//! still has its true centre outside.
 
 use std::cmp::Ordering;
 use std::path::{Path, PathBuf};
