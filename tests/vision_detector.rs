@@ -61,6 +61,7 @@ fn args(images: Vec<PathBuf>) -> DetectArgs {
         iou: IouKind::Exact,
         nms_iou: 0.4,
         top_n: 64,
+        no_vote: false,
         threads: 1,
     }
 }
