@@ -88,14 +88,32 @@ fn stub_model_detects_deterministically_with_one_and_two_threads() {
     for (x, y) in a.iter().zip(&c) {
         assert!((x.obb.cx - y.obb.cx).abs() < 1e-3 && (x.score - y.score).abs() < 1e-5);
     }
-    // Scores sorted, boxes normalized, NMS applied (no kept pair overlaps > 0.4).
+    // Scores sorted, boxes normalized.
     assert!(a.windows(2).all(|w| w[0].score >= w[1].score));
-    for (i, x) in a.iter().enumerate() {
+    for x in &a {
         assert!(x.obb.w >= x.obb.h && (0.0..std::f64::consts::PI).contains(&x.obb.theta_rad));
-        for y in &a[i + 1..] {
+    }
+    // Without voting, NMS's own output: no kept pair overlaps by more than 0.4. Voting then moves
+    // those boxes (so that bound no longer holds) but keeps which anchors and scores survived.
+    let mut plain_cfg = stub_config();
+    plain_cfg.decode.vote = false;
+    let (plain, _) = Detector::load(&plain_cfg)
+        .unwrap()
+        .detect(&rgb, 424, 240)
+        .unwrap();
+    for (i, x) in plain.iter().enumerate() {
+        for y in &plain[i + 1..] {
             assert!(IouKind::Exact.iou(&x.obb, &y.obb) <= 0.4);
         }
     }
+    let ids = |v: &[aerograsp::vision::Detection]| {
+        v.iter().map(|d| (d.anchor, d.score)).collect::<Vec<_>>()
+    };
+    assert_eq!(ids(&a), ids(&plain));
+    assert!(
+        a.iter().zip(&plain).any(|(v, p)| v.obb != p.obb),
+        "voting moved at least one box on this scene"
+    );
     // A different image gives different boxes: the output depends on the input.
     let (e, _) = d1.detect(&scene(424, 240, 2), 424, 240).unwrap();
     assert_ne!(a, e);
