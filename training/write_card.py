@@ -142,6 +142,14 @@ def size_rows(by_size: dict | None) -> str:
                      f"| {v['ap']} |" for k, v in (by_size or {}).items())
 
 
+def _theta_line(by: str, groups: dict | None) -> str:
+    """One card line of evaluate.py's theta_by_* groups, or nothing without them."""
+    if not groups:
+        return ""
+    return (f"\ntheta error by {by} (median / p95 deg, n): "
+            + "; ".join(f"{k}: {v['median']} / {v['p95']} ({v['n']})" for k, v in groups.items()) + "\n")
+
+
 def failure_table(bd: dict, theta: dict | None = None, best: dict | None = None, theta_size: dict | None = None) -> str:
     """Markdown for evaluate.py's breakdown: recall at the operating threshold by attribute."""
     if not bd:
@@ -162,12 +170,8 @@ def failure_table(bd: dict, theta: dict | None = None, best: dict | None = None,
                f"distractors, textures), {bd['fp_kinds']['duplicate']} duplicates of a found bottle, "
                f"{bd['fp_kinds']['off_target']} on a missed bottle with the box off" if bd.get("fp_kinds") else "")
             + ".\n"
-            + ("\ntheta error by the GT's aspect w/h (median / p95 deg, n): "
-               + "; ".join(f"{k}: {v['median']} / {v['p95']} ({v['n']})" for k, v in theta.items()) + "\n"
-               if theta else "")
-            + ("\ntheta error by the GT's long side in px (median / p95 deg, n): "
-               + "; ".join(f"{k}: {v['median']} / {v['p95']} ({v['n']})" for k, v in theta_size.items()) + "\n"
-               if theta_size else "")
+            + _theta_line("the GT's aspect w/h", theta)
+            + _theta_line("the GT's long side in px", theta_size)
             + (f"\nBest F1 at IoU 0.5 on the PR curve: {best['f1']} at score >= {best['threshold']} (precision "
                f"{best['precision']}, recall {best['recall']}).\n" if best and best.get("threshold") is not None else ""))
 

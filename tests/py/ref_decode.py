@@ -60,9 +60,10 @@ def vote(center, pool, nms_iou: float, f):
     sw = sum(s for _, s in voters)
     if not sw > 0:
         return center
-    mean = lambda g: sum(s * g(b) for b, s in voters) / sw  # noqa: E731
+    total = lambda g: sum(s * g(b) for b, s in voters)  # noqa: E731
+    mean = lambda g: total(g) / sw  # noqa: E731
     # theta and theta + pi are one box: average the doubled angle as a unit vector
-    ss, sc = mean(lambda b: math.sin(2 * b[4])) * sw, mean(lambda b: math.cos(2 * b[4])) * sw
+    ss, sc = total(lambda b: math.sin(2 * b[4])), total(lambda b: math.cos(2 * b[4]))
     t = 0.5 * math.atan2(ss, sc) if math.hypot(ss, sc) > 1e-9 * sw else center[4]
     return normalize([mean(lambda b: b[0]), mean(lambda b: b[1]), math.exp(mean(lambda b: math.log(max(b[2], 1e-9)))),
                       math.exp(mean(lambda b: math.log(max(b[3], 1e-9)))), t])

@@ -95,7 +95,7 @@ def vote_boxes(boxes, scores, keep, vote_iou: float):
         wt = scores[m]
         sw = wt.sum()
         if not sw > 0:  # all voters scored 0 (a threshold of 0 on saturated logits): nothing to weigh
-            out[n] = np.stack(canonical(*cb[k]))
+            out[n] = cb[k]
             continue
         v = cb[m]
         ssin, scos = np.sum(wt * np.sin(2 * v[:, 4])), np.sum(wt * np.cos(2 * v[:, 4]))
