@@ -105,13 +105,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
-    model = RotationSqueezeDet()
     info = {}
-    if args.ckpt:
-        ck = torch.load(args.ckpt, map_location="cpu", weights_only=False)
+    ck = torch.load(args.ckpt, map_location="cpu", weights_only=False) if args.ckpt else None
+    model = RotationSqueezeDet(head=ck.get("head", "linear") if ck else "linear")
+    if ck is not None:
         model.load_state_dict(ck["model"])
         sizes = ck["sizes_px"]
-        info = dict(step=ck["step"], run=ck.get("run"))
+        info = dict(step=ck["step"], run=ck.get("run"), head=ck.get("head", "linear"))
     else:
         if not args.anchors:
             ap.error("a random init needs --anchors")

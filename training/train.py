@@ -60,6 +60,11 @@ def main(argv=None) -> int:
     ap.add_argument("--clip-norm", type=float, default=1.0,
                     help="clip each parameter's gradient to this norm (SqueezeDet's MAX_GRAD_NORM = 1, per variable); "
                          "0 turns clipping off")
+    ap.add_argument("--conf-target", choices=["iou", "one"], default="iou",
+                    help="what a positive anchor's confidence is trained toward: its box's IoU (SqueezeDet) or 1")
+    ap.add_argument("--head", choices=["linear", "residual"], default=None,
+                    help="head design (model.py); default: the checkpoint's, or linear for a new run. "
+                         "A residual head given for a linear checkpoint grows it (model.grow)")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                     help="bf16 autocast (fp32 master weights) where the CPU has AVX-512 BF16; auto picks it then")
     args = ap.parse_args(argv)
@@ -71,20 +76,28 @@ def main(argv=None) -> int:
     from aerograsp_train import anchors as A
     from aerograsp_train.data import BatchMaker, ShardIndex
     from aerograsp_train.loss import squeezedet_loss
-    from aerograsp_train.model import RotationSqueezeDet
+    from aerograsp_train.model import RotationSqueezeDet, grow
 
     torch.set_num_threads(args.threads)
     run_dir = os.path.join(HERE, "runs", args.run)
     os.makedirs(run_dir, exist_ok=True)
     last = os.path.join(run_dir, "last.pt")
-    model = RotationSqueezeDet().to(memory_format=torch.channels_last)
+    ck = torch.load(last, map_location="cpu", weights_only=False) if os.path.exists(last) else None
+    ck_head = ck.get("head", "linear") if ck else None
+    head = args.head or ck_head or "linear"
+    model = RotationSqueezeDet(head=head).to(memory_format=torch.channels_last)
     bf16 = args.precision == "bf16" or (args.precision == "auto" and bf16_supported(torch))
     opt = torch.optim.SGD(model.parameters(), lr=args.lr, momentum=0.9, weight_decay=1e-4)
     step = 0
-    if os.path.exists(last):
-        ck = torch.load(last, map_location="cpu", weights_only=False)
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["opt"])
+    if ck is not None:
+        if head == ck_head:
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["opt"])
+        elif ck_head == "linear":
+            grow(model, ck, opt)
+        else:
+            print(f"train: {last} has a {ck_head} head; it cannot become {head}", file=sys.stderr)
+            return 1
         step = ck["step"]
         sizes = ck["sizes_px"]
         resumed = True
@@ -139,7 +152,7 @@ def main(argv=None) -> int:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             preds = model(image)
         preds = preds.float().contiguous()
-        loss, parts = squeezedet_loss(preds, batch, hard_neg=args.hard_neg)
+        loss, parts = squeezedet_loss(preds, batch, hard_neg=args.hard_neg, conf_target=args.conf_target)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if args.clip_norm > 0:
@@ -163,7 +176,7 @@ def main(argv=None) -> int:
                                   **{k: round(v, 4) for k, v in parts.items()})) + "\n")
         log.flush()
         if step % args.ckpt_every == 0 or step == args.steps or stop["sig"] is not None:
-            save(last, dict(model=model.state_dict(), opt=opt.state_dict(), step=step, sizes_px=sizes, run=args.run,
+            save(last, dict(model=model.state_dict(), opt=opt.state_dict(), head=head, step=step, sizes_px=sizes, run=args.run,
                             images=len(index.items), ema_loss=ema))
             if step % 500 == 0:
                 shutil.copy(last, os.path.join(run_dir, f"step_{step:06d}.pt"))

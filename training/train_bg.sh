@@ -3,6 +3,7 @@
 # HARD_NEG (default 0) weights the hard-negative confidence term (aerograsp_train/loss.py).
 # THREADS (default 1) sets torch's intra-op threads; nice 19 lets builds and tests go first.
 # CLIP (default 1, SqueezeDet's) clips each parameter's gradient norm; 0 turns it off.
+# CONF (default iou, SqueezeDet's) is the positives' confidence target: iou or one.
 # STEPS (default 60000) is where it stops; LR (default 0.01) is the base learning rate from this resume on (a step decay: resume with LR=0.001).
 cd "$(dirname "$0")"
 THREADS=${THREADS:-1}
@@ -11,6 +12,7 @@ STEPS=${STEPS:-60000}
 RUN=${RUN:-r1}
 HARD_NEG=${HARD_NEG:-0}
 CLIP=${CLIP:-1}
+CONF=${CONF:-iou}
 export OMP_NUM_THREADS=$THREADS MKL_NUM_THREADS=$THREADS
 mkdir -p runs/$RUN
-exec nice -n 19 .venv/bin/python train.py --run "$RUN" --steps "$STEPS" --threads "$THREADS" --lr "$LR" --hard-neg "$HARD_NEG" --clip-norm "$CLIP" >> "runs/$RUN/stdout.txt" 2>&1
+exec nice -n 19 .venv/bin/python train.py --run "$RUN" --steps "$STEPS" --threads "$THREADS" --lr "$LR" --hard-neg "$HARD_NEG" --clip-norm "$CLIP" --conf-target "$CONF" >> "runs/$RUN/stdout.txt" 2>&1

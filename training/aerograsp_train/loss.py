@@ -5,7 +5,9 @@
   (near-round) boxes.
 - confidence: 75 * sum_pos (sigmoid - IoU(decoded prediction, its GT))^2 / N_obj
   + 100 * sum_neg sigmoid^2 / (N_anchors - N_obj); the IoU target is exact (polygon) and carries no
-  gradient, as in SqueezeDet where it is assigned to a variable.
+  gradient, as in SqueezeDet where it is assigned to a variable. conf_target="one" (ours, an option)
+  trains positives toward 1 instead: with the IoU target a small bottle, whose boxes rarely reach a
+  high IoU, learns to score ~0.6 and ranks below look-alike distractors.
 - no class term (one class).
 - optional (ours), hard negatives: hard_neg * sum over the 3*n_pos(i) (at least 8) highest-scoring
   background anchors of each image i of sigmoid^2 / sum_i of that count. Background: neither positive
@@ -75,7 +77,12 @@ def hard_negative_term(conf: torch.Tensor, pos: torch.Tensor, near: torch.Tensor
     return total / max(count, 1)
 
 
-def squeezedet_loss(preds: torch.Tensor, batch: dict, hard_neg: float = 0.0):
+CONF_TARGETS = ("iou", "one")
+
+
+def squeezedet_loss(preds: torch.Tensor, batch: dict, hard_neg: float = 0.0, conf_target: str = "iou"):
+    if conf_target not in CONF_TARGETS:
+        raise ValueError(f"conf_target must be one of {CONF_TARGETS}, not {conf_target!r}")
     B, C, fh, fw = preds.shape
     p = preds.view(B, K, 6, fh, fw)
     delta = p[:, :, :5].permute(0, 1, 3, 4, 2)  # B,K,fh,fw,5
@@ -100,7 +107,8 @@ def squeezedet_loss(preds: torch.Tensor, batch: dict, hard_neg: float = 0.0):
                        for bi, k, i, j in zip(*idx)])
         iou_t[idx] = pair_iou(pred, gt)
     iou_t = torch.from_numpy(iou_t)
-    conf_pos = 75.0 * (pos * (conf - iou_t) ** 2).sum() / n_obj
+    conf_t = iou_t if conf_target == "iou" else torch.ones_like(iou_t)
+    conf_pos = 75.0 * (pos * (conf - conf_t) ** 2).sum() / n_obj
     conf_neg = 100.0 * ((1 - pos) * conf ** 2).sum() / (pos.numel() - n_obj)
     total = bbox + conf_pos + conf_neg
     parts = {}

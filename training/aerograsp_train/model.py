@@ -10,6 +10,12 @@ Head (ours): 3x3 depthwise conv + BN + ReLU, then a 1x1 conv to 81*6 = 486 chann
 3x3x567 head is 0.95 of 1.50 GMAC (63 %); this one is about 0.09 GMAC, keeping the 3x3 spatial context
 of ConvDet for ~2 % of that head's cost. Output channel c = k*6 + f, f = (v_x, v_y, v_w, v_h, v_theta,
 conf_logit), anchor k = size*9 + angle (docs/CONTRACTS.md).
+
+head="residual" (ours, an option) adds a nonlinear branch beside that 1x1: 1x1 512->128, ReLU,
+1x1 128->486, summed with it. The linear 1x1 scores each anchor from one projection of the cell's
+features, which is where bottles and look-alike cans and sticks have to be told apart. The branch's
+last conv starts at zero, so a model grown from a linear-head checkpoint starts out identical to it.
+It costs ~46 M MACs (+7 %).
 """
 
 from __future__ import annotations
@@ -20,6 +26,8 @@ import torchvision
 
 K = 81
 N_FIELDS = 6
+HEADS = ("linear", "residual")
+RESIDUAL_HIDDEN = 128
 
 
 class ConvBN(nn.Module):
@@ -45,8 +53,11 @@ def _replace(module: nn.Module):
 
 
 class RotationSqueezeDet(nn.Module):
-    def __init__(self):
+    def __init__(self, head: str = "linear"):
         super().__init__()
+        if head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, not {head!r}")
+        self.head_kind = head
         self.features = torchvision.models.squeezenet1_1(weights=None).features
         _replace(self.features)
         self.head_dw = ConvBN(nn.Conv2d(512, 512, 3, padding=1, groups=512))
@@ -56,10 +67,32 @@ class RotationSqueezeDet(nn.Module):
             b = self.head.bias.view(K, N_FIELDS)
             b.zero_()
             b[:, 5] = -4.0  # start with confidence ~0.02 so 29k negatives do not swamp the first steps
+        # registered last, so a linear checkpoint's parameters keep their order (and optimizer slots)
+        if head == "residual":
+            self.head_hidden = nn.Conv2d(512, RESIDUAL_HIDDEN, 1)
+            self.head_branch = nn.Conv2d(RESIDUAL_HIDDEN, K * N_FIELDS, 1, bias=False)
+            nn.init.zeros_(self.head_branch.weight)
 
     def forward(self, x):
-        f = self.features(x)
-        return self.head(torch.relu(self.head_dw(f)))
+        h = torch.relu(self.head_dw(self.features(x)))
+        out = self.head(h)
+        if self.head_kind == "residual":
+            out = out + self.head_branch(torch.relu(self.head_hidden(h)))
+        return out
+
+
+def grow(model: RotationSqueezeDet, ck: dict, opt) -> None:
+    """Load a checkpoint of a linear-head model into `model` (any head) and `opt` (SGD over all of
+    model.parameters()): the shared parameters and their momentum come from the checkpoint, the new
+    branch keeps its init (its output conv is zero, so the outputs are unchanged)."""
+    missing, unexpected = model.load_state_dict(ck["model"], strict=False)
+    if unexpected or any(not k.startswith(("head_hidden.", "head_branch.")) for k in missing):
+        raise ValueError(f"checkpoint does not fit: missing {missing}, unexpected {unexpected}")
+    old = [p for n, p in model.named_parameters() if not n.startswith(("head_hidden.", "head_branch."))]
+    saved = ck["opt"]["state"]
+    for i, p in enumerate(old):
+        if i in saved:
+            opt.state[p] = {k: v.clone() for k, v in saved[i].items()}
 
 
 def fuse(model: RotationSqueezeDet) -> nn.Module:

@@ -1,0 +1,87 @@
+"""The residual head grows from a linear checkpoint without changing a single output, and the
+confidence-target option changes only the positives' term. Needs torch (training/.venv): skipped in CI,
+whose venv has no torch."""
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from aerograsp_train.model import RotationSqueezeDet, grow  # noqa: E402
+
+
+def _trained_linear_checkpoint():
+    torch.manual_seed(1)
+    m = RotationSqueezeDet()
+    opt = torch.optim.SGD(m.parameters(), lr=0.01, momentum=0.9)
+    x = torch.randn(2, 3, 64, 96)
+    for _ in range(2):
+        opt.zero_grad()
+        m(x).square().mean().backward()
+        opt.step()
+    return dict(model=m.state_dict(), opt=opt.state_dict()), m
+
+
+def test_grown_residual_head_starts_identical_and_keeps_momentum():
+    ck, linear = _trained_linear_checkpoint()
+    grown = RotationSqueezeDet(head="residual")
+    opt = torch.optim.SGD(grown.parameters(), lr=0.01, momentum=0.9)
+    grow(grown, ck, opt)
+    linear.eval()
+    grown.eval()
+    x = torch.randn(1, 3, 64, 96)
+    with torch.no_grad():
+        assert torch.equal(linear(x), grown(x))
+    names = [n for n, _ in grown.named_parameters()]
+    params = list(grown.parameters())
+    # every old parameter carries its saved momentum; the new branch has none yet
+    for i, (n, p) in enumerate(zip(names, params)):
+        if n.startswith(("head_hidden.", "head_branch.")):
+            assert p not in opt.state
+        else:
+            assert torch.equal(opt.state[p]["momentum_buffer"], ck["opt"]["state"][i]["momentum_buffer"])
+
+
+def test_grow_refuses_a_checkpoint_that_does_not_fit():
+    ck, _ = _trained_linear_checkpoint()
+    ck["model"] = {k: v for k, v in ck["model"].items() if not k.startswith("head.")}
+    grown = RotationSqueezeDet(head="residual")
+    with pytest.raises(ValueError, match="head.weight"):
+        grow(grown, ck, torch.optim.SGD(grown.parameters(), lr=0.01))
+
+
+def test_unknown_head_and_target_are_refused():
+    from aerograsp_train.loss import squeezedet_loss
+
+    with pytest.raises(ValueError, match="head must be one of"):
+        RotationSqueezeDet(head="wide")
+    with pytest.raises(ValueError, match="conf_target must be one of"):
+        squeezedet_loss(torch.zeros(1, 486, 1, 1), {}, conf_target="max")
+
+
+def test_conf_target_one_changes_only_the_positive_term():
+    from aerograsp_train import anchors as A
+    from aerograsp_train.loss import K, pair_iou, squeezedet_loss
+
+    fh, fw = 2, 3
+    anchors = A.train_anchors([[20.0, 8.0]] * 9, fh, fw).reshape(K, fh, fw, 5)
+    pos = np.zeros((1, K, fh, fw), dtype=bool)
+    pos[0, 3, 1, 1] = True
+    gt = anchors[3, 1, 1].astype(np.float64).copy()
+    gt[0] += 4.0  # the prediction (the anchor itself: zero deltas) overlaps the GT only partly
+    batch = dict(pos=pos, target=np.zeros((1, K, fh, fw, 5), dtype=np.float32),
+                 theta_mask=np.ones((1, K, fh, fw), dtype=np.float32), anchors=anchors,
+                 gt=[(np.zeros(K * fh * fw, dtype=np.int64), gt[None])])
+    preds = torch.zeros(1, K * 6, fh, fw)  # every confidence is sigmoid(0) = 0.5
+    _, by_iou = squeezedet_loss(preds, batch, conf_target="iou")
+    _, by_one = squeezedet_loss(preds, batch, conf_target="one")
+    iou = float(pair_iou(anchors[3, 1, 1][None].astype(np.float64), gt[None])[0])
+    assert 0.3 < iou < 0.9
+    assert by_iou["bbox"] == by_one["bbox"] and by_iou["conf_neg"] == by_one["conf_neg"]
+    assert by_iou["conf_pos"] == pytest.approx(75.0 * (0.5 - iou) ** 2, rel=1e-5)
+    assert by_one["conf_pos"] == pytest.approx(75.0 * 0.25, rel=1e-5)
