@@ -4,7 +4,8 @@ Runs the exported ONNX file in onnxruntime (the artifact the Rust side loads), d
 contract's reference decode + NMS (aerograsp_train.decode), and reports:
 - AP at IoU 0.5 (and 0.25) with exact polygon IoU, VOC all-point interpolation (not 11-point);
   a detection is a TP when IoU >= thr with a still-unmatched GT, greedy by score per image;
-- theta error (median, p95, degrees) of TPs at IoU 0.5 whose GT has a defined angle;
+- theta error (median, p95, degrees) of TPs at IoU 0.5 whose GT has a defined angle, over all TPs the
+  AP counts and over those at the operating score (what the daemon acts on);
 - AP@0.5 by the GT's long side (< 40, 40-80, >= 80 px) with COCO's ignore rule for the others;
 - where it fails: recall at IoU 0.5 by bottle look, shape, tilt, box length and camera height, and
   false positives per image at the operating threshold (`breakdown`);
@@ -188,6 +189,11 @@ def theta_by_aspect(errors_deg, aspects, edges=(1.0, 1.5, 2.0, 3.0, 1e9)) -> dic
     return theta_by(errors_deg, aspects, edges)
 
 
+def theta_by_score(errors_deg, scores, operating_score: float) -> dict:
+    """theta error below and at/above the operating score: the second is what the daemon acts on."""
+    return theta_by(errors_deg, scores, (0.0, operating_score, 1e9))
+
+
 def theta_by_size(errors_deg, long_sides_px, edges=(0.0, 40.0, 80.0, 1e9)) -> dict:
     """By the GT's long side in px, the ranges of ap50_by_size: at stride 16 a 30 px bottle spans two cells."""
     return theta_by(errors_deg, long_sides_px, edges)
@@ -229,7 +235,7 @@ def main(argv=None) -> int:
         return 1
     res = {0.5: ([], []), 0.25: ([], [])}
     n_gt = 0
-    th_err, th_aspect, th_size = [], [], []
+    th_err, th_aspect, th_size, th_score = [], [], [], []
     n_valid_gt = 0
     gt_records, fp_scores = [], []
     fp_kind_counts = dict.fromkeys(FP_KINDS, 0)
@@ -259,6 +265,7 @@ def main(argv=None) -> int:
                         th_err.append(float(np.degrees(angle_error(b[4], gts[bj][4]))))
                         th_aspect.append(float(gts[bj][2] / max(gts[bj][3], 1e-9)))
                         th_size.append(float(max(gts[bj][2], gts[bj][3])))
+                        th_score.append(float(scores[di]))
             if thr == 0.5:
                 fp_scores.append(fp_here)
                 for k, v in fp_kinds(iou, matched, scores, args.operating_score).items():
@@ -282,6 +289,7 @@ def main(argv=None) -> int:
         breakdown=dict(breakdown(gt_records, fp_scores, args.operating_score), fp_kinds=fp_kind_counts),
         theta_by_aspect=theta_by_aspect(th_err, th_aspect),
         theta_by_size_px=theta_by_size(th_err, th_size),
+        theta_by_score=theta_by_score(th_err, th_score, args.operating_score),
         best_f1_at_iou50=best_f1(*res[0.5], n_gt),
         ap50_by_size={k: dict(ap=round(voc_ap(sc, tp, n[0]), 4), gts=n[0]) for k, (sc, tp, n) in by_size.items()},
     )

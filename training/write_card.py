@@ -150,7 +150,8 @@ def _theta_line(by: str, groups: dict | None) -> str:
             + "; ".join(f"{k}: {v['median']} / {v['p95']} ({v['n']})" for k, v in groups.items()) + "\n")
 
 
-def failure_table(bd: dict, theta: dict | None = None, best: dict | None = None, theta_size: dict | None = None) -> str:
+def failure_table(bd: dict, theta: dict | None = None, best: dict | None = None, theta_size: dict | None = None,
+                  theta_score: dict | None = None) -> str:
     """Markdown for evaluate.py's breakdown: recall at the operating threshold by attribute."""
     if not bd:
         return ""
@@ -172,6 +173,7 @@ def failure_table(bd: dict, theta: dict | None = None, best: dict | None = None,
             + ".\n"
             + _theta_line("the GT's aspect w/h", theta)
             + _theta_line("the GT's long side in px", theta_size)
+            + _theta_line("the detection's score", theta_score)
             + (f"\nBest F1 at IoU 0.5 on the PR curve: {best['f1']} at score >= {best['threshold']} (precision "
                f"{best['precision']}, recall {best['recall']}).\n" if best and best.get("threshold") is not None else ""))
 
@@ -261,7 +263,7 @@ def main(argv=None) -> int:
         n_test_boxes=ev["test_boxes"], n_test=ev["test_images"], ap50=ev["ap50_all_point"],
         ap25=ev["ap25_all_point"], th_med=ev["theta_err_deg_median"], th_p95=ev["theta_err_deg_p95"],
         th_n=ev["theta_err_n"], size_rows=size_rows(ev.get("ap50_by_size")), lr_segments=lr_segments, hard_segments="; ".join(hard) or "0", clip_segments="; ".join(clip) or "1",
-        precision_segments="; ".join(prec) or "fp32", failures=failure_table(ev.get("breakdown"), ev.get("theta_by_aspect"), ev.get("best_f1_at_iou50"), ev.get("theta_by_size_px")), threads=threads, notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
+        precision_segments="; ".join(prec) or "fp32", failures=failure_table(ev.get("breakdown"), ev.get("theta_by_aspect"), ev.get("best_f1_at_iou50"), ev.get("theta_by_size_px"), ev.get("theta_by_score")), threads=threads, notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
     )
     with open(args.out, "w") as f:
         f.write(text)

@@ -51,6 +51,11 @@ def test_theta_error_is_grouped_by_long_side_in_the_ap_size_ranges():
     assert t["0-40"] == {"median": 5.0, "p95": 7.7, "n": 2} and t["40-80"]["n"] == 1 and t["80+"]["median"] == 1.0
 
 
+def test_theta_error_is_split_at_the_operating_score():
+    t = E.theta_by_score([9.0, 1.0, 3.0], [0.2, 0.5, 0.9], 0.5)
+    assert t == {"0-0.5": {"median": 9.0, "p95": 9.0, "n": 1}, "0.5+": {"median": 2.0, "p95": 2.9, "n": 2}}
+
+
 def test_best_f1_threshold_keeps_ties_together():
     # scores 0.9 TP, 0.8 FP, 0.8 TP, 0.3 TP; 4 GTs. At 0.8: 2 TP of 3 kept, recall 0.5 -> F1 0.571;
     # at 0.3: 3 of 4 kept, recall 0.75, precision 0.75 -> F1 0.75 (best); never splits the 0.8 pair.

@@ -69,6 +69,10 @@ def test_failure_table_lists_recall_by_attribute():
     t = write_card.failure_table({"recall_by": {}, "fp_per_image_at": 0.5, "fp_per_image": 0.0, "images_with_fp": 0},
                                  theta_size={"0-40": {"median": 6.4, "p95": 34.7, "n": 147}})
     assert "long side in px (median / p95 deg, n): 0-40: 6.4 / 34.7 (147)" in t
+    t = write_card.failure_table({"recall_by": {}, "fp_per_image_at": 0.5, "fp_per_image": 0.0, "images_with_fp": 0},
+                                 theta_score={"0-0.5": {"median": 7.1, "p95": 30.2, "n": 80},
+                                              "0.5+": {"median": 2.9, "p95": 14.0, "n": 350}})
+    assert "by the detection's score (median / p95 deg, n): 0-0.5: 7.1 / 30.2 (80); 0.5+: 2.9 / 14.0 (350)" in t
     t = write_card.failure_table({"recall_by": {}, "fp_per_image_at": 0.5, "fp_per_image": 1.4, "images_with_fp": 9,
                                   "fp_kinds": {"background": 5, "duplicate": 3, "off_target": 1}})
     assert "5 on background" in t and "3 duplicates" in t and "1 on a missed bottle" in t
