@@ -65,6 +65,8 @@ def main(argv=None) -> int:
     ap.add_argument("--head", choices=["linear", "residual"], default=None,
                     help="head design (model.py); default: the checkpoint's, or linear for a new run. "
                          "A residual head given for a linear checkpoint grows it (model.grow)")
+    ap.add_argument("--branch-lr-mult", type=float, default=10.0,
+                    help="learning-rate multiplier of the residual head's own branch (model.param_groups)")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                     help="bf16 autocast (fp32 master weights) where the CPU has AVX-512 BF16; auto picks it then")
     args = ap.parse_args(argv)
@@ -76,7 +78,7 @@ def main(argv=None) -> int:
     from aerograsp_train import anchors as A
     from aerograsp_train.data import BatchMaker, ShardIndex
     from aerograsp_train.loss import squeezedet_loss
-    from aerograsp_train.model import RotationSqueezeDet, grow
+    from aerograsp_train.model import RotationSqueezeDet, grow, param_groups
 
     torch.set_num_threads(args.threads)
     run_dir = os.path.join(HERE, "runs", args.run)
@@ -87,12 +89,14 @@ def main(argv=None) -> int:
     head = args.head or ck_head or "linear"
     model = RotationSqueezeDet(head=head).to(memory_format=torch.channels_last)
     bf16 = args.precision == "bf16" or (args.precision == "auto" and bf16_supported(torch))
-    opt = torch.optim.SGD(model.parameters(), lr=args.lr, momentum=0.9, weight_decay=1e-4)
+    opt = torch.optim.SGD(param_groups(model, args.branch_lr_mult), lr=args.lr, momentum=0.9, weight_decay=1e-4)
     step = 0
     if ck is not None:
         if head == ck_head:
             model.load_state_dict(ck["model"])
             opt.load_state_dict(ck["opt"])
+            for g, want in zip(opt.param_groups, param_groups(model, args.branch_lr_mult)):
+                g["lr_mult"] = want["lr_mult"]  # the saved state carries the old value; this resume's wins
         elif ck_head == "linear":
             grow(model, ck, opt)
         else:
@@ -145,7 +149,7 @@ def main(argv=None) -> int:
         pending = prefetch.submit(maker.make, step + 1)
         lr = lr_at(step, args.lr, args.warmup)
         for g in opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g.get("lr_mult", 1.0)
         # channels_last + bf16 autocast: 0.67 -> 0.23 s for forward+backward of a crop batch on this
         # 2-core AVX-512 BF16 machine (oneDNN); weights, BN statistics and the loss stay fp32.
         image = torch.from_numpy(batch["image"]).contiguous(memory_format=torch.channels_last)

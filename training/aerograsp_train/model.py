@@ -27,6 +27,7 @@ import torchvision
 K = 81
 N_FIELDS = 6
 HEADS = ("linear", "residual")
+BRANCH_PREFIXES = ("head_hidden.", "head_branch.")  # the residual head's own parameters
 RESIDUAL_HIDDEN = 128
 
 
@@ -81,14 +82,26 @@ class RotationSqueezeDet(nn.Module):
         return out
 
 
+def param_groups(model: RotationSqueezeDet, branch_lr_mult: float) -> list[dict]:
+    """SGD groups: everything at the base lr, the residual branch (if any) at branch_lr_mult times it.
+    A branch grown beside a trained network starts from zero late in the schedule, where the base lr is
+    small; at 0.00075 its weights reached a norm of 0.1 in 375 steps against the linear head's 7.9."""
+    named = list(model.named_parameters())
+    groups = [dict(params=[p for n, p in named if not n.startswith(BRANCH_PREFIXES)], lr_mult=1.0)]
+    branch = [p for n, p in named if n.startswith(BRANCH_PREFIXES)]
+    if branch:
+        groups.append(dict(params=branch, lr_mult=branch_lr_mult))
+    return groups
+
+
 def grow(model: RotationSqueezeDet, ck: dict, opt) -> None:
     """Load a checkpoint of a linear-head model into `model` (any head) and `opt` (SGD over all of
     model.parameters()): the shared parameters and their momentum come from the checkpoint, the new
     branch keeps its init (its output conv is zero, so the outputs are unchanged)."""
     missing, unexpected = model.load_state_dict(ck["model"], strict=False)
-    if unexpected or any(not k.startswith(("head_hidden.", "head_branch.")) for k in missing):
+    if unexpected or any(not k.startswith(BRANCH_PREFIXES) for k in missing):
         raise ValueError(f"checkpoint does not fit: missing {missing}, unexpected {unexpected}")
-    old = [p for n, p in model.named_parameters() if not n.startswith(("head_hidden.", "head_branch."))]
+    old = [p for n, p in model.named_parameters() if not n.startswith(BRANCH_PREFIXES)]
     saved = ck["opt"]["state"]
     for i, p in enumerate(old):
         if i in saved:

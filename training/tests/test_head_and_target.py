@@ -85,3 +85,15 @@ def test_conf_target_one_changes_only_the_positive_term():
     assert by_iou["bbox"] == by_one["bbox"] and by_iou["conf_neg"] == by_one["conf_neg"]
     assert by_iou["conf_pos"] == pytest.approx(75.0 * (0.5 - iou) ** 2, rel=1e-5)
     assert by_one["conf_pos"] == pytest.approx(75.0 * 0.25, rel=1e-5)
+
+
+def test_only_the_residual_branch_gets_the_lr_multiplier():
+    from aerograsp_train.model import param_groups
+
+    assert [g["lr_mult"] for g in param_groups(RotationSqueezeDet(), 10.0)] == [1.0]
+    model = RotationSqueezeDet(head="residual")
+    base, branch = param_groups(model, 10.0)
+    assert branch["lr_mult"] == 10.0 and base["lr_mult"] == 1.0
+    assert {id(p) for p in branch["params"]} == {id(model.head_hidden.weight), id(model.head_hidden.bias),
+                                                 id(model.head_branch.weight)}
+    assert len(base["params"]) + len(branch["params"]) == len(list(model.parameters()))
