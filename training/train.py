@@ -62,11 +62,11 @@ def main(argv=None) -> int:
                          "0 turns clipping off")
     ap.add_argument("--conf-target", choices=["iou", "one"], default="iou",
                     help="what a positive anchor's confidence is trained toward: its box's IoU (SqueezeDet) or 1")
-    ap.add_argument("--head", choices=["linear", "residual"], default=None,
+    ap.add_argument("--head", choices=["linear", "fine"], default=None,
                     help="head design (model.py); default: the checkpoint's, or linear for a new run. "
-                         "A residual head given for a linear checkpoint grows it (model.grow)")
+                         "A fine head given for a linear checkpoint grows it (model.grow)")
     ap.add_argument("--branch-lr-mult", type=float, default=10.0,
-                    help="learning-rate multiplier of the residual head's own branch (model.param_groups)")
+                    help="learning-rate multiplier of the fine head's own branch (model.param_groups)")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                     help="bf16 autocast (fp32 master weights) where the CPU has AVX-512 BF16; auto picks it then")
     args = ap.parse_args(argv)

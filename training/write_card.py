@@ -6,6 +6,7 @@ import argparse
 import glob
 import json
 import os
+import re
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -31,7 +32,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
   right/bottom (bit-identical after ReLU; tract runs it in half the time, see training/export.py).
 - Head: 3x3 depthwise conv (+BN, ReLU) + 1x1 conv 512 -> 486 (K = 81 R-anchors = 9 sizes x 9 angles
   {{0, pi/9, ..., 8pi/9}}, 6 values each, no class score). About 0.09 GMAC instead of the 0.95 GMAC of a
-  3x3x567 ConvDet (63 % of the whole reference model), keeping a 3x3 receptive field for the head.
+  3x3x567 ConvDet (63 % of the whole reference model), keeping a 3x3 receptive field for the head.{head_extra}
 - Encoding as the paper: v_x = (cx - cx_a)/w_a, v_y = (cy - cy_a)/h_a, v_w = log(w/w_a), v_h = log(h/h_a),
   v_theta = theta - theta_a wrapped into (-pi/2, pi/2]. Long side is w; theta in [0, pi) from image +x towards +y.
 - The network regresses from its true receptive-field centres (16*j + 15.5, 16*i + 15.5); the export adds a
@@ -178,6 +179,28 @@ def failure_table(bd: dict, theta: dict | None = None, best: dict | None = None,
                f"{best['precision']}, recall {best['recall']}).\n" if best and best.get("threshold") is not None else ""))
 
 
+def head_extra(head: str, grown_at: int | None) -> str:
+    """The card's sentence for a head beyond the linear one (model.py)."""
+    if head != "fine":
+        return ""
+    return ("\n  Plus (ours) a passthrough of finer features, as YOLOv2's: fire5's stride-8 output through a 2x2 stride-2 "
+            "conv to 64 channels (+BN, ReLU) and a 1x1 to 486, summed with the head (~35 M MACs, +5 %)"
+            + (f"; grown at step {grown_at} beside the trained network, its last conv starting at zero and its "
+               "learning rate 10x the base." if grown_at is not None else "."))
+
+
+def grown_at_step(ck: dict, log: str | None = None) -> int | None:
+    """The step where the run's log first resumes with a head other than linear (a grown head), if any."""
+    log = log or os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt")
+    if not os.path.exists(log):
+        return None
+    for line in open(log):
+        m = re.search(r"resume at step (\d+).*'head': '(\w+)'", line)
+        if m and m.group(2) != "linear":
+            return int(m.group(1))
+    return None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--ckpt", required=True)
@@ -254,6 +277,7 @@ def main(argv=None) -> int:
         return f"{v['median']} ({v['p99']})" if v else "not measured"
 
     text = TEMPLATE.format(
+        head_extra=head_extra(ck.get("head", "linear"), grown_at_step(ck)),
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
         min_score=ev["min_score"],
         voting=(", then box voting (each kept box := the score-weighted mean of the candidates overlapping it by more "

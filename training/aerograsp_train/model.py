@@ -11,11 +11,13 @@ Head (ours): 3x3 depthwise conv + BN + ReLU, then a 1x1 conv to 81*6 = 486 chann
 of ConvDet for ~2 % of that head's cost. Output channel c = k*6 + f, f = (v_x, v_y, v_w, v_h, v_theta,
 conf_logit), anchor k = size*9 + angle (docs/CONTRACTS.md).
 
-head="residual" (ours, an option) adds a nonlinear branch beside that 1x1: 1x1 512->128, ReLU,
-1x1 128->486, summed with it. The linear 1x1 scores each anchor from one projection of the cell's
-features, which is where bottles and look-alike cans and sticks have to be told apart. The branch's
+head="fine" (ours, an option) adds YOLOv2's passthrough: fire5's stride-8 output (256 channels)
+through a 2x2 stride-2 conv to 64 channels (+BN, ReLU), i.e. each stride-16 cell sees its 2x2 stride-8
+sub-cells, then a 1x1 to 486 summed with the head's. 63 % of the bottles are under 40 px long, a few
+stride-16 cells, and what tells them from look-alike cans and sticks is finer than fire9 keeps. Its
 last conv starts at zero, so a model grown from a linear-head checkpoint starts out identical to it.
-It costs ~46 M MACs (+7 %).
+It costs ~35 M MACs (+5 %). (A nonlinear branch on fire9 alone, 1x1 512-128-486, changed nothing:
+training/README.md.)
 """
 
 from __future__ import annotations
@@ -26,9 +28,10 @@ import torchvision
 
 K = 81
 N_FIELDS = 6
-HEADS = ("linear", "residual")
-BRANCH_PREFIXES = ("head_hidden.", "head_branch.")  # the residual head's own parameters
-RESIDUAL_HIDDEN = 128
+HEADS = ("linear", "fine")
+BRANCH_PREFIXES = ("fine_",)  # the fine head's own parameters
+FINE_CHANNELS = 64
+FIRE5_END = 8  # features[:8] ends with fire5 (stride 8, 256 channels); features[8] is the last max-pool
 
 
 class ConvBN(nn.Module):
@@ -69,23 +72,23 @@ class RotationSqueezeDet(nn.Module):
             b.zero_()
             b[:, 5] = -4.0  # start with confidence ~0.02 so 29k negatives do not swamp the first steps
         # registered last, so a linear checkpoint's parameters keep their order (and optimizer slots)
-        if head == "residual":
-            self.head_hidden = nn.Conv2d(512, RESIDUAL_HIDDEN, 1)
-            self.head_branch = nn.Conv2d(RESIDUAL_HIDDEN, K * N_FIELDS, 1, bias=False)
-            nn.init.zeros_(self.head_branch.weight)
+        if head == "fine":
+            self.fine_reduce = ConvBN(nn.Conv2d(256, FINE_CHANNELS, 2, stride=2))
+            self.fine_head = nn.Conv2d(FINE_CHANNELS, K * N_FIELDS, 1, bias=False)
+            nn.init.zeros_(self.fine_head.weight)
 
     def forward(self, x):
-        h = torch.relu(self.head_dw(self.features(x)))
-        out = self.head(h)
-        if self.head_kind == "residual":
-            out = out + self.head_branch(torch.relu(self.head_hidden(h)))
-        return out
+        if self.head_kind == "linear":
+            return self.head(torch.relu(self.head_dw(self.features(x))))
+        f8 = self.features[:FIRE5_END](x)
+        out = self.head(torch.relu(self.head_dw(self.features[FIRE5_END:](f8))))
+        return out + self.fine_head(torch.relu(self.fine_reduce(f8)))
 
 
 def param_groups(model: RotationSqueezeDet, branch_lr_mult: float) -> list[dict]:
-    """SGD groups: everything at the base lr, the residual branch (if any) at branch_lr_mult times it.
+    """SGD groups: everything at the base lr, the fine branch (if any) at branch_lr_mult times it.
     A branch grown beside a trained network starts from zero late in the schedule, where the base lr is
-    small; at 0.00075 its weights reached a norm of 0.1 in 375 steps against the linear head's 7.9."""
+    small; at 0.00075 a branch's weights reached a norm of 0.1 in 375 steps against the linear head's 7.9."""
     named = list(model.named_parameters())
     groups = [dict(params=[p for n, p in named if not n.startswith(BRANCH_PREFIXES)], lr_mult=1.0)]
     branch = [p for n, p in named if n.startswith(BRANCH_PREFIXES)]

@@ -76,3 +76,15 @@ def test_failure_table_lists_recall_by_attribute():
     t = write_card.failure_table({"recall_by": {}, "fp_per_image_at": 0.5, "fp_per_image": 1.4, "images_with_fp": 9,
                                   "fp_kinds": {"background": 5, "duplicate": 3, "off_target": 1}})
     assert "5 on background" in t and "3 duplicates" in t and "1 on a missed bottle" in t
+
+
+def test_a_grown_fine_head_is_described_with_the_step_it_was_grown_at(tmp_path):
+    log = tmp_path / "log.txt"
+    log.write_text("# 2026-12-13 10:00:00 start at step 0, 100 images, bf16, args {'head': None}\n"
+                   "# 2026-12-14 01:00:00 resume at step 27500, 22000 images, bf16, args {'lr': 0.003, 'head': 'fine'}\n"
+                   "# 2026-12-14 02:00:00 resume at step 29000, 22000 images, bf16, args {'lr': 0.003, 'head': None}\n")
+    assert write_card.grown_at_step({}, str(log)) == 27500
+    assert "grown at step 27500" in write_card.head_extra("fine", 27500)
+    assert write_card.head_extra("linear", None) == ""
+    log.write_text("# 2026-12-13 10:00:00 start at step 0, 100 images, bf16, args {'head': 'linear'}\n")
+    assert write_card.grown_at_step({}, str(log)) is None

@@ -1,4 +1,4 @@
-"""The residual head grows from a linear checkpoint without changing a single output, and the
+"""The fine head grows from a linear checkpoint without changing a single output, and the
 confidence-target option changes only the positives' term. Needs torch (training/.venv): skipped in CI,
 whose venv has no torch."""
 
@@ -27,9 +27,9 @@ def _trained_linear_checkpoint():
     return dict(model=m.state_dict(), opt=opt.state_dict()), m
 
 
-def test_grown_residual_head_starts_identical_and_keeps_momentum():
+def test_grown_fine_head_starts_identical_and_keeps_momentum():
     ck, linear = _trained_linear_checkpoint()
-    grown = RotationSqueezeDet(head="residual")
+    grown = RotationSqueezeDet(head="fine")
     opt = torch.optim.SGD(grown.parameters(), lr=0.01, momentum=0.9)
     grow(grown, ck, opt)
     linear.eval()
@@ -41,7 +41,7 @@ def test_grown_residual_head_starts_identical_and_keeps_momentum():
     params = list(grown.parameters())
     # every old parameter carries its saved momentum; the new branch has none yet
     for i, (n, p) in enumerate(zip(names, params)):
-        if n.startswith(("head_hidden.", "head_branch.")):
+        if n.startswith("fine_"):
             assert p not in opt.state
         else:
             assert torch.equal(opt.state[p]["momentum_buffer"], ck["opt"]["state"][i]["momentum_buffer"])
@@ -50,7 +50,7 @@ def test_grown_residual_head_starts_identical_and_keeps_momentum():
 def test_grow_refuses_a_checkpoint_that_does_not_fit():
     ck, _ = _trained_linear_checkpoint()
     ck["model"] = {k: v for k, v in ck["model"].items() if not k.startswith("head.")}
-    grown = RotationSqueezeDet(head="residual")
+    grown = RotationSqueezeDet(head="fine")
     with pytest.raises(ValueError, match="head.weight"):
         grow(grown, ck, torch.optim.SGD(grown.parameters(), lr=0.01))
 
@@ -87,13 +87,13 @@ def test_conf_target_one_changes_only_the_positive_term():
     assert by_one["conf_pos"] == pytest.approx(75.0 * 0.25, rel=1e-5)
 
 
-def test_only_the_residual_branch_gets_the_lr_multiplier():
+def test_only_the_fine_branch_gets_the_lr_multiplier():
     from aerograsp_train.model import param_groups
 
     assert [g["lr_mult"] for g in param_groups(RotationSqueezeDet(), 10.0)] == [1.0]
-    model = RotationSqueezeDet(head="residual")
+    model = RotationSqueezeDet(head="fine")
     base, branch = param_groups(model, 10.0)
     assert branch["lr_mult"] == 10.0 and base["lr_mult"] == 1.0
-    assert {id(p) for p in branch["params"]} == {id(model.head_hidden.weight), id(model.head_hidden.bias),
-                                                 id(model.head_branch.weight)}
+    assert {id(p) for p in branch["params"]} == {id(p) for p in [*model.fine_reduce.parameters(),
+                                                                 model.fine_head.weight]}
     assert len(base["params"]) + len(branch["params"]) == len(list(model.parameters()))
