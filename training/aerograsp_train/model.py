@@ -98,13 +98,13 @@ def param_groups(model: RotationSqueezeDet, branch_lr_mult: float) -> list[dict]
 
 
 def grow(model: RotationSqueezeDet, ck: dict, opt) -> None:
-    """Load a checkpoint of a linear-head model into `model` (any head) and `opt` (SGD over all of
-    model.parameters()): the shared parameters and their momentum come from the checkpoint, the new
-    branch keeps its init (its output conv is zero, so the outputs are unchanged)."""
+    """Load a checkpoint of a linear-head model into `model` (any head) and `opt` (an optimizer over its
+    parameters): the shared parameters and their momentum come from the checkpoint, the new branch keeps
+    its init (its output conv is zero, so the outputs are unchanged)."""
     missing, unexpected = model.load_state_dict(ck["model"], strict=False)
     if unexpected or any(not k.startswith(BRANCH_PREFIXES) for k in missing):
         raise ValueError(f"checkpoint does not fit: missing {missing}, unexpected {unexpected}")
-    old = [p for n, p in model.named_parameters() if not n.startswith(BRANCH_PREFIXES)]
+    old = param_groups(model, 1.0)[0]["params"]  # the linear model's parameters, in its order
     saved = ck["opt"]["state"]
     for i, p in enumerate(old):
         if i in saved:
