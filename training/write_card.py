@@ -43,7 +43,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 ## Training
 - Loss: SqueezeDet (KITTI coefficients): 5 x squared deltas over positives / N_obj with the angle residual
   wrapped (periodic, period pi) and masked for angle-free boxes; confidence (sigmoid - IoU(pred, GT))^2
-  x 75 / N_obj on positives, sigmoid^2 x 100 / (N_anchor - N_obj) on negatives; no class term.
+  x 75 / N_obj on positives, sigmoid^2 x 100 / (N_anchor - N_obj) on negatives; no class term.{conf_note}
   Plus (ours) a hard-negative term: its weight x the mean sigmoid^2 of each image's 3 x n_pos (at least 8)
   highest-scoring background anchors, i.e. neither positive nor within IoU 0.3 of a GT (SSD's 3:1 mining;
   aerograsp_train/loss.py). Weight by segment: {hard_segments}.
@@ -103,11 +103,11 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 def run_segments(log_path: str, last_step: int) -> list[dict]:
     """The run's (re)starts from its log's `# ... start|resume at step N, ... args {...}` lines.
 
-    A segment is a stretch with the same base lr, threads, hard-negative weight, gradient clip and precision
-    (logs older than the bf16 change carry no precision token: fp32; older than --clip-norm: clip 1).
+    A segment is a stretch with the same base lr, threads, hard-negative weight, gradient clip, precision,
+    confidence target and --head argument (logs older than the bf16 change carry no precision token: fp32;
+    older than --clip-norm: clip 1; older than --conf-target: iou; --head None means the checkpoint's).
     """
     import ast
-    import re
 
     segs = []
     for line in open(log_path):
@@ -116,8 +116,11 @@ def run_segments(log_path: str, last_step: int) -> list[dict]:
             a = ast.literal_eval(m.group(3))
             prec = "bf16" if re.search(r"\bbf16\b", m.group(2)) else "fp32"
             segs.append(dict(step=int(m.group(1)), lr=a["lr"], threads=a.get("threads", 1),
-                             hard_neg=a.get("hard_neg", 0.0), clip=a.get("clip_norm", 1.0), precision=prec))
-    key = lambda sg: (sg["lr"], sg["threads"], sg["hard_neg"], sg["clip"], sg["precision"])  # noqa: E731
+                             hard_neg=a.get("hard_neg", 0.0), clip=a.get("clip_norm", 1.0), precision=prec,
+                             conf_target=a.get("conf_target", "iou"), head=a.get("head"),
+                             branch_lr_mult=a.get("branch_lr_mult", 10.0)))
+    key = lambda sg: tuple(sg[k] for k in ("lr", "threads", "hard_neg", "clip", "precision", "conf_target", "head",  # noqa: E731
+                                           "branch_lr_mult"))
     merged = []
     for sg in segs:
         if sg["step"] <= last_step and (not merged or key(merged[-1]) != key(sg)):
@@ -179,26 +182,28 @@ def failure_table(bd: dict, theta: dict | None = None, best: dict | None = None,
                f"{best['precision']}, recall {best['recall']}).\n" if best and best.get("threshold") is not None else ""))
 
 
-def head_extra(head: str, grown_at: int | None) -> str:
+def head_extra(head: str, grown: dict | None) -> str:
     """The card's sentence for a head beyond the linear one (model.py)."""
     if head != "fine":
         return ""
     return ("\n  Plus (ours) a passthrough of finer features, as YOLOv2's: fire5's stride-8 output through a 2x2 stride-2 "
             "conv to 64 channels (+BN, ReLU) and a 1x1 to 486, summed with the head (~35 M MACs, +5 %)"
-            + (f"; grown at step {grown_at} beside the trained network, its last conv starting at zero and its "
-               "learning rate 10x the base." if grown_at is not None else "."))
+            + (f"; grown at step {grown['step']} beside the trained network, its last conv starting at zero and its "
+               f"learning rate {grown['branch_lr_mult']:g}x the base." if grown else "."))
 
 
-def grown_at_step(ck: dict, log: str | None = None) -> int | None:
-    """The step where the run's log first resumes with a head other than linear (a grown head), if any."""
-    log = log or os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt")
-    if not os.path.exists(log):
-        return None
-    for line in open(log):
-        m = re.search(r"resume at step (\d+).*'head': '(\w+)'", line)
-        if m and m.group(2) != "linear":
-            return int(m.group(1))
-    return None
+def grown_segment(segs: list[dict]) -> dict | None:
+    """The first segment started with a head other than linear (where it was grown), if any."""
+    return next((sg for sg in segs if sg["head"] not in (None, "linear")), None)
+
+
+def conf_target_note(segs: list[dict], last_step: int) -> str:
+    """The card's sentence when some segment trained the positives toward 1 (loss.py), else nothing."""
+    spans = _spans(segs, last_step, "conf_target")
+    if all(t == "iou" for t, _, _ in spans):
+        return ""
+    return (" Positives' confidence target by segment: " + "; ".join(f"{t} for steps {a}-{b}" for t, a, b in spans)
+            + " (one = 1 instead of the IoU).")
 
 
 def main(argv=None) -> int:
@@ -277,7 +282,7 @@ def main(argv=None) -> int:
         return f"{v['median']} ({v['p99']})" if v else "not measured"
 
     text = TEMPLATE.format(
-        head_extra=head_extra(ck.get("head", "linear"), grown_at_step(ck)),
+        head_extra=head_extra(ck.get("head", "linear"), grown_segment(segs)), conf_note=conf_target_note(segs, ck["step"]),
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
         min_score=ev["min_score"],
         voting=(", then box voting (each kept box := the score-weighted mean of the candidates overlapping it by more "

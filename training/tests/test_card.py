@@ -78,13 +78,19 @@ def test_failure_table_lists_recall_by_attribute():
     assert "5 on background" in t and "3 duplicates" in t and "1 on a missed bottle" in t
 
 
-def test_a_grown_fine_head_is_described_with_the_step_it_was_grown_at(tmp_path):
+def test_a_grown_fine_head_and_a_conf_target_are_read_from_the_segments(tmp_path):
     log = tmp_path / "log.txt"
-    log.write_text("# 2026-12-13 10:00:00 start at step 0, 100 images, bf16, args {'head': None}\n"
+    log.write_text("# 2026-12-13 10:00:00 start at step 0, 100 images, bf16, args {'lr': 0.01, 'head': None}\n"
                    "# 2026-12-14 01:00:00 resume at step 27500, 22000 images, bf16, args {'lr': 0.003, 'head': 'fine'}\n"
-                   "# 2026-12-14 02:00:00 resume at step 29000, 22000 images, bf16, args {'lr': 0.003, 'head': None}\n")
-    assert write_card.grown_at_step({}, str(log)) == 27500
-    assert "grown at step 27500" in write_card.head_extra("fine", 27500)
+                   "# 2026-12-14 02:00:00 resume at step 29000, 22000 images, bf16, args {'lr': 0.003, 'head': None, "
+                   "'conf_target': 'one'}\n")
+    segs = write_card.run_segments(str(log), last_step=30000)
+    assert [(s["step"], s["head"], s["conf_target"]) for s in segs] == [(0, None, "iou"), (27500, "fine", "iou"),
+                                                                      (29000, None, "one")]
+    assert write_card.grown_segment(segs)["step"] == 27500
+    assert "grown at step 27500" in write_card.head_extra("fine", write_card.grown_segment(segs))
+    assert "learning rate 10x the base" in write_card.head_extra("fine", write_card.grown_segment(segs))
     assert write_card.head_extra("linear", None) == ""
-    log.write_text("# 2026-12-13 10:00:00 start at step 0, 100 images, bf16, args {'head': 'linear'}\n")
-    assert write_card.grown_at_step({}, str(log)) is None
+    assert write_card.conf_target_note(segs, 30000) == (" Positives' confidence target by segment: iou for steps "
+                                                        "0-29000; one for steps 29000-30000 (one = 1 instead of the IoU).")
+    assert write_card.grown_segment(segs[:1]) is None and write_card.conf_target_note(segs[:1], 100) == ""
