@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from aerograsp_train.model import RotationSqueezeDet, grow  # noqa: E402
+from aerograsp_train.model import BRANCH_PREFIXES, RotationSqueezeDet, grow  # noqa: E402
 
 
 def _trained_linear_checkpoint():
@@ -41,7 +41,7 @@ def test_grown_fine_head_starts_identical_and_keeps_momentum():
     params = list(grown.parameters())
     # every old parameter carries its saved momentum; the new branch has none yet
     for i, (n, p) in enumerate(zip(names, params)):
-        if n.startswith("fine_"):
+        if n.startswith(BRANCH_PREFIXES):
             assert p not in opt.state
         else:
             assert torch.equal(opt.state[p]["momentum_buffer"], ck["opt"]["state"][i]["momentum_buffer"])
