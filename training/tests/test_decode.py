@@ -17,7 +17,13 @@ ANCH = {"sizes_px": [[10 + 10 * s, 5 + 3 * s] for s in range(9)], "angles_rad": 
 
 
 def test_decode_module_does_not_import_torch():
-    assert "torch" not in sys.modules
+    # in a fresh interpreter: with torch installed, another test module of the same run may import it
+    import subprocess
+
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); from aerograsp_train import decode, geometry; "
+            "sys.exit('torch' in sys.modules)")
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    assert subprocess.run([sys.executable, "-c", code, here]).returncode == 0
 
 
 def test_rotated_iou_matches_shapely_on_random_boxes():
