@@ -4,6 +4,8 @@ Runs the exported ONNX file in onnxruntime (the artifact the Rust side loads), d
 contract's reference decode + NMS (aerograsp_train.decode), and reports:
 - AP at IoU 0.5 (and 0.25) with exact polygon IoU, VOC all-point interpolation (not 11-point);
   a detection is a TP when IoU >= thr with a still-unmatched GT, greedy by score per image;
+  bottles less than half visible (data.VISIBLE_MIN) are VOC's "difficult": not counted, and a
+  detection on one is neither TP nor FP (`ap50_incl_hidden` counts them as misses, as before);
 - theta error (median, p95, degrees) of TPs at IoU 0.5 whose GT has a defined angle, over all TPs the
   AP counts and over those at the operating score (what the daemon acts on);
 - AP@0.5 by the GT's long side (< 40, 40-80, >= 80 px) with COCO's ignore rule for the others;
@@ -87,18 +89,21 @@ def gt_attributes(box, bottle: dict | None, camera: dict | None) -> dict:
 SIZE_RANGES = {"long_side_lt_40px": (0.0, 40.0), "long_side_40_80px": (40.0, 80.0), "long_side_ge_80px": (80.0, 1e9)}
 
 
-def match_detections(iou, thr: float, det_long=None, gt_long=None, lo: float = 0.0, hi: float = float("inf")):
+def match_detections(iou, thr: float, det_long=None, gt_long=None, lo: float = 0.0, hi: float = float("inf"),
+                     difficult=None):
     """Greedy matching of one image's detections (best first) to its GTs: each takes the unused GT of
     highest IoU >= thr (the first of equal ones). With a size range [lo, hi) of the long side, COCO's
     area-range rule: GTs outside are ignored (matched only when no GT in range is), a detection
     matching an ignored GT is dropped, and so is an unmatched detection whose own size is outside.
+    GTs flagged `difficult` (mostly hidden, data.VISIBLE_MIN) are ignored the same way, as VOC does.
 
     iou (D, G) -> (per detection: the GT index, -1 for a false positive, None when dropped;
-    number of GTs in range).
+    number of GTs in range and not difficult).
     """
     n_d = len(iou)
-    n_g = len(iou[0]) if n_d else (len(gt_long) if gt_long is not None else 0)
-    ignored = [gt_long is not None and not (lo <= gt_long[g] < hi) for g in range(n_g)]
+    n_g = len(iou[0]) if n_d else (len(gt_long) if gt_long is not None else len(difficult) if difficult is not None else 0)
+    ignored = [(gt_long is not None and not (lo <= gt_long[g] < hi)) or (difficult is not None and bool(difficult[g]))
+               for g in range(n_g)]
     used = [False] * n_g
     out = []
     for d in range(n_d):
@@ -118,9 +123,9 @@ def match_detections(iou, thr: float, det_long=None, gt_long=None, lo: float = 0
     return out, sum(1 for x in ignored if not x)
 
 
-def match_in_range(iou, scores, det_long, gt_long, lo: float, hi: float, thr: float = 0.5):
+def match_in_range(iou, scores, det_long, gt_long, lo: float, hi: float, thr: float = 0.5, difficult=None):
     """(score, is TP) of the detections `match_detections` keeps for the size range, and its GT count."""
-    matched, n_in = match_detections(iou, thr, det_long, gt_long, lo, hi)
+    matched, n_in = match_detections(iou, thr, det_long, gt_long, lo, hi, difficult)
     return [(float(scores[d]), m >= 0) for d, m in enumerate(matched) if m is not None], n_in
 
 
@@ -204,7 +209,7 @@ def main(argv=None) -> int:
     import onnxruntime as ort
 
     from aerograsp_train import decode as D
-    from aerograsp_train.data import ShardIndex, load_image
+    from aerograsp_train.data import VISIBLE_MIN, ShardIndex, load_image
     from aerograsp_train.geometry import angle_error, canonical, rotated_iou
 
     ap = argparse.ArgumentParser(description=__doc__)
@@ -234,7 +239,8 @@ def main(argv=None) -> int:
         print(f"evaluate: no test images under {args.data}", file=sys.stderr)
         return 1
     res = {0.5: ([], []), 0.25: ([], [])}
-    n_gt = 0
+    res_incl_hidden = ([], [])  # AP@0.5 the way it was counted before labels recorded visibility
+    n_gt = n_gt_all = 0
     th_err, th_aspect, th_size, th_score = [], [], [], []
     n_valid_gt = 0
     gt_records, fp_scores = [], []
@@ -244,15 +250,21 @@ def main(argv=None) -> int:
         x = load_image(it["path"])[None]
         preds = sess.run(["preds"], {"image": x})[0]
         boxes, scores = D.detect(preds, anchors, min_score=args.min_score, nms_iou=nms_iou, vote=not args.no_vote)
-        gts = it["boxes"]
-        n_gt += len(gts)
-        n_valid_gt += int(it["valid"].sum())
+        gts, hard = it["boxes"], it["difficult"]
+        n_gt += int((~hard).sum())
+        n_gt_all += len(gts)
+        n_valid_gt += int((it["valid"] & ~hard).sum())
         iou = np.array([[rotated_iou(b, g) for g in gts] for b in boxes]).reshape(len(boxes), len(gts))
+        for di, bj in enumerate(match_detections(iou, 0.5)[0]):
+            res_incl_hidden[0].append(float(scores[di]))
+            res_incl_hidden[1].append(bj >= 0)
         hit_op = np.zeros(len(gts), dtype=bool)
         for thr, (sc, tp) in res.items():
-            matched, _ = match_detections(iou, thr)
+            matched, _ = match_detections(iou, thr, difficult=hard)
             fp_here = []
             for di, bj in enumerate(matched):
+                if bj is None:  # on a mostly hidden bottle: neither right nor wrong
+                    continue
                 sc.append(float(scores[di]))
                 tp.append(bj >= 0)
                 if bj < 0:
@@ -272,16 +284,19 @@ def main(argv=None) -> int:
                     fp_kind_counts[k] += v
         for k, (lo, hi) in SIZE_RANGES.items():
             pairs, n_in = match_in_range(iou, scores, np.maximum(boxes[:, 2], boxes[:, 3]) if len(boxes) else [],
-                                         np.maximum(gts[:, 2], gts[:, 3]) if len(gts) else [], lo, hi)
+                                         np.maximum(gts[:, 2], gts[:, 3]) if len(gts) else [], lo, hi,
+                                         difficult=hard)
             by_size[k][0].extend(p[0] for p in pairs)
             by_size[k][1].extend(p[1] for p in pairs)
             by_size[k][2][0] += n_in
         bottles = it.get("bottles") or [None] * len(gts)
-        for gj in range(len(gts)):
+        for gj in np.nonzero(~hard)[0]:
             gt_records.append((gt_attributes(gts[gj], bottles[gj], it.get("camera")), hit_op[gj]))
     out = dict(
         onnx=os.path.relpath(args.onnx, ROOT), test_images=len(items), test_boxes=n_gt,
+        difficult_boxes=n_gt_all - n_gt, visible_min=VISIBLE_MIN,
         ap50_all_point=round(voc_ap(*res[0.5], n_gt), 4), ap25_all_point=round(voc_ap(*res[0.25], n_gt), 4),
+        ap50_incl_hidden=round(voc_ap(*res_incl_hidden, n_gt_all), 4),
         theta_err_deg_median=round(float(np.median(th_err)), 2) if th_err else None,
         theta_err_deg_p95=round(float(np.percentile(th_err, 95)), 2) if th_err else None,
         theta_err_n=len(th_err), angle_defined_gts=n_valid_gt, min_score=args.min_score,

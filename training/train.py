@@ -60,6 +60,8 @@ def main(argv=None) -> int:
     ap.add_argument("--clip-norm", type=float, default=1.0,
                     help="clip each parameter's gradient to this norm (SqueezeDet's MAX_GRAD_NORM = 1, per variable); "
                          "0 turns clipping off")
+    ap.add_argument("--min-pos", type=int, default=1,
+                    help="positives per GT at least: tops a small bottle up with its next best anchors (data.Matcher)")
     ap.add_argument("--conf-target", choices=["iou", "one"], default="iou",
                     help="what a positive anchor's confidence is trained toward: its box's IoU (SqueezeDet) or 1")
     ap.add_argument("--head", choices=["linear", "fine"], default=None,
@@ -115,10 +117,11 @@ def main(argv=None) -> int:
     if not index.items:
         print(f"train: no finished shards under {args.data}", file=sys.stderr)
         return 1
-    maker = BatchMaker(index, sizes, args.batch, args.seed, args.full_every)
+    maker = BatchMaker(index, sizes, args.batch, args.seed, args.full_every, args.min_pos)
     log = open(os.path.join(run_dir, "log.txt"), "a")
     log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {'resume' if resumed else 'start'} at step {step}, "
-              f"{len(index.items)} images, {'bf16' if bf16 else 'fp32'}, args {vars(args)}\n")
+              f"{len(index.items)} images, {sum(int(it['difficult'].sum()) for it in index.items)} hidden boxes ignored, "
+              f"{'bf16' if bf16 else 'fp32'}, args {vars(args)}\n")
     log.flush()
     import signal
 

@@ -4,6 +4,7 @@
 # THREADS (default 1) sets torch's intra-op threads; nice 19 lets builds and tests go first.
 # CLIP (default 1, SqueezeDet's) clips each parameter's gradient norm; 0 turns it off.
 # CONF (default iou, SqueezeDet's) is the positives' confidence target: iou or one.
+# MIN_POS (default 1) gives every GT at least that many positive anchors (data.Matcher).
 # HEAD (default: the checkpoint's) picks the head design: linear or fine (a linear checkpoint grows).
 # STEPS (default 60000) is where it stops; LR (default 0.01) is the base learning rate from this resume on (a step decay: resume with LR=0.001).
 cd "$(dirname "$0")"
@@ -14,7 +15,8 @@ RUN=${RUN:-r1}
 HARD_NEG=${HARD_NEG:-0}
 CLIP=${CLIP:-1}
 CONF=${CONF:-iou}
+MIN_POS=${MIN_POS:-1}
 HEAD_ARG=${HEAD:+--head $HEAD}
 export OMP_NUM_THREADS=$THREADS MKL_NUM_THREADS=$THREADS
 mkdir -p runs/$RUN
-exec nice -n 19 .venv/bin/python train.py --run "$RUN" --steps "$STEPS" --threads "$THREADS" --lr "$LR" --hard-neg "$HARD_NEG" --clip-norm "$CLIP" --conf-target "$CONF" $HEAD_ARG >> "runs/$RUN/stdout.txt" 2>&1
+exec nice -n 19 .venv/bin/python train.py --run "$RUN" --steps "$STEPS" --threads "$THREADS" --lr "$LR" --hard-neg "$HARD_NEG" --clip-norm "$CLIP" --conf-target "$CONF" --min-pos "$MIN_POS" $HEAD_ARG >> "runs/$RUN/stdout.txt" 2>&1

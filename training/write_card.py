@@ -49,7 +49,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
   aerograsp_train/loss.py). Weight by segment: {hard_segments}.
 - Matching: SqueezeDet's one best unclaimed anchor per GT by exact polygon IoU (candidates pre-ranked by the
   paper's IoU*, wrapped, top 160 computed exactly), nearest-anchor fallback; plus (ours) anchors with IoU >= 0.5
-  (at most 6 per GT) as positives.
+  (at most 6 per GT) as positives.{match_note}
 - Schedule: SGD momentum 0.9, weight decay 1e-4, linear warm-up over the first 300 steps, per-tensor gradient
   clip by segment: {clip_segments} (SqueezeDet's 1.0; 0 = off), batch 20; base lr by segment (from the run's log: each start/resume and its arguments):
   {lr_segments} (train.py also halves it every 10k steps). 3 of 4 steps use 160x288 crops aligned to the stride (boxes whole
@@ -67,15 +67,15 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
   lights and shadows; camera height 0.35-3 m, pitch down 20-90 deg, roll +-12 deg; up to 10 distractors
   (cans, boxes, sticks, leaves, stones); exposure, gamma, white balance, Gaussian and motion blur, noise, JPEG.
 {sitl_line}- Labels: the bottle's 3D geometry projected; the box is aligned with the projected bottle axis; boxes with
-  w/h < 1.2 (upright bottles seen from above) have their angle masked ({n_masked} of {n_test_boxes} test boxes).
-- Test split: {n_test} images, shard seeds 900000+ (training shards use 1000+; never shared).
+  w/h < 1.2 (upright bottles seen from above) have their angle masked ({n_masked} of {n_all_boxes} test boxes).
+{hidden_line}- Test split: {n_test} images, shard seeds 900000+ (training shards use 1000+; never shared).
 
 ## Results (test split, `training/evaluate.py`)
 | metric | value |
 |---|---|
 | AP@0.5, exact polygon IoU, VOC all-point | {ap50} |
 | AP@0.25, same | {ap25} |
-| theta error median / p95 (TPs at IoU 0.5, angle defined) | {th_med} / {th_p95} deg (n = {th_n}) |
+{incl_hidden_row}| theta error median / p95 (TPs at IoU 0.5, angle defined) | {th_med} / {th_p95} deg (n = {th_n}) |
 {size_rows}
 | onnxruntime latency 1 / 2 threads, median (p99) | {lat1} / {lat2} ms |
 
@@ -118,9 +118,13 @@ def run_segments(log_path: str, last_step: int) -> list[dict]:
             segs.append(dict(step=int(m.group(1)), lr=a["lr"], threads=a.get("threads", 1),
                              hard_neg=a.get("hard_neg", 0.0), clip=a.get("clip_norm", 1.0), precision=prec,
                              conf_target=a.get("conf_target", "iou"), head=a.get("head"),
-                             branch_lr_mult=a.get("branch_lr_mult", 10.0)))
+                             branch_lr_mult=a.get("branch_lr_mult", 10.0), min_pos=a.get("min_pos", 1),
+                             # --min-pos and the loss's hidden-bottle ignore came in one change, so a start
+                             # line with min_pos in its args trained with it (the "hidden boxes" count
+                             # came later)
+                             hidden_ignored="min_pos" in a or "hidden boxes ignored" in m.group(2)))
     key = lambda sg: tuple(sg[k] for k in ("lr", "threads", "hard_neg", "clip", "precision", "conf_target", "head",  # noqa: E731
-                                           "branch_lr_mult"))
+                                           "branch_lr_mult", "min_pos", "hidden_ignored"))
     merged = []
     for sg in segs:
         if sg["step"] <= last_step and (not merged or key(merged[-1]) != key(sg)):
@@ -197,6 +201,36 @@ def grown_segment(segs: list[dict]) -> dict | None:
     return next((sg for sg in segs if sg["head"] not in (None, "linear")), None)
 
 
+def match_note(segs: list[dict], last_step: int) -> str:
+    """The card's sentences on --min-pos and on hidden bottles in the loss, where some segment differs from
+    the defaults (min_pos 1; hidden bottles trained as any other before their labels recorded visibility)."""
+    out = ""
+    mp = _spans(segs, last_step, "min_pos")
+    if any(v != 1 for v, _, _ in mp):
+        out += (" At least N positives per GT (the next best overlapping anchors join), N by segment: "
+                + "; ".join(f"{v} for steps {a}-{b}" for v, a, b in mp) + ".")
+    hid = [(a, b) for v, a, b in _spans(segs, last_step, "hidden_ignored") if v]
+    if hid:
+        out += (" Bottles less than half visible (see Data) had no positive and no negative anchors for steps "
+                + ", ".join(f"{a}-{b}" for a, b in hid) + "; before, they were trained as any other bottle.")
+    return out
+
+
+def hidden_line(ev: dict, n_all_boxes: int) -> tuple[str, str]:
+    """(Labels bullet, results row) on the mostly hidden test bottles evaluate.py left out, or ("", "")
+    for an evaluation of labels that did not record visibility."""
+    if "difficult_boxes" not in ev:
+        return "", ""
+    k = ev["difficult_boxes"]
+    line = (f"- Hidden bottles: {k} of {n_all_boxes} test boxes show less than {ev['visible_min']:g} of their silhouette "
+            "(a wall, the cube, a distractor or the other bottle in front; `scene.visible_fractions`, from segmentation "
+            "renders). As VOC's \"difficult\" they are left out of the AP (a detection on one is neither TP nor FP) and out "
+            "of the recall below, and training gives their anchors no confidence target.\n")
+    row = (f"| AP@0.5 counting the {k} hidden bottles as misses (the figure before labels recorded visibility) "
+           f"| {ev['ap50_incl_hidden']} |\n") if "ap50_incl_hidden" in ev else ""
+    return line, row
+
+
 def conf_target_note(segs: list[dict], last_step: int) -> str:
     """The card's sentence when some segment trained the positives toward 1 (loss.py), else nothing."""
     spans = _spans(segs, last_step, "conf_target")
@@ -238,6 +272,8 @@ def main(argv=None) -> int:
     test = sorted(glob.glob(os.path.join(HERE, "data", "test", "shard_*", "labels.json")))
     test_items = [it for f in test for it in json.load(open(f))["images"]][: ev["test_images"]]
     n_masked = sum(1 for it in test_items for v in it["angle_valid"] if not v)
+    n_all_boxes = sum(len(it["boxes"]) for it in test_items)
+    hidden, incl_hidden_row = hidden_line(ev, n_all_boxes)
 
     segs = run_segments(os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt"), ck["step"])
     lr_segments = "; ".join(f"{lr:g} for steps {a}-{b}" for lr, a, b in _spans(segs, ck["step"], "lr")) or "0.01"
@@ -283,13 +319,15 @@ def main(argv=None) -> int:
 
     text = TEMPLATE.format(
         head_extra=head_extra(ck.get("head", "linear"), grown_segment(segs)), conf_note=conf_target_note(segs, ck["step"]),
+        match_note=match_note(segs, ck["step"]),
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
         min_score=ev["min_score"],
         voting=(", then box voting (each kept box := the score-weighted mean of the candidates overlapping it by more "
                 "than 0.4; training/README.md)") if ev.get("nms", {}).get("vote") else "", dec_err=f'{ex["max_px_contract_vs_train_decode"]:.1e}' if ex else "?",
         sizes=", ".join(f"{w:g}x{h:g}" for w, h in ck["sizes_px"]), ema=round(ck.get("ema_loss") or 0, 3),
         n_train=n_train, n_shards=len(shards), sitl_line=sitl_line, sitl_eval=sitl_eval, latency=latency, ck_images=ck.get("images"), n_masked=n_masked,
-        n_test_boxes=ev["test_boxes"], n_test=ev["test_images"], ap50=ev["ap50_all_point"],
+        n_all_boxes=n_all_boxes, hidden_line=hidden, incl_hidden_row=incl_hidden_row,
+        n_test=ev["test_images"], ap50=ev["ap50_all_point"],
         ap25=ev["ap25_all_point"], th_med=ev["theta_err_deg_median"], th_p95=ev["theta_err_deg_p95"],
         th_n=ev["theta_err_n"], size_rows=size_rows(ev.get("ap50_by_size")), lr_segments=lr_segments, hard_segments="; ".join(hard) or "0", clip_segments="; ".join(clip) or "1",
         precision_segments="; ".join(prec) or "fp32", failures=failure_table(ev.get("breakdown"), ev.get("theta_by_aspect"), ev.get("best_f1_at_iou50"), ev.get("theta_by_size_px"), ev.get("theta_by_score")), threads=threads, notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),

@@ -28,6 +28,20 @@ from . import anchors as A
 from .geometry import corners, wrap_residual
 
 CROP_HW = (160, 288)
+# A bottle with less than this share of its silhouette in view (scene.visible_fractions) is VOC's
+# "difficult": neither a positive nor background in training, ignored by the AP.
+VISIBLE_MIN = 0.5
+
+
+def difficult_mask(bottles, n_boxes: int) -> np.ndarray:
+    """Per box: hidden behind something for more than half its silhouette. Labels rendered before the
+    visibility was recorded (and the SITL shards, whose one bottle nothing can stand in front of) have
+    no `visible_frac`, so every box counts."""
+    out = np.zeros(n_boxes, dtype=bool)
+    for i, b in enumerate((bottles or [])[:n_boxes]):
+        v = (b or {}).get("visible_frac")
+        out[i] = v is not None and v < VISIBLE_MIN
+    return out
 
 
 class ShardIndex:
@@ -47,9 +61,10 @@ class ShardIndex:
                 continue
             meta = json.load(open(f))
             for it in meta["images"]:
-                self.items.append(dict(path=os.path.join(d, it["file"]),
-                                       boxes=np.array(it["boxes"], dtype=np.float64).reshape(-1, 5),
+                boxes = np.array(it["boxes"], dtype=np.float64).reshape(-1, 5)
+                self.items.append(dict(path=os.path.join(d, it["file"]), boxes=boxes,
                                        valid=np.array(it["angle_valid"], dtype=bool),
+                                       difficult=difficult_mask(it.get("bottles"), len(boxes)),
                                        bottles=it.get("bottles"), camera=it.get("camera")))
             self.shards.add(d)
             new += 1
@@ -84,7 +99,7 @@ def crop_offsets(boxes: np.ndarray, crop_hw=CROP_HW, full_hw=A.IMAGE_HW) -> list
 class Matcher:
     """Anchor polygons for one input size, and the SqueezeDet matching against them."""
 
-    def __init__(self, sizes_px, hw, extra_pos_iou=0.5, max_extra=6, near_iou=0.3):
+    def __init__(self, sizes_px, hw, extra_pos_iou=0.5, max_extra=6, near_iou=0.3, min_pos=1):
         self.fh, self.fw = A.grid_size(*hw)
         self.anchors = A.train_anchors(sizes_px, self.fh, self.fw).reshape(-1, 5)
         self.polys = shapely.polygons(corners(self.anchors))
@@ -92,6 +107,7 @@ class Matcher:
         self.extra_pos_iou = extra_pos_iou
         self.max_extra = max_extra
         self.near_iou = near_iou
+        self.min_pos = min_pos
         self.n_exact = 160
 
     def ious(self, box) -> tuple[np.ndarray, np.ndarray]:
@@ -115,18 +131,27 @@ class Matcher:
         union = box[2] * box[3] + self.anchors[cand, 2] * self.anchors[cand, 3] - inter
         return cand, inter / np.maximum(union, 1e-9)
 
-    def match(self, boxes: np.ndarray, valid: np.ndarray):
+    def match(self, boxes: np.ndarray, valid: np.ndarray, difficult: np.ndarray | None = None):
         """-> pos (N_anchor,) bool, target (N_anchor,5), theta_mask (N_anchor,), gt index (N_anchor,) (-1 none),
         near (N_anchor,) bool: not positive but IoU >= near_iou with some GT (kept out of hard-negative mining,
-        where they would fight the positives beside them; NMS removes them at inference)."""
+        where they would fight the positives beside them; NMS removes them at inference),
+        ignore (N_anchor,) bool: IoU >= near_iou with a difficult GT and not a positive of another GT
+        (out of every confidence term: the box is right there, but so little of it shows that neither
+        "bottle" nor "background" is a fair target)."""
         n = len(self.anchors)
         pos = np.zeros(n, dtype=bool)
         tgt = np.zeros((n, 5), dtype=np.float32)
         tmask = np.zeros(n, dtype=np.float32)
         gti = np.full(n, -1, dtype=np.int64)
         near = np.zeros(n, dtype=bool)
+        ignore = np.zeros(n, dtype=bool)
+        if difficult is None:
+            difficult = np.zeros(len(boxes), dtype=bool)
         for gi, (b, v) in enumerate(zip(boxes, valid)):
             cand, iou = self.ious(b)
+            if difficult[gi]:
+                ignore[cand[iou >= self.near_iou]] = True
+                continue
             near[cand[iou >= self.near_iou]] = True
             order = np.argsort(-iou)
             chosen = []
@@ -141,6 +166,13 @@ class Matcher:
                 dist[pos] = np.inf
                 chosen.append(int(np.argmin(dist)))
             extra = [cand[j] for j in order[: self.max_extra + 1] if iou[j] >= self.extra_pos_iou and not pos[cand[j]]]
+            # A bottle under ~20 px overlaps no stride-16 anchor by 0.5, so it had one positive where a
+            # large one has five or six (ATSS's argument): top it up with its next best overlapping anchors.
+            for j in order:
+                if len(set(chosen + extra)) >= self.min_pos or iou[j] <= 0:
+                    break
+                if not pos[cand[j]] and cand[j] not in chosen and cand[j] not in extra:
+                    extra.append(cand[j])
             for a in set(chosen + extra):
                 an = self.anchors[a]
                 pos[a] = True
@@ -148,7 +180,7 @@ class Matcher:
                 tgt[a] = [(b[0] - an[0]) / an[2], (b[1] - an[1]) / an[3], np.log(b[2] / an[2]), np.log(b[3] / an[3]),
                           wrap_residual(b[4] - an[4])]
                 tmask[a] = float(v)
-        return pos, tgt, tmask, gti, near & ~pos
+        return pos, tgt, tmask, gti, near & ~pos, ignore & ~pos
 
 
 def flip_boxes(boxes: np.ndarray, width: int) -> np.ndarray:
@@ -161,25 +193,26 @@ def flip_boxes(boxes: np.ndarray, width: int) -> np.ndarray:
 class BatchMaker:
     """Draws batches (crop or full frame) with targets laid out as the head's (K, Fh, Fw) anchors."""
 
-    def __init__(self, index: ShardIndex, sizes_px, batch: int, seed: int, full_every: int = 4):
+    def __init__(self, index: ShardIndex, sizes_px, batch: int, seed: int, full_every: int = 4, min_pos: int = 1):
         self.index = index
         self.batch = batch
         self.seed = seed
         self.full_every = full_every
-        self.m_crop = Matcher(sizes_px, CROP_HW)
-        self.m_full = Matcher(sizes_px, A.IMAGE_HW)
+        self.m_crop = Matcher(sizes_px, CROP_HW, min_pos=min_pos)
+        self.m_full = Matcher(sizes_px, A.IMAGE_HW, min_pos=min_pos)
 
     def make(self, step: int):
         self.rng = np.random.default_rng([self.seed, step])  # a resumed run draws what it would have
         full = self.full_every > 0 and step % self.full_every == self.full_every - 1
         m = self.m_full if full else self.m_crop
         hw = A.IMAGE_HW if full else CROP_HW
-        imgs, poss, tgts, tms, gts, nears = [], [], [], [], [], []
+        imgs, poss, tgts, tms, gts, nears, ignores = [], [], [], [], [], [], []
         tries = 0
         while len(imgs) < self.batch:
             tries += 1
             it = self.index.items[self.rng.integers(len(self.index.items))]
             boxes, valid = it["boxes"], it["valid"]
+            difficult = it.get("difficult")
             img = load_image(it["path"])
             if self.rng.random() < 0.5:
                 img = img[:, :, ::-1]
@@ -195,8 +228,9 @@ class BatchMaker:
                 boxes = boxes.copy()
                 boxes[:, 0] -= ox
                 boxes[:, 1] -= oy
-            pos, tgt, tm, gti, near = m.match(boxes, valid)
+            pos, tgt, tm, gti, near, ign = m.match(boxes, valid, difficult)
             nears.append(near)
+            ignores.append(ign)
             imgs.append(np.ascontiguousarray(img))
             poss.append(pos)
             tgts.append(tgt)
@@ -213,6 +247,7 @@ class BatchMaker:
             target=grid(tgts, (5,)),
             theta_mask=grid(tms),
             near=grid(nears),
+            ignore=grid(ignores),
             gt=gts,
             anchors=m.anchors.reshape(k, fh, fw, 5),
             full=full,

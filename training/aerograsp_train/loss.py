@@ -16,6 +16,7 @@
   over ~29k anchors an image, so a background anchor scoring 0.8 costs almost nothing; at step 9174
   3.7 such background boxes an image scored >= 0.5 and they, not misses, kept AP@0.5 at 0.32.
   This is SSD's 3:1 hard-negative mining applied to SqueezeDet's squared confidence loss.
+- anchors around a mostly hidden ("difficult") bottle, the batch's `ignore`, are in no confidence term.
 N_obj counts the positives of the whole batch.
 """
 
@@ -109,11 +110,15 @@ def squeezedet_loss(preds: torch.Tensor, batch: dict, hard_neg: float = 0.0, con
     iou_t = torch.from_numpy(iou_t)
     conf_t = iou_t if conf_target == "iou" else torch.ones_like(iou_t)
     conf_pos = 75.0 * (pos * (conf - conf_t) ** 2).sum() / n_obj
-    conf_neg = 100.0 * ((1 - pos) * conf ** 2).sum() / (pos.numel() - n_obj)
+    # anchors on a mostly hidden bottle (data.Matcher's `ignore`) are no one's negatives
+    ignore = torch.from_numpy(batch["ignore"].astype(np.float32)) if "ignore" in batch else torch.zeros_like(pos)
+    conf_neg = 100.0 * ((1 - pos) * (1 - ignore) * conf ** 2).sum() / (pos.numel() - n_obj)
     total = bbox + conf_pos + conf_neg
     parts = {}
     if hard_neg > 0:
         near = torch.from_numpy(batch["near"]) if "near" in batch else None
+        if "ignore" in batch:
+            near = torch.from_numpy(batch["ignore"]) if near is None else near | torch.from_numpy(batch["ignore"])
         hard = hard_neg * hard_negative_term(conf, pos, near)
         total = total + hard
         parts["conf_hard"] = hard.item()

@@ -10,7 +10,10 @@ re-poses and re-colours it through the model arrays, so a shard needs one compil
 Labels come from the bottle's own 3D geometry projected with the camera's pinhole model: the box is
 aligned with the projected bottle axis (the direction a gripper cares about), long side `w`,
 theta in [0, pi); boxes with w/h < ANGLE_MIN_ASPECT (upright bottles seen from above) are marked
-angle-free. Only fully visible bottles are placed, so there is no truncated box to argue about.
+angle-free. Only bottles whole inside the frame are placed, so there is no truncated box to argue
+about; what stands in front of a bottle is not controlled, so each bottle records `visible_frac`, the
+share of its silhouette in view (`visible_fractions`), and data.VISIBLE_MIN turns it into VOC's
+"difficult" flag.
 """
 
 from __future__ import annotations
@@ -392,8 +395,57 @@ class ShardScene:
         mujoco.mj_camlight(m, self.data)  # camera and light poses are not part of mj_kinematics
         self.renderer.update_scene(self.data, camera=0)
         rgb = self.renderer.render()
+        for b, frac in enumerate(self.visible_fractions(len(boxes))):
+            info[b]["visible_frac"] = frac
         rgb, post = _sensor(rgb, rng)
         return rgb, dict(boxes=boxes, angle_valid=valid, bottles=info, camera=cam, post=post)
+
+    def _segment_bodies(self) -> np.ndarray:
+        """(H, W) body id of the frontmost geom at each pixel (-1: none), for the current poses."""
+        mujoco.mj_kinematics(self.model, self.data)
+        self.renderer.enable_segmentation_rendering()
+        try:
+            self.renderer.update_scene(self.data, camera=0)
+            seg = self.renderer.render()
+        finally:
+            self.renderer.disable_segmentation_rendering()
+        ids, kinds = seg[..., 0], seg[..., 1]
+        geom = (kinds == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)
+        out = np.full(ids.shape, -1, dtype=np.int64)
+        out[geom] = self.model.geom_bodyid[ids[geom]]
+        return out
+
+    def visible_fractions(self, n_bottles: int) -> list[float]:
+        """Share of each placed bottle's silhouette not hidden by anything else in the scene.
+
+        Placement keeps bottles inside the frame but nothing stops a wall, the cube, a distractor or the
+        other bottle from standing between the camera and a bottle; such a label names pixels that show
+        no bottle. Both counts are segmentation renders (opaque, so a clear bottle counts as fully
+        there): the scene as drawn, and the bottle with every other body moved away. Draws nothing from
+        the image's rng, so adding this left every image unchanged.
+        """
+        return [round(seen / alone, 4) if alone else 0.0 for seen, alone in self.silhouette_pixels(n_bottles)]
+
+    def silhouette_pixels(self, n_bottles: int) -> list[tuple[int, int]]:
+        """(pixels of bottle b in the scene as drawn, pixels of bottle b alone) for each placed bottle."""
+        if n_bottles == 0:
+            return []
+        m = self.model
+        seen = self._segment_bodies()
+        saved = m.body_pos.copy()
+        out = []
+        try:
+            for b in range(n_bottles):
+                me = self.bid(f"bottle{b}")
+                m.body_pos[1:] = [0, 0, -50]
+                m.body_pos[me] = saved[me]
+                alone = int((self._segment_bodies() == me).sum())
+                m.body_pos[:] = saved
+                out.append((int((seen == me).sum()), alone))
+        finally:
+            m.body_pos[:] = saved
+            mujoco.mj_kinematics(m, self.data)
+        return out
 
     def _paint(self, gid, rng):
         m = self.model

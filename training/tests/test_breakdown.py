@@ -89,6 +89,19 @@ def test_plain_matching_takes_the_best_unused_gt_and_the_first_of_ties():
     assert E.match_detections([[0.6, 0.6]], 0.5)[0] == [0]
 
 
+def test_a_detection_on_a_difficult_gt_is_dropped_and_the_gt_not_counted():
+    # GT 1 is mostly hidden: the detection on it is neither TP nor FP, and only GT 0 is to be found
+    iou = [[0.0, 0.8], [0.7, 0.0], [0.0, 0.0]]
+    matched, n = E.match_detections(iou, 0.5, difficult=[False, True])
+    assert (matched, n) == ([None, 0, -1], 1)
+    # a visible GT still wins over a difficult one the detection overlaps better
+    assert E.match_detections([[0.6, 0.9]], 0.5, difficult=[False, True])[0] == [0]
+    # with no detections the GT count still leaves the difficult one out
+    assert E.match_detections([], 0.5, difficult=[True, False, False])[1] == 2
+    pairs, n_in = E.match_in_range(iou, [0.9, 0.8, 0.7], [100, 100, 100], [100, 100], 80, 1e9, difficult=[False, True])
+    assert (pairs, n_in) == ([(0.8, True), (0.7, False)], 1)
+
+
 def test_false_positives_are_sorted_by_what_they_sit_on():
     # GT 0 found by det 0; det 1 is a second box on GT 0; det 2 touches GT 1 (never found) at IoU 0.3;
     # det 3 overlaps nothing; det 4 is background but below the threshold.

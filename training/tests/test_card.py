@@ -94,3 +94,26 @@ def test_a_grown_fine_head_and_a_conf_target_are_read_from_the_segments(tmp_path
     assert write_card.conf_target_note(segs, 30000) == (" Positives' confidence target by segment: iou for steps "
                                                         "0-29000; one for steps 29000-30000 (one = 1 instead of the IoU).")
     assert write_card.grown_segment(segs[:1]) is None and write_card.conf_target_note(segs[:1], 100) == ""
+
+
+def test_hidden_bottles_get_a_label_line_and_the_old_figure_a_row():
+    ev = dict(difficult_boxes=6, visible_min=0.5, ap50_incl_hidden=0.539)
+    line, row = write_card.hidden_line(ev, 533)
+    assert "6 of 533 test boxes" in line and "less than 0.5" in line and "difficult" in line
+    assert row.startswith("| AP@0.5 counting the 6 hidden bottles as misses") and "| 0.539 |" in row
+    assert write_card.hidden_line({}, 533) == ("", "")
+
+
+def test_min_pos_and_the_hidden_bottle_ignore_are_read_from_the_segments(tmp_path):
+    log = tmp_path / "log.txt"
+    log.write_text("# 2026-12-13 10:00:00 start at step 0, 100 images, bf16, args {'lr': 0.01}\n"
+                   "# 2026-12-14 04:25:01 resume at step 27500, 22000 images, bf16, args {'lr': 0.003, 'min_pos': 1}\n"
+                   "# 2026-12-14 05:00:00 resume at step 29000, 22000 images, 359 hidden boxes ignored, bf16, "
+                   "args {'lr': 0.003, 'min_pos': 3}\n")
+    segs = write_card.run_segments(str(log), last_step=30000)
+    assert [(s["step"], s["min_pos"], s["hidden_ignored"]) for s in segs] == [(0, 1, False), (27500, 1, True),
+                                                                            (29000, 3, True)]
+    note = write_card.match_note(segs, 30000)
+    assert "N by segment: 1 for steps 0-29000; 3 for steps 29000-30000." in note
+    assert "no positive and no negative anchors for steps 27500-30000;" in note
+    assert write_card.match_note(segs[:1], 100) == ""

@@ -1,5 +1,5 @@
 """The fine head grows from a linear checkpoint without changing a single output, and the
-confidence-target option changes only the positives' term. Needs torch (training/.venv): skipped in CI,
+confidence-target option changes only the positives' term; anchors on a hidden bottle are in no confidence term. Needs torch (training/.venv): skipped in CI,
 whose venv has no torch."""
 
 import os
@@ -85,6 +85,33 @@ def test_conf_target_one_changes_only_the_positive_term():
     assert by_iou["bbox"] == by_one["bbox"] and by_iou["conf_neg"] == by_one["conf_neg"]
     assert by_iou["conf_pos"] == pytest.approx(75.0 * (0.5 - iou) ** 2, rel=1e-5)
     assert by_one["conf_pos"] == pytest.approx(75.0 * 0.25, rel=1e-5)
+
+
+def test_ignored_anchors_are_in_no_confidence_term():
+    from aerograsp_train import anchors as A
+    from aerograsp_train.loss import K, squeezedet_loss
+
+    fh, fw = 2, 3
+    anchors = A.train_anchors([[20.0, 8.0]] * 9, fh, fw).reshape(K, fh, fw, 5)
+    pos = np.zeros((1, K, fh, fw), dtype=bool)
+    pos[0, 3, 1, 1] = True
+    ignore = np.zeros_like(pos)
+    ignore[0, 7, 0, 2] = True  # on a mostly hidden bottle, and scoring high
+    batch = dict(pos=pos, target=np.zeros((1, K, fh, fw, 5), dtype=np.float32),
+                 theta_mask=np.ones((1, K, fh, fw), dtype=np.float32), anchors=anchors,
+                 near=np.zeros_like(pos), gt=[(np.zeros(K * fh * fw, dtype=np.int64), anchors[3, 1, 1][None])])
+    preds = torch.zeros(1, K, 6, fh, fw)
+    preds[0, 7, 5, 0, 2] = 4.0
+    preds = preds.reshape(1, K * 6, fh, fw)
+    _, plain = squeezedet_loss(preds, batch, hard_neg=10.0)
+    _, ign = squeezedet_loss(preds, dict(batch, ignore=ignore), hard_neg=10.0)
+    n_neg = K * fh * fw - 1
+    s_hi = float(torch.sigmoid(torch.tensor(4.0)))
+    assert plain["conf_neg"] - ign["conf_neg"] == pytest.approx(100.0 * s_hi ** 2 / n_neg, rel=1e-4)
+    # the hard-negative term mined the high scorer before; now only anchors at 0.5 are left to mine
+    assert ign["conf_hard"] == pytest.approx(10.0 * 0.25, rel=1e-5)
+    assert plain["conf_hard"] > ign["conf_hard"]
+    assert plain["conf_pos"] == ign["conf_pos"] and plain["bbox"] == ign["bbox"]
 
 
 def test_only_the_fine_branch_gets_the_lr_multiplier():

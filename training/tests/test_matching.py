@@ -10,7 +10,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from aerograsp_train import anchors as A  # noqa: E402
 from aerograsp_train import decode as D  # noqa: E402
-from aerograsp_train.data import Matcher, crop_offsets, flip_boxes  # noqa: E402
+from aerograsp_train.data import Matcher, crop_offsets, difficult_mask, flip_boxes  # noqa: E402
 from aerograsp_train.geometry import rotated_iou  # noqa: E402
 
 SIZES = [[13, 5], [24, 6], [20, 9], [40, 10], [29, 14], [48, 18], [75, 27], [104, 42], [179, 65]]
@@ -24,8 +24,8 @@ def test_grid_of_the_contract_input():
 def test_targets_decode_back_to_the_gt_and_best_anchor_overlaps():
     m = Matcher(SIZES, (240, 424))
     gts = np.array([[200.0, 120.0, 60.0, 20.0, 2.9], [50.0, 40.0, 14.0, 12.5, 0.4]])
-    pos, tgt, tmask, gti, near = m.match(gts, np.array([True, False]))
-    assert not (near & pos).any() and near.sum() > 0
+    pos, tgt, tmask, gti, near, ignore = m.match(gts, np.array([True, False]))
+    assert not (near & pos).any() and near.sum() > 0 and not ignore.any()
     for a in np.nonzero(near)[0][:20]:
         assert max(rotated_iou(m.anchors[a], g) for g in gts) >= 0.3 - 1e-6
     assert pos.sum() >= 2
@@ -39,6 +39,42 @@ def test_targets_decode_back_to_the_gt_and_best_anchor_overlaps():
         assert rotated_iou(an, g) > 0.2
     assert set(tmask[pos & (gti == 1)]) == {0.0}
     assert set(tmask[pos & (gti == 0)]) == {1.0}
+
+
+def test_a_difficult_gt_gets_no_positive_and_its_anchors_are_ignored():
+    m = Matcher(SIZES, (240, 424))
+    gts = np.array([[200.0, 120.0, 60.0, 20.0, 2.9], [80.0, 60.0, 40.0, 12.0, 0.4]])
+    valid = np.array([True, True])
+    pos0, _, _, gti0, near0, ign0 = m.match(gts, valid)
+    pos, _, _, gti, near, ign = m.match(gts, valid, np.array([False, True]))
+    assert not ign0.any()
+    assert set(gti[pos]) == {0}, "the hidden bottle must not get positives"
+    assert (pos == (pos0 & (gti0 == 0))).all(), "the visible bottle's positives are unchanged"
+    assert ign.sum() > 0 and not (ign & pos).any()
+    for a in np.nonzero(ign)[0]:
+        assert rotated_iou(m.anchors[a], gts[1]) >= 0.3 - 1e-6
+    # near only describes visible GTs now; the hidden one's neighbourhood moved to ignore
+    assert not (near & ign & ~near0).any()
+
+
+def test_min_pos_tops_a_small_bottle_up_and_leaves_a_large_one_alone():
+    small = np.array([[100.0, 60.0, 13.0, 5.0, 0.7]])
+    large = np.array([[200.0, 120.0, 120.0, 45.0, 0.0]])
+    one, three = Matcher(SIZES, (240, 424)), Matcher(SIZES, (240, 424), min_pos=3)
+    p1 = one.match(small, np.array([True]))[0]
+    p3, tgt, _, gti, _, _ = three.match(small, np.array([True]))
+    assert p1.sum() == 1 and p3.sum() == 3 and (p3 | p1).sum() == 3, "the best anchor stays and two join it"
+    cand, iou = three.ious(small[0])
+    by_iou = dict(zip(cand, iou))
+    assert sorted(by_iou[a] for a in np.nonzero(p3)[0]) == sorted(iou)[-3:], "the next best by IoU join"
+    assert (gti[p3] == 0).all()
+    assert (one.match(large, np.array([True]))[0] == three.match(large, np.array([True]))[0]).all()
+
+
+def test_difficult_mask_reads_visible_frac_and_defaults_to_visible():
+    bottles = [{"visible_frac": 0.0}, {"visible_frac": 0.49}, {"visible_frac": 0.5}, {}, None]
+    assert difficult_mask(bottles, 5).tolist() == [True, True, False, False, False]
+    assert difficult_mask(None, 2).tolist() == [False, False]
 
 
 def test_export_offset_moves_train_offsets_onto_contract_anchors():
