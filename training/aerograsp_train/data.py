@@ -168,12 +168,13 @@ class Matcher:
             extra = [cand[j] for j in order[: self.max_extra + 1] if iou[j] >= self.extra_pos_iou and not pos[cand[j]]]
             # A bottle under ~20 px overlaps no stride-16 anchor by 0.5, so it had one positive where a
             # large one has five or six (ATSS's argument): top it up with its next best overlapping anchors.
+            picked = list(dict.fromkeys(chosen + extra))
             for j in order:
-                if len(set(chosen + extra)) >= self.min_pos or iou[j] <= 0:
+                if len(picked) >= self.min_pos or iou[j] <= 0:
                     break
-                if not pos[cand[j]] and cand[j] not in chosen and cand[j] not in extra:
-                    extra.append(cand[j])
-            for a in set(chosen + extra):
+                if not pos[cand[j]] and cand[j] not in picked:
+                    picked.append(cand[j])
+            for a in picked:
                 an = self.anchors[a]
                 pos[a] = True
                 gti[a] = gi

@@ -116,10 +116,8 @@ def squeezedet_loss(preds: torch.Tensor, batch: dict, hard_neg: float = 0.0, con
     total = bbox + conf_pos + conf_neg
     parts = {}
     if hard_neg > 0:
-        near = torch.from_numpy(batch["near"]) if "near" in batch else None
-        if "ignore" in batch:
-            near = torch.from_numpy(batch["ignore"]) if near is None else near | torch.from_numpy(batch["ignore"])
-        hard = hard_neg * hard_negative_term(conf, pos, near)
+        excluded = [batch[k] for k in ("near", "ignore") if k in batch]
+        hard = hard_neg * hard_negative_term(conf, pos, torch.from_numpy(np.logical_or.reduce(excluded)) if excluded else None)
         total = total + hard
         parts["conf_hard"] = hard.item()
     return total, dict(bbox=bbox.item(), conf_pos=conf_pos.item(), conf_neg=conf_neg.item(), **parts,

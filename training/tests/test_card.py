@@ -21,6 +21,13 @@ def _log(tmp_path, starts):
     return str(p)
 
 
+def _segments(tmp_path, starts, last_step):
+    """run_segments of a log holding only the given (date, step, what comes before args, args) start lines."""
+    p = tmp_path / "log.txt"
+    p.write_text("".join(f"# {date} resume at step {step}, {mid}args {args}\n" for date, step, mid, args in starts))
+    return write_card.run_segments(str(p), last_step=last_step)
+
+
 def test_resumes_with_the_same_arguments_are_one_segment_and_a_decay_starts_a_new_one(tmp_path):
     log = _log(tmp_path, [("start", 0, 0.01, 1), ("resume", 50, 0.01, 1), ("resume", 1900, 0.01, 2),
                           ("resume", 4600, 0.001, 2)])
@@ -79,12 +86,10 @@ def test_failure_table_lists_recall_by_attribute():
 
 
 def test_a_grown_fine_head_and_a_conf_target_are_read_from_the_segments(tmp_path):
-    log = tmp_path / "log.txt"
-    log.write_text("# 2026-12-13 10:00:00 start at step 0, 100 images, bf16, args {'lr': 0.01, 'head': None}\n"
-                   "# 2026-12-14 01:00:00 resume at step 27500, 22000 images, bf16, args {'lr': 0.003, 'head': 'fine'}\n"
-                   "# 2026-12-14 02:00:00 resume at step 29000, 22000 images, bf16, args {'lr': 0.003, 'head': None, "
-                   "'conf_target': 'one'}\n")
-    segs = write_card.run_segments(str(log), last_step=30000)
+    segs = _segments(tmp_path, [("2026-12-13 10:00:00", 0, "100 images, bf16, ", {"lr": 0.01, "head": None}),
+                                ("2026-12-14 01:00:00", 27500, "22000 images, bf16, ", {"lr": 0.003, "head": "fine"}),
+                                ("2026-12-14 02:00:00", 29000, "22000 images, bf16, ",
+                                 {"lr": 0.003, "head": None, "conf_target": "one"})], 30000)
     assert [(s["step"], s["head"], s["conf_target"]) for s in segs] == [(0, None, "iou"), (27500, "fine", "iou"),
                                                                       (29000, None, "one")]
     assert write_card.grown_segment(segs)["step"] == 27500
@@ -105,12 +110,10 @@ def test_hidden_bottles_get_a_label_line_and_the_old_figure_a_row():
 
 
 def test_min_pos_and_the_hidden_bottle_ignore_are_read_from_the_segments(tmp_path):
-    log = tmp_path / "log.txt"
-    log.write_text("# 2026-12-13 10:00:00 start at step 0, 100 images, bf16, args {'lr': 0.01}\n"
-                   "# 2026-12-14 04:25:01 resume at step 27500, 22000 images, bf16, args {'lr': 0.003, 'min_pos': 1}\n"
-                   "# 2026-12-14 05:00:00 resume at step 29000, 22000 images, 359 hidden boxes ignored, bf16, "
-                   "args {'lr': 0.003, 'min_pos': 3}\n")
-    segs = write_card.run_segments(str(log), last_step=30000)
+    segs = _segments(tmp_path, [("2026-12-13 10:00:00", 0, "100 images, bf16, ", {"lr": 0.01}),
+                                ("2026-12-14 04:25:01", 27500, "22000 images, bf16, ", {"lr": 0.003, "min_pos": 1}),
+                                ("2026-12-14 05:00:00", 29000, "22000 images, 359 hidden boxes ignored, bf16, ",
+                                 {"lr": 0.003, "min_pos": 3})], 30000)
     assert [(s["step"], s["min_pos"], s["hidden_ignored"]) for s in segs] == [(0, 1, False), (27500, 1, True),
                                                                             (29000, 3, True)]
     note = write_card.match_note(segs, 30000)
