@@ -135,6 +135,35 @@ fn wrong_output_shape_is_refused_naming_file_and_shapes() {
 }
 
 #[test]
+fn fine_level_model_and_anchors_must_come_together() {
+    // The two-output stand-in with its own anchors.json (fine level) loads and finds boxes on
+    // both levels; the cross-check compares them with onnxruntime + the reference decode.
+    let fine_cfg = DetectorConfig {
+        model: Some(fixture("fine/stub_detector.onnx")),
+        ..DetectorConfig::default()
+    };
+    let mut d = Detector::load(&fine_cfg).unwrap();
+    let n_coarse = d.anchors().coarse_count();
+    let (dets, _) = d.detect(&scene(424, 240, 3), 424, 240).unwrap();
+    assert!(dets.iter().any(|x| x.anchor >= n_coarse), "{dets:?}");
+    // The same model with the plain anchors.json, and the one-output model with the fine one.
+    for (model, anchors, want) in [
+        ("fine/stub_detector.onnx", "anchors.json", "2 outputs"),
+        ("stub_detector.onnx", "fine/anchors.json", "1 outputs"),
+    ] {
+        let e = Detector::load(&DetectorConfig {
+            model: Some(fixture(model)),
+            anchors: Some(fixture(anchors)),
+            ..DetectorConfig::default()
+        })
+        .err()
+        .expect("must fail")
+        .to_string();
+        assert!(e.contains(model) && e.contains(want), "{e}");
+    }
+}
+
+#[test]
 fn wrong_declared_input_is_refused_naming_file_and_shapes() {
     let cfg = DetectorConfig {
         model: Some(fixture("stub_wrong_input.onnx")),

@@ -248,7 +248,8 @@ def main(argv=None) -> int:
     by_size = {k: ([], [], [0]) for k in SIZE_RANGES}
     for it in items:
         x = load_image(it["path"])[None]
-        preds = sess.run(["preds"], {"image": x})[0]
+        outs = sess.run(None, {"image": x})  # preds, and preds_fine where the model has the fine level
+        preds = outs if len(outs) > 1 else outs[0]
         boxes, scores = D.detect(preds, anchors, min_score=args.min_score, nms_iou=nms_iou, vote=not args.no_vote)
         gts, hard = it["boxes"], it["difficult"]
         n_gt += int((~hard).sum())
@@ -315,11 +316,11 @@ def main(argv=None) -> int:
             so.intra_op_num_threads = t
             s = ort.InferenceSession(args.onnx, so, providers=["CPUExecutionProvider"])
             for _ in range(5):
-                s.run(["preds"], {"image": x})
+                s.run(None, {"image": x})
             ts = []
             for _ in range(50):
                 t0 = time.perf_counter()
-                s.run(["preds"], {"image": x})
+                s.run(None, {"image": x})
                 ts.append((time.perf_counter() - t0) * 1000)
             out[f"ort_{t}thread_ms"] = dict(median=round(float(np.median(ts)), 2), p99=round(float(np.percentile(ts, 99)), 2))
     print(json.dumps(out))

@@ -1,7 +1,8 @@
 """Export a checkpoint (or a random init) to models/rotation_squeezedet.onnx + models/anchors.json.
 
 The ONNX file follows docs/CONTRACTS.md "Detector model" exactly: input `image` 1x3x240x424,
-output `preds` 1x486x14x26, opset 13. After export it is run in onnxruntime and compared with the
+output `preds` 1x486x14x26, opset 13; a p8-head model adds the output `preds_fine` 1x216x29x52 and
+anchors.json its "fine" level. After export it is run in onnxruntime and compared with the
 torch model, and its contract decode (aerograsp_train.decode) is checked against the training-time
 decode with the network's own anchor centres.
 """
@@ -17,11 +18,13 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _constant_pads(path: str, out_shape) -> None:
+def _constant_pads(path: str, out_shapes, top_down_pad=(0, 0)) -> None:
     """Replace the exporter's computed Pad amounts by constants and drop the dead subgraph.
 
     The legacy exporter builds each ZeroPad2d's `pads` input from ConstantOfShape/Slice/Transpose;
-    a plain initializer is the same value and leaves nothing for tract to fold.
+    a plain initializer is the same value and leaves nothing for tract to fold. A Pad before a
+    MaxPool is a pool's right/bottom pad (1, 1); the only other one is p8td's top-down path, padded
+    by `top_down_pad` (rows, cols) at the bottom/right.
     """
     import numpy as np
     import onnx
@@ -29,9 +32,14 @@ def _constant_pads(path: str, out_shape) -> None:
 
     m = onnx.load(path)
     g = m.graph
+    consumers = {}
+    for n in g.node:
+        for x in n.input:
+            consumers.setdefault(x, []).append(n.op_type)
     for i, n in enumerate([n for n in g.node if n.op_type == "Pad"]):
         name = f"pads_right_bottom_{i}"
-        g.initializer.append(numpy_helper.from_array(np.array([0, 0, 0, 0, 0, 0, 1, 1], dtype=np.int64), name))
+        rows, cols = (1, 1) if consumers.get(n.output[0]) == ["MaxPool"] else top_down_pad
+        g.initializer.append(numpy_helper.from_array(np.array([0, 0, 0, 0, 0, 0, rows, cols], dtype=np.int64), name))
         del n.input[1:]
         n.input.append(name)
     while True:
@@ -41,10 +49,10 @@ def _constant_pads(path: str, out_shape) -> None:
             break
         for n in dead:
             g.node.remove(n)
-    dims = g.output[0].type.tensor_type.shape.dim
-    for d, v in zip(dims, out_shape):
-        d.ClearField("dim_param")
-        d.dim_value = int(v)
+    for o, shape in zip(g.output, out_shapes):
+        for d, v in zip(o.type.tensor_type.shape.dim, shape):
+            d.ClearField("dim_param")
+            d.dim_value = int(v)
     onnx.checker.check_model(m, full_check=True)
     onnx.save(m, path)
 
@@ -95,7 +103,7 @@ def main(argv=None) -> int:
 
     from aerograsp_train import anchors as A
     from aerograsp_train import decode as D
-    from aerograsp_train.model import ExportWrapper, RotationSqueezeDet, fuse
+    from aerograsp_train.model import FINE_LEVEL_HEADS, ExportWrapper, RotationSqueezeDet, fuse
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--ckpt", help="checkpoint .pt (default: random init, needs --anchors)")
@@ -120,15 +128,20 @@ def main(argv=None) -> int:
     model.eval()
     H, W = A.IMAGE_HW
     fh, fw = A.grid_size(H, W)
-    wrapper = ExportWrapper(fuse(model), A.export_offsets(sizes, fh, fw)).eval()
+    fine = model.head_kind in FINE_LEVEL_HEADS
+    fh8, fw8 = A.fine_grid_size(H, W)
+    fine_off = A.export_offsets(A.fine_sizes(sizes), fh8, fw8, A.FINE_STRIDE, A.FINE_OFFSET_PX) if fine else None
+    wrapper = ExportWrapper(fuse(model), A.export_offsets(sizes, fh, fw), fine_off).eval()
     os.makedirs(args.out_dir, exist_ok=True)
     onnx_path = os.path.join(args.out_dir, "rotation_squeezedet.onnx")
     x = torch.randn(1, 3, H, W)
+    outputs = ["preds", "preds_fine"] if fine else ["preds"]
     torch.onnx.export(wrapper, x, onnx_path, opset_version=args.opset, input_names=["image"],
-                      output_names=["preds"], dynamo=False)
-    _constant_pads(onnx_path, (1, A.K * 6, fh, fw))
+                      output_names=outputs, dynamo=False)
+    _constant_pads(onnx_path, [(1, A.K * 6, fh, fw), (1, len(fine_off), fh8, fw8)] if fine else [(1, A.K * 6, fh, fw)],
+                   top_down_pad=(fh8 - 2 * fh, fw8 - 2 * fw))
     _separable_pools(onnx_path)
-    aj = A.anchors_json(sizes, fh, fw)
+    aj = A.anchors_json(sizes, fh, fw, fine=fine)
     with open(os.path.join(args.out_dir, "anchors.json"), "w") as f:
         json.dump(aj, f, indent=1)
 
@@ -136,21 +149,34 @@ def main(argv=None) -> int:
     import onnxruntime as ort
 
     sess = ort.InferenceSession(onnx_path, providers=["CPUExecutionProvider"])
-    out = sess.run(["preds"], {"image": x.numpy()})[0]
+    outs = sess.run(outputs, {"image": x.numpy()})
     with torch.no_grad():
-        raw = model(x).numpy()
-        ref = wrapper(x).numpy()
-    assert out.shape == (1, A.K * 6, fh, fw), out.shape
-    err_ort = float(np.abs(out - ref).max())
-    err_fuse = float(np.abs(ref - (raw + A.export_offsets(sizes, fh, fw)[None])).max())
-    b_contract, _ = D.decode_all(out, aj)
-    ta = A.train_anchors(sizes, fh, fw)
-    p = raw[0].reshape(A.K, 6, fh, fw)
-    cx = ta[..., 0] + p[:, 0] * ta[..., 2]
-    cy = ta[..., 1] + p[:, 1] * ta[..., 3]
-    err_dec = float(max(np.abs(b_contract[:, 0] - cx.reshape(-1)).max(), np.abs(b_contract[:, 1] - cy.reshape(-1)).max()))
+        raws, refs = model(x), wrapper(x)
+    raws = [r.numpy() for r in (raws if fine else (raws,))]
+    refs = [r.numpy() for r in (refs if fine else (refs,))]
+    levels = [(sizes, fh, fw, A.STRIDE, A.OFFSET_PX)]
+    if fine:
+        levels.append((A.fine_sizes(sizes), fh8, fw8, A.FINE_STRIDE, A.FINE_OFFSET_PX))
+    b_contract, _ = D.decode_all(outs if fine else outs[0], aj)
+    err_ort = err_fuse = err_dec = 0.0
+    row = 0
+    for out, raw, ref, (sz, gh, gw, stride, off_px) in zip(outs, raws, refs, levels):
+        k = len(sz) * A.N_ANGLES
+        assert out.shape == (1, k * 6, gh, gw), out.shape
+        err_ort = max(err_ort, float(np.abs(out - ref).max()))
+        err_fuse = max(err_fuse, float(np.abs(ref - (raw + A.export_offsets(sz, gh, gw, stride, off_px)[None])).max()))
+        ta = A.train_anchors(sz, gh, gw, stride, off_px)
+        p = raw[0].reshape(k, 6, gh, gw)
+        cx = (ta[..., 0] + p[:, 0] * ta[..., 2]).reshape(-1)
+        cy = (ta[..., 1] + p[:, 1] * ta[..., 3]).reshape(-1)
+        n = len(cx)
+        err_dec = max(err_dec, float(np.abs(b_contract[row:row + n, 0] - cx).max()),
+                      float(np.abs(b_contract[row:row + n, 1] - cy).max()))
+        row += n
+    out = outs[0]
     size_mb = os.path.getsize(onnx_path) / 1e6
     print(json.dumps(dict(onnx=onnx_path, size_mb=round(size_mb, 2), output_shape=list(out.shape), grid=[fh, fw],
+                          **(dict(fine_shape=list(outs[1].shape)) if fine else {}),
                           max_abs_ort_vs_torch=err_ort, max_abs_fused_vs_bn=err_fuse,
                           max_px_contract_vs_train_decode=err_dec, **info)))
     if size_mb > 15:

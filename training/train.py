@@ -64,9 +64,9 @@ def main(argv=None) -> int:
                     help="positives per GT at least: tops a small bottle up with its next best anchors (data.Matcher)")
     ap.add_argument("--conf-target", choices=["iou", "one"], default="iou",
                     help="what a positive anchor's confidence is trained toward: its box's IoU (SqueezeDet) or 1")
-    ap.add_argument("--head", choices=["linear", "fine"], default=None,
+    ap.add_argument("--head", choices=["linear", "fine", "p8", "p8td"], default=None,
                     help="head design (model.py); default: the checkpoint's, or linear for a new run. "
-                         "A fine head given for a linear checkpoint grows it (model.grow)")
+                         "A fine, p8 or p8td head given for a linear checkpoint grows it (model.grow)")
     ap.add_argument("--branch-lr-mult", type=float, default=10.0,
                     help="learning-rate multiplier of the fine head's own branch (model.param_groups)")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     from aerograsp_train import anchors as A
     from aerograsp_train.data import BatchMaker, ShardIndex
     from aerograsp_train.loss import squeezedet_loss
-    from aerograsp_train.model import RotationSqueezeDet, grow, param_groups
+    from aerograsp_train.model import FINE_LEVEL_HEADS, RotationSqueezeDet, grow, param_groups
 
     torch.set_num_threads(args.threads)
     run_dir = os.path.join(HERE, "runs", args.run)
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     if not index.items:
         print(f"train: no finished shards under {args.data}", file=sys.stderr)
         return 1
-    maker = BatchMaker(index, sizes, args.batch, args.seed, args.full_every, args.min_pos)
+    maker = BatchMaker(index, sizes, args.batch, args.seed, args.full_every, args.min_pos, fine=head in FINE_LEVEL_HEADS)
     log = open(os.path.join(run_dir, "log.txt"), "a")
     log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {'resume' if resumed else 'start'} at step {step}, "
               f"{len(index.items)} images, {sum(int(it['difficult'].sum()) for it in index.items)} hidden boxes ignored, "
@@ -158,7 +158,7 @@ def main(argv=None) -> int:
         image = torch.from_numpy(batch["image"]).contiguous(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             preds = model(image)
-        preds = preds.float().contiguous()
+        preds = tuple(p.float().contiguous() for p in preds) if isinstance(preds, tuple) else preds.float().contiguous()
         loss, parts = squeezedet_loss(preds, batch, hard_neg=args.hard_neg, conf_target=args.conf_target)
         opt.zero_grad(set_to_none=True)
         loss.backward()

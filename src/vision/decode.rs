@@ -6,6 +6,11 @@
 //! `k·Fh·Fw + i·Fw + j` (channel-major, the order the confidence plane is stored in); ties in
 //! score are broken by the lower id, as in the Python reference, so both pick the same top-N.
 //!
+//! The fine level (optional, anchors.json `fine`): a model may have a second output `preds_fine`,
+//! `1×(n·9·6)×Fh8×Fw8`, the same fields for its `n` sizes × the 9 angles on a finer grid, with
+//! centres by the same formula on that grid. Its ids follow the coarse ones
+//! (`81·Fh·Fw + k·Fh8·Fw8 + i·Fw8 + j`), and top-N, NMS and voting run over both levels at once.
+//!
 //! Order of work, for speed: only the confidence plane is read for all 29,484 anchors; the best
 //! `top_n` logits (sigmoid is monotonic) are then thresholded, decoded and handed to NMS, and NMS's
 //! survivors to box voting (`vote.rs`). Boxes are normalized (w = long side, θ in [0, π)) and not
@@ -73,6 +78,52 @@ struct AnchorsFile {
     grid: [usize; 2],
     mean: [f32; 3],
     std: [f32; 3],
+    #[serde(default)]
+    fine: Option<FineFile>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FineFile {
+    sizes_px: Vec<[f64; 2]>,
+    grid: [usize; 2],
+}
+
+/// The optional finer level of anchors (the module doc): its sizes × the 9 angles on its own grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FineLevel {
+    /// (w, h) in pixels of the network input, w ≥ h; 1 to 9 of them.
+    pub sizes_px: Vec<(f64, f64)>,
+    /// Its output grid (Fh8, Fw8), e.g. (29, 52).
+    pub grid_hw: (usize, usize),
+}
+
+impl FineLevel {
+    pub fn anchors_per_cell(&self) -> usize {
+        self.sizes_px.len() * ANGLES
+    }
+
+    /// The `preds_fine` shape: [1, n·9·6, Fh8, Fw8].
+    pub fn preds_shape(&self) -> [usize; 4] {
+        [
+            1,
+            self.anchors_per_cell() * FIELDS,
+            self.grid_hw.0,
+            self.grid_hw.1,
+        ]
+    }
+
+    pub fn anchor_count(&self) -> usize {
+        self.anchors_per_cell() * self.grid_hw.0 * self.grid_hw.1
+    }
+}
+
+fn parse_size(field: &str, n: usize, [w, h]: [f64; 2]) -> Result<(f64, f64), String> {
+    if w.is_finite() && h.is_finite() && h > 0.0 && w >= h {
+        Ok((w, h))
+    } else {
+        Err(format!("{field}[{n}] = [{w}, {h}]: want finite w ≥ h > 0"))
+    }
 }
 
 /// The anchor table and input normalization that belong to one model file.
@@ -87,6 +138,8 @@ pub struct Anchors {
     pub grid_hw: (usize, usize),
     pub mean: [f32; 3],
     pub std: [f32; 3],
+    /// The second, finer level, where the model has one.
+    pub fine: Option<FineLevel>,
     /// Where it was read from, for error messages.
     pub path: PathBuf,
 }
@@ -121,14 +174,34 @@ impl Anchors {
             )));
         }
         let mut sizes_px = [(0.0, 0.0); SIZES];
-        for (n, [w, h]) in f.sizes_px.iter().copied().enumerate() {
-            if !(w.is_finite() && h.is_finite() && h > 0.0 && w >= h) {
-                return Err(err(format!(
-                    "sizes_px[{n}] = [{w}, {h}]: want finite w ≥ h > 0"
-                )));
-            }
-            sizes_px[n] = (w, h);
+        for (n, wh) in f.sizes_px.iter().copied().enumerate() {
+            sizes_px[n] = parse_size("sizes_px", n, wh).map_err(err)?;
         }
+        let fine = match &f.fine {
+            None => None,
+            Some(ff) => {
+                if ff.sizes_px.is_empty() || ff.sizes_px.len() > SIZES {
+                    return Err(err(format!(
+                        "fine.sizes_px has {} entries, want 1 to {SIZES}",
+                        ff.sizes_px.len()
+                    )));
+                }
+                if ff.grid.contains(&0) {
+                    return Err(err(format!(
+                        "fine.grid [{}, {}] must be positive",
+                        ff.grid[0], ff.grid[1]
+                    )));
+                }
+                let sizes = (ff.sizes_px.iter().copied().enumerate())
+                    .map(|(n, wh)| parse_size("fine.sizes_px", n, wh))
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(err)?;
+                Some(FineLevel {
+                    sizes_px: sizes,
+                    grid_hw: (ff.grid[0], ff.grid[1]),
+                })
+            }
+        };
         let mut angles_rad = [0.0; ANGLES];
         for (n, a) in f.angles_rad.iter().copied().enumerate() {
             if !a.is_finite() {
@@ -155,6 +228,7 @@ impl Anchors {
             grid_hw: (f.grid[0], f.grid[1]),
             mean: f.mean,
             std: f.std,
+            fine,
             path: path.to_path_buf(),
         })
     }
@@ -164,8 +238,14 @@ impl Anchors {
         [1, PREDS_CHANNELS, self.grid_hw.0, self.grid_hw.1]
     }
 
-    pub fn anchor_count(&self) -> usize {
+    /// Anchors of the coarse level.
+    pub fn coarse_count(&self) -> usize {
         ANCHORS_PER_CELL * self.grid_hw.0 * self.grid_hw.1
+    }
+
+    /// Anchors of both levels.
+    pub fn anchor_count(&self) -> usize {
+        self.coarse_count() + self.fine.as_ref().map_or(0, FineLevel::anchor_count)
     }
 }
 
@@ -212,34 +292,62 @@ impl Decoder {
         &self.anchors
     }
 
-    /// The box anchor `id` predicts from its six fields (no score threshold, no NMS).
-    pub fn decode_anchor(&self, preds: &[f32], id: usize) -> Obb {
-        let (fh, fw) = self.anchors.grid_hw;
+    /// The box anchor `id` predicts from its six fields (no score threshold, no NMS). `preds_fine`
+    /// is needed for the ids of the fine level (None there: None).
+    pub fn decode_anchor(
+        &self,
+        preds: &[f32],
+        preds_fine: Option<&[f32]>,
+        id: usize,
+    ) -> Option<Obb> {
+        let n_coarse = self.anchors.coarse_count();
+        let (data, grid, sizes, id) = if id < n_coarse {
+            (preds, self.anchors.grid_hw, &self.anchors.sizes_px[..], id)
+        } else {
+            let fine = self.anchors.fine.as_ref()?;
+            (preds_fine?, fine.grid_hw, &fine.sizes_px[..], id - n_coarse)
+        };
+        let (fh, fw) = grid;
         let (ih, iw) = self.anchors.input_hw;
         let hw = fh * fw;
         let (k, cell) = (id / hw, id % hw);
         let (i, j) = (cell / fw, cell % fw);
         let (s, a) = (k / ANGLES, k % ANGLES);
-        let v = |f: usize| preds[(k * FIELDS + f) * hw + cell] as f64;
+        let &(w_a, h_a) = sizes.get(s)?;
+        let v = |f: usize| data.get((k * FIELDS + f) * hw + cell).map(|&x| x as f64);
         let cx_a = (j as f64 + 0.5) * iw as f64 / fw as f64;
         let cy_a = (i as f64 + 0.5) * ih as f64 / fh as f64;
-        let (w_a, h_a) = self.anchors.sizes_px[s];
         let theta_a = self.anchors.angles_rad[a];
-        Obb {
-            cx: cx_a + v(0) * w_a,
-            cy: cy_a + v(1) * h_a,
-            w: w_a * safe_exp(v(2)),
-            h: h_a * safe_exp(v(3)),
-            theta_rad: wrap_pi(theta_a + v(4)),
+        Some(
+            Obb {
+                cx: cx_a + v(0)? * w_a,
+                cy: cy_a + v(1)? * h_a,
+                w: w_a * safe_exp(v(2)?),
+                h: h_a * safe_exp(v(3)?),
+                theta_rad: wrap_pi(theta_a + v(4)?),
+            }
+            .normalized(),
+        )
+    }
+
+    /// Pushes (logit, id) of every anchor of one level whose logit is a number.
+    fn push_candidates(&mut self, data: &[f32], per_cell: usize, hw: usize, first_id: usize) {
+        for k in 0..per_cell {
+            let plane = &data[(k * FIELDS + FIELDS - 1) * hw..][..hw];
+            for (cell, &logit) in plane.iter().enumerate() {
+                if !logit.is_nan() {
+                    self.candidates.push((logit, first_id + k * hw + cell));
+                }
+            }
         }
-        .normalized()
     }
 
     /// Top-N by score, threshold, decode, NMS, then box voting when `cfg.vote`. `preds` is the flat
-    /// NCHW tensor.
+    /// NCHW tensor; `preds_fine` the fine level's, exactly when anchors.json has one.
     pub fn decode(
         &mut self,
         preds: &[f32],
+        preds_fine: Option<&[f32]>,
         cfg: &DecodeConfig,
     ) -> Result<&[Detection], VisionError> {
         let (fh, fw) = self.anchors.grid_hw;
@@ -251,14 +359,44 @@ impl Decoder {
                 preds.len()
             )));
         }
-        self.candidates.clear();
-        for k in 0..ANCHORS_PER_CELL {
-            let plane = &preds[(k * FIELDS + FIELDS - 1) * hw..][..hw];
-            for (cell, &logit) in plane.iter().enumerate() {
-                if !logit.is_nan() {
-                    self.candidates.push((logit, k * hw + cell));
+        let fine = match (&self.anchors.fine, preds_fine) {
+            (None, None) => None,
+            (Some(level), Some(data)) => {
+                let shape = level.preds_shape();
+                let want: usize = shape.iter().product();
+                if data.len() != want {
+                    return Err(VisionError::Preds(format!(
+                        "preds_fine has {} values, want {want} (1×{}×{}×{})",
+                        data.len(),
+                        shape[1],
+                        shape[2],
+                        shape[3]
+                    )));
                 }
+                Some((
+                    data,
+                    level.anchors_per_cell(),
+                    level.grid_hw.0 * level.grid_hw.1,
+                ))
             }
+            (Some(_), None) => {
+                return Err(VisionError::Preds(format!(
+                    "{} has a fine level but the model gave no preds_fine",
+                    self.anchors.path.display()
+                )))
+            }
+            (None, Some(_)) => {
+                return Err(VisionError::Preds(format!(
+                    "the model gave preds_fine but {} has no fine level",
+                    self.anchors.path.display()
+                )))
+            }
+        };
+        self.candidates.clear();
+        self.push_candidates(preds, ANCHORS_PER_CELL, hw, 0);
+        if let Some((data, per_cell, hw8)) = fine {
+            let first = self.anchors.coarse_count();
+            self.push_candidates(data, per_cell, hw8, first);
         }
         let top_n = cfg.top_n.min(self.candidates.len());
         if top_n == 0 {
@@ -272,18 +410,19 @@ impl Decoder {
         }
         self.candidates.sort_unstable_by(by_score_then_id);
         self.boxes.clear();
-        for &(logit, id) in &self.candidates {
+        for n in 0..self.candidates.len() {
+            let (logit, id) = self.candidates[n];
             let score = sigmoid(logit as f64);
             if score < cfg.score_threshold {
                 break;
             }
-            let obb = self.decode_anchor(preds, id);
-            if obb.is_finite() {
-                self.boxes.push(Detection {
+            match self.decode_anchor(preds, preds_fine, id) {
+                Some(obb) if obb.is_finite() => self.boxes.push(Detection {
                     obb,
                     score,
                     anchor: id,
-                });
+                }),
+                _ => {}
             }
         }
         nms_into(&self.boxes, cfg.nms_iou, cfg.iou, &mut self.kept);
@@ -342,7 +481,10 @@ mod tests {
         ] {
             p[index(k, f, i, j)] = v;
         }
-        let dets = d.decode(&p, &DecodeConfig::default()).unwrap().to_vec();
+        let dets = d
+            .decode(&p, None, &DecodeConfig::default())
+            .unwrap()
+            .to_vec();
         assert_eq!(dets.len(), 1);
         let b = dets[0].obb;
         let cx_a = 7.5 * 424.0 / 26.0;
@@ -370,7 +512,7 @@ mod tests {
         p[index(k, 4, i, j)] = 0.5;
         p[index(k, 3, i, j)] = 1.0; // h = 8·e = 21.7 > w = 20
         p[index(k, 5, i, j)] = 5.0;
-        let b = d.decode(&p, &DecodeConfig::default()).unwrap()[0].obb;
+        let b = d.decode(&p, None, &DecodeConfig::default()).unwrap()[0].obb;
         assert!((b.w - 8.0 * std::f64::consts::E).abs() < 1e-6 && (b.h - 20.0).abs() < 1e-9);
         let raw = (160f64.to_radians() + 0.5).rem_euclid(PI);
         assert!(
@@ -392,19 +534,177 @@ mod tests {
             top_n: 3,
             ..DecodeConfig::default()
         };
-        let dets = d.decode(&p, &cfg).unwrap();
+        let dets = d.decode(&p, None, &cfg).unwrap();
         assert_eq!(dets.len(), 3);
         assert!(dets.windows(2).all(|w| w[0].score > w[1].score));
         let cfg = DecodeConfig {
             score_threshold: sigmoid(1.5),
             ..DecodeConfig::default()
         };
-        assert_eq!(d.decode(&p, &cfg).unwrap().len(), 3); // logits 4, 3, 2
-        let e = d.decode(&p[..100], &cfg).unwrap_err().to_string();
+        assert_eq!(d.decode(&p, None, &cfg).unwrap().len(), 3); // logits 4, 3, 2
+        let e = d.decode(&p[..100], None, &cfg).unwrap_err().to_string();
         assert!(e.contains("100 values") && e.contains("1×486×14×26"), "{e}");
         // NaN logits are skipped, not sorted into the top.
         p[index(1, 5, 0, 0)] = f32::NAN;
-        assert_eq!(d.decode(&p, &cfg).unwrap().len(), 3);
+        assert_eq!(d.decode(&p, None, &cfg).unwrap().len(), 3);
+    }
+
+    fn fine_anchors() -> Anchors {
+        let mut a = test_anchors();
+        a.fine = Some(FineLevel {
+            sizes_px: vec![(10.0, 4.0), (16.0, 6.0)],
+            grid_hw: (29, 52),
+        });
+        a
+    }
+
+    fn quiet_fine() -> Vec<f32> {
+        let hw = 29 * 52;
+        let mut p = vec![0.0f32; 18 * FIELDS * hw];
+        for k in 0..18 {
+            p[(k * FIELDS + 5) * hw..][..hw].fill(-10.0);
+        }
+        p
+    }
+
+    #[test]
+    fn fine_level_anchor_decodes_on_its_own_grid_after_the_coarse_ids() {
+        let mut d = Decoder::new(fine_anchors());
+        let (coarse, mut fine) = (quiet_preds(), quiet_fine());
+        let hw = 29 * 52;
+        // Fine size 1 (16×6), angle 2 (40°), cell row 20 col 31.
+        let (k, i, j) = (9 + 2, 20, 31);
+        for (f, v) in [
+            (0, 0.5f32),
+            (1, -0.25),
+            (2, 0.0),
+            (3, 0.0),
+            (4, 0.0),
+            (5, 2.0),
+        ] {
+            fine[(k * FIELDS + f) * hw + i * 52 + j] = v;
+        }
+        let dets = d
+            .decode(&coarse, Some(&fine), &DecodeConfig::default())
+            .unwrap();
+        assert_eq!(dets.len(), 1);
+        let b = dets[0].obb;
+        assert!(
+            (b.cx - (31.5 * 424.0 / 52.0 + 0.5 * 16.0)).abs() < 1e-9,
+            "{}",
+            b.cx
+        );
+        assert!(
+            (b.cy - (20.5 * 240.0 / 29.0 - 0.25 * 6.0)).abs() < 1e-9,
+            "{}",
+            b.cy
+        );
+        assert!((b.w - 16.0).abs() < 1e-9 && (b.h - 6.0).abs() < 1e-9);
+        assert!((b.theta_rad - 40f64.to_radians()).abs() < 1e-9);
+        assert_eq!(dets[0].anchor, 81 * 14 * 26 + k * hw + i * 52 + j);
+    }
+
+    #[test]
+    fn both_levels_compete_in_one_top_n_and_one_nms() {
+        let mut d = Decoder::new(fine_anchors());
+        let (mut coarse, mut fine) = (quiet_preds(), quiet_fine());
+        let hw = 29 * 52;
+        // A coarse box and a fine box on the same spot (overlapping), and a lone fine box far away.
+        // Coarse size 0 (20×8) angle 0 at cell (7, 13).
+        coarse[index(0, 5, 7, 13)] = 1.0;
+        let (cx, cy) = (13.5 * 424.0 / 26.0, 7.5 * 240.0 / 14.0);
+        // Fine size 1 (16×6) at cell (15, 26), its deltas moving it onto the coarse box exactly.
+        let (cx8, cy8) = (26.5 * 424.0 / 52.0, 15.5 * 240.0 / 29.0);
+        let put = |p: &mut Vec<f32>, k: usize, i: usize, j: usize, f: usize, v: f64| {
+            p[(k * FIELDS + f) * hw + i * 52 + j] = v as f32
+        };
+        put(&mut fine, 9, 15, 26, 0, (cx - cx8) / 16.0);
+        put(&mut fine, 9, 15, 26, 1, (cy - cy8) / 6.0);
+        put(&mut fine, 9, 15, 26, 2, (20.0f64 / 16.0).ln());
+        put(&mut fine, 9, 15, 26, 3, (8.0f64 / 6.0).ln());
+        put(&mut fine, 9, 15, 26, 5, 3.0);
+        put(&mut fine, 0, 2, 2, 5, 0.5);
+        let cfg = DecodeConfig {
+            vote: false,
+            ..DecodeConfig::default()
+        };
+        let dets = d.decode(&coarse, Some(&fine), &cfg).unwrap().to_vec();
+        // the coarse duplicate (logit 1) is suppressed by the fine box (logit 3)
+        assert_eq!(dets.len(), 2, "{dets:?}");
+        assert!(dets.iter().all(|x| x.anchor >= 81 * 14 * 26));
+        assert!((dets[0].score - sigmoid(3.0)).abs() < 1e-9);
+        assert!((dets[1].score - sigmoid(0.5)).abs() < 1e-9);
+        let cfg = DecodeConfig { top_n: 1, ..cfg };
+        assert_eq!(d.decode(&coarse, Some(&fine), &cfg).unwrap().len(), 1);
+    }
+
+    #[test]
+    fn a_missing_or_unexpected_fine_output_is_an_error() {
+        let mut plain = Decoder::new(test_anchors());
+        let mut fine = Decoder::new(fine_anchors());
+        let (coarse, f) = (quiet_preds(), quiet_fine());
+        let cfg = DecodeConfig::default();
+        let e = fine.decode(&coarse, None, &cfg).unwrap_err().to_string();
+        assert!(
+            e.contains("fine level") && e.contains("no preds_fine"),
+            "{e}"
+        );
+        let e = plain
+            .decode(&coarse, Some(&f), &cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no fine level"), "{e}");
+        let e = fine
+            .decode(&coarse, Some(&f[..7]), &cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("preds_fine has 7 values") && e.contains("1×108×29×52"),
+            "{e}"
+        );
+        assert_eq!(fine_anchors().anchor_count(), 81 * 14 * 26 + 18 * 29 * 52);
+    }
+
+    #[test]
+    fn fine_level_fields_are_checked() {
+        let base = serde_json::json!({
+            "sizes_px": (0..9).map(|s| [20.0 + s as f64, 8.0]).collect::<Vec<_>>(),
+            "angles_rad": (0..9).map(|a| a as f64 * PI / 9.0).collect::<Vec<_>>(),
+            "input": [240, 424], "grid": [14, 26],
+            "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]
+        });
+        let with = |fine: serde_json::Value| {
+            let mut v = base.clone();
+            v["fine"] = fine;
+            Anchors::parse(&v.to_string(), Path::new("a.json"))
+        };
+        let a = with(serde_json::json!({"sizes_px": [[13.0, 5.0]], "grid": [29, 52]})).unwrap();
+        assert_eq!(a.fine.as_ref().unwrap().preds_shape(), [1, 54, 29, 52]);
+        for (fine, want) in [
+            (
+                serde_json::json!({"sizes_px": [], "grid": [29, 52]}),
+                "fine.sizes_px has 0",
+            ),
+            (
+                serde_json::json!({"sizes_px": [[4.0, 5.0]], "grid": [29, 52]}),
+                "fine.sizes_px[0] = [4, 5]",
+            ),
+            (
+                serde_json::json!({"sizes_px": [[5.0, 4.0]], "grid": [0, 52]}),
+                "fine.grid [0, 52]",
+            ),
+            (
+                serde_json::json!({"sizes_px": [[5.0, 4.0]], "grid": [29, 52], "stride": 8}),
+                "unknown field",
+            ),
+        ] {
+            let e = with(fine).unwrap_err().to_string();
+            assert!(e.contains("a.json") && e.contains(want), "{e}");
+        }
+        assert!(Anchors::parse(&base.to_string(), Path::new("a.json"))
+            .unwrap()
+            .fine
+            .is_none());
     }
 
     #[test]

@@ -6,7 +6,8 @@
 //! `models/rotation_squeezedet.onnx` under the working directory or a folder above the binary),
 //! read `anchors.json` beside it, fix the input fact to 1×3×H×W from anchors.json, check the
 //! model's declared input and its output shape against anchors.json and the contract
-//! (1×486×Fh×Fw), then `into_optimized().into_runnable()` and keep one tract state for every frame.
+//! (1×486×Fh×Fw, and `preds_fine` where anchors.json has a fine level), then
+//! `into_optimized().into_runnable()` and keep one tract state for every frame.
 //!
 //! Per frame nothing is allocated for preprocessing: the input tensor is kept behind an `Arc`
 //! that tract releases after each run, and it is refilled in place (per-channel lookup table for
@@ -146,15 +147,21 @@ impl Detector {
         }
         let (ih, iw) = anchors.input_hw;
         let want_in = [1, 3, ih, iw];
-        let want_out = anchors.preds_shape();
+        let mut want_outs = vec![anchors.preds_shape()];
+        want_outs.extend(anchors.fine.as_ref().map(|f| f.preds_shape()));
         let onnx = tract_onnx::onnx();
         let model = onnx
             .model_for_path(&model_path)
             .map_err(|e| model_err(format!("cannot load onnx: {e:#}")))?;
         let (n_in, n_out) = (model.inputs.len(), model.outputs.len());
-        if n_in != 1 || n_out != 1 {
+        if n_in != 1 || n_out != want_outs.len() {
+            let want = if want_outs.len() == 1 {
+                "1 (preds)"
+            } else {
+                "2 (preds, preds_fine: anchors.json has a fine level)"
+            };
             return Err(model_err(format!(
-                "has {n_in} inputs and {n_out} outputs, the contract wants 1 (image) and 1 (preds)"
+                "has {n_in} inputs and {n_out} outputs, the contract wants 1 (image) and {want}"
             )));
         }
         let declared = model
@@ -185,25 +192,28 @@ impl Detector {
                     shape_str(&want_in)
                 ))
             })?;
-        let out_fact = typed
-            .output_fact(0)
-            .map_err(|e| model_err(format!("{e:#}")))?;
-        match out_fact.shape.as_concrete() {
-            Some(s) if s == want_out && out_fact.datum_type == f32::datum_type() => {}
-            Some(s) => {
-                return Err(model_err(format!(
-                    "output has shape {} ({}), but {} and the contract want {} (f32)",
-                    shape_str(s),
-                    datum_name(out_fact.datum_type),
-                    anchors.path.display(),
-                    shape_str(&want_out)
-                )))
-            }
-            None => {
-                return Err(model_err(format!(
-                    "output shape is not fixed, want {}",
-                    shape_str(&want_out)
-                )))
+        for (n, want_out) in want_outs.iter().enumerate() {
+            let name = ["preds", "preds_fine"][n];
+            let out_fact = typed
+                .output_fact(n)
+                .map_err(|e| model_err(format!("{e:#}")))?;
+            match out_fact.shape.as_concrete() {
+                Some(s) if s == want_out && out_fact.datum_type == f32::datum_type() => {}
+                Some(s) => {
+                    return Err(model_err(format!(
+                        "output {name} has shape {} ({}), but {} and the contract want {} (f32)",
+                        shape_str(s),
+                        datum_name(out_fact.datum_type),
+                        anchors.path.display(),
+                        shape_str(want_out)
+                    )))
+                }
+                None => {
+                    return Err(model_err(format!(
+                        "output {name} shape is not fixed, want {}",
+                        shape_str(want_out)
+                    )))
+                }
             }
         }
         let plan = typed
@@ -343,16 +353,12 @@ impl Detector {
             })?;
         timings.inference = t0.elapsed();
         let t1 = Instant::now();
-        let out = outputs
-            .first()
-            .ok_or_else(|| VisionError::Preds("model returned no output".into()))?;
-        let view = out
-            .try_as_plain_ram()
-            .map_err(|e| VisionError::Preds(format!("{e:#}")))?;
-        let preds = view
-            .as_slice::<f32>()
-            .map_err(|e| VisionError::Preds(format!("{e:#}")))?;
-        let dets = self.decoder.decode(preds, &self.decode_cfg)?.to_vec();
+        let preds = output_slice(&outputs, 0)?;
+        let fine = match outputs.len() {
+            1 => None,
+            _ => Some(output_slice(&outputs, 1)?),
+        };
+        let dets = self.decoder.decode(preds, fine, &self.decode_cfg)?.to_vec();
         timings.decode = t1.elapsed();
         Ok(dets)
     }
@@ -381,33 +387,39 @@ impl Detector {
         Ok((dets, timings))
     }
 
-    /// The raw `preds` for one image (for cross-checks and debugging).
+    /// The raw outputs for one image, `preds` then `preds_fine` where the model has it (for
+    /// cross-checks and debugging).
     pub fn raw_preds(
         &mut self,
         rgb: &[u8],
         width: usize,
         height: usize,
-    ) -> Result<Vec<f32>, VisionError> {
+    ) -> Result<Vec<Vec<f32>>, VisionError> {
         self.preprocess(rgb, width, height)?;
         let input = self.input.clone().into_tvalue();
-        let out = self
+        let outputs = self
             .plan
             .run(tvec![input])
             .map_err(|e| VisionError::Model {
                 path: self.model_path.clone(),
                 message: format!("inference failed: {e:#}"),
             })?;
-        let out = out
-            .first()
-            .ok_or_else(|| VisionError::Preds("model returned no output".into()))?;
-        let view = out
-            .try_as_plain_ram()
-            .map_err(|e| VisionError::Preds(format!("{e:#}")))?;
-        Ok(view
-            .as_slice::<f32>()
-            .map_err(|e| VisionError::Preds(format!("{e:#}")))?
-            .to_vec())
+        (0..outputs.len())
+            .map(|n| output_slice(&outputs, n).map(<[f32]>::to_vec))
+            .collect()
     }
+}
+
+/// Output `n` of a run as flat f32s.
+fn output_slice(outputs: &TVec<TValue>, n: usize) -> Result<&[f32], VisionError> {
+    let out = outputs
+        .get(n)
+        .ok_or_else(|| VisionError::Preds(format!("model returned no output {n}")))?;
+    let view = out
+        .try_as_plain_ram()
+        .map_err(|e| VisionError::Preds(format!("{e:#}")))?;
+    view.as_slice::<f32>()
+        .map_err(|e| VisionError::Preds(format!("{e:#}")))
 }
 
 /// Bilinear resize with pixel-centre alignment (OpenCV INTER_LINEAR, no antialiasing), written

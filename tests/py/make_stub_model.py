@@ -8,7 +8,9 @@ the image and the tract/onnxruntime cross-check means something. The biases push
 logits below zero so that only a handful of anchors score high, as in a trained detector.
 
 Also writes `stub_wrong_output.onnx` (output 1x480x14x26) and `stub_wrong_input.onnx` (declared
-input 1x3x320x320) for the shape-mismatch tests, and the anchors.json fixture. Run with the training venv (it has `onnx`):
+input 1x3x320x320) for the shape-mismatch tests, the anchors.json fixture, and in `fine/` a stand-in
+with the optional fine level: a second output `preds_fine` 1x216x29x52 (4 sizes x 9 angles x 6 fields
+on the stride-8 grid) and an anchors.json with the matching "fine" entry. Run with the training venv (it has `onnx`):
 
     training/.venv/bin/python tests/py/make_stub_model.py tests/fixtures/vision
 """
@@ -51,7 +53,11 @@ def conv(name, x, w, b, stride, pads, out):
     ], [numpy_helper.from_array(w, f"{name}_w"), numpy_helper.from_array(b, f"{name}_b")]
 
 
-def build(out_channels: int, seed: int, in_hw=(H, W), out_hw=(FH, FW)) -> onnx.ModelProto:
+FINE_HW = (29, 52)
+FINE_SIZES_PX = [[12.0, 5.0], [18.0, 7.0], [24.0, 9.0], [30.0, 12.0]]
+
+
+def build(out_channels: int, seed: int, in_hw=(H, W), out_hw=(FH, FW), fine: bool = False) -> onnx.ModelProto:
     rng = np.random.default_rng(seed)
     nodes, inits = [], []
 
@@ -59,7 +65,7 @@ def build(out_channels: int, seed: int, in_hw=(H, W), out_hw=(FH, FW)) -> onnx.M
         fan_in = cin * k[0] * k[1]
         s = scale if scale is not None else math.sqrt(2.0 / fan_in)
         w = rng.standard_normal((cout, cin, k[0], k[1])) * s
-        if name == "head":
+        if name.startswith("head"):
             # Confidence rows get larger weights so some anchors do cross a 0.5 threshold.
             w[FIELDS - 1 :: FIELDS] *= 4.0
         w = w.astype(np.float32)
@@ -80,12 +86,20 @@ def build(out_channels: int, seed: int, in_hw=(H, W), out_hw=(FH, FW)) -> onnx.M
         f = c % FIELDS
         bias[c] = -2.5 if f == 5 else 0.0
     add("head", "f3", 16, out_channels, (1, 1), [1, 1], False, "preds", scale=0.12, bias=bias)
+    outputs = [helper.make_tensor_value_info("preds", TensorProto.FLOAT, [1, out_channels, *out_hw])]
+    if fine:
+        # 60x106 -> 30x53 -> 29x52 (a 2x2 kernel trims a row and a column).
+        n_fine = len(FINE_SIZES_PX) * 9 * FIELDS
+        add("c2f", "f1", 8, 16, (2, 2), [2, 2], True, "f2f")
+        fbias = np.array([-2.5 if c % FIELDS == 5 else 0.0 for c in range(n_fine)], np.float32)
+        add("head_fine", "f2f", 16, n_fine, (2, 2), [1, 1], False, "preds_fine", scale=0.12, bias=fbias)
+        outputs.append(helper.make_tensor_value_info("preds_fine", TensorProto.FLOAT, [1, n_fine, *FINE_HW]))
 
     graph = helper.make_graph(
         nodes,
         "rotation_squeezedet_stand_in",
         [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, *in_hw])],
-        [helper.make_tensor_value_info("preds", TensorProto.FLOAT, [1, out_channels, *out_hw])],
+        outputs,
         inits,
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
@@ -111,6 +125,10 @@ def main() -> None:
         "std": STD,
     }
     (out_dir / "anchors.json").write_text(json.dumps(anchors, indent=2) + "\n")
+    (out_dir / "fine").mkdir(exist_ok=True)
+    onnx.save(build(ANCHORS * FIELDS, seed=11, fine=True), out_dir / "fine" / "stub_detector.onnx")
+    anchors["fine"] = {"sizes_px": FINE_SIZES_PX, "grid": list(FINE_HW)}
+    (out_dir / "fine" / "anchors.json").write_text(json.dumps(anchors, indent=2) + "\n")
 
 
 if __name__ == "__main__":

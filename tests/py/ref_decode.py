@@ -69,13 +69,42 @@ def vote(center, pool, nms_iou: float, f):
                       math.exp(mean(lambda b: math.log(max(b[3], 1e-9)))), t])
 
 
-def decode(preds, anchors: dict, threshold=0.5, top_n=64, nms_iou=0.4, iou="exact", voting=True):
-    """preds (1, 486, Fh, Fw) -> list of (box [cx, cy, w, h, theta], score, anchor id), best first."""
-    fh, fw = anchors["grid"]
+def _level(preds, anchors: dict, spec: dict, first_id: int):
+    """(logits, ids, decode(id) -> box) of one level; its ids start at first_id."""
+    fh, fw = spec["grid"]
     ih, iw = anchors["input"]
-    p = np.asarray(preds, dtype=np.float64).reshape(81, 6, fh * fw)
+    k_count = len(spec["sizes_px"]) * 9
+    p = np.asarray(preds, dtype=np.float64).reshape(k_count, 6, fh * fw)
+
+    def box(aid: int):
+        k, cell = divmod(aid - first_id, fh * fw)
+        i, j = divmod(cell, fw)
+        s, a = divmod(k, 9)
+        v = p[k, :, cell]
+        wa, ha = spec["sizes_px"][s]
+        return [
+            (j + 0.5) * iw / fw + v[0] * wa,
+            (i + 0.5) * ih / fh + v[1] * ha,
+            wa * float(safe_exp(v[2])),
+            ha * float(safe_exp(v[3])),
+            (anchors["angles_rad"][a] + v[4]) % math.pi,
+        ]
+
     logits = p[:, 5, :].reshape(-1)
-    ids = np.arange(logits.size)
+    return logits, first_id + np.arange(logits.size), box
+
+
+def decode(preds, anchors: dict, threshold=0.5, top_n=64, nms_iou=0.4, iou="exact", voting=True, preds_fine=None):
+    """preds (1, 486, Fh, Fw) [+ preds_fine (1, n*54, Fh8, Fw8) where anchors.json has a "fine" level, its
+    ids after the coarse ones] -> list of (box [cx, cy, w, h, theta], score, anchor id), best first."""
+    if (preds_fine is None) != ("fine" not in anchors):
+        raise ValueError("ref_decode: preds_fine must be given exactly when anchors.json has a fine level")
+    levels = [_level(preds, anchors, anchors, 0)]
+    if preds_fine is not None:
+        fh, fw = anchors["grid"]
+        levels.append(_level(preds_fine, anchors, anchors["fine"], 81 * fh * fw))
+    logits = np.concatenate([lv[0] for lv in levels])
+    ids = np.concatenate([lv[1] for lv in levels])
     ok = ~np.isnan(logits)
     ids, lg = ids[ok], logits[ok]
     order = np.lexsort((ids, -lg))[:top_n]
@@ -85,19 +114,8 @@ def decode(preds, anchors: dict, threshold=0.5, top_n=64, nms_iou=0.4, iou="exac
         score = 1 / (1 + math.exp(-logit))
         if score < threshold:
             break
-        k, cell = divmod(aid, fh * fw)
-        i, j = divmod(cell, fw)
-        s, a = divmod(k, 9)
-        v = p[k, :, cell]
-        wa, ha = anchors["sizes_px"][s]
-        box = [
-            (j + 0.5) * iw / fw + v[0] * wa,
-            (i + 0.5) * ih / fh + v[1] * ha,
-            wa * float(safe_exp(v[2])),
-            ha * float(safe_exp(v[3])),
-            (anchors["angles_rad"][a] + v[4]) % math.pi,
-        ]
-        out.append((normalize(box), score, aid))
+        lv = levels[1] if len(levels) > 1 and aid >= levels[1][1][0] else levels[0]
+        out.append((normalize(lv[2](aid)), score, aid))
     f = iou_exact if iou == "exact" else iou_approx
     kept = []
     for cand in out:

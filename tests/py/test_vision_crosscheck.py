@@ -81,7 +81,8 @@ def training_decode():
 
 
 def models() -> list[tuple[str, Path, float]]:
-    out = [("stand-in", FIXTURES / "stub_detector.onnx", 0.5)]
+    out = [("stand-in", FIXTURES / "stub_detector.onnx", 0.5),
+           ("stand-in-fine", FIXTURES / "fine" / "stub_detector.onnx", 0.5)]  # with preds_fine
     real = Path(os.environ.get("AEROGRASP_MODEL", REPO / "models" / "rotation_squeezedet.onnx"))
     if real.is_file() and (real.parent / "anchors.json").is_file():
         # Early checkpoints score everything low: threshold 0 keeps the top-N, so boxes are compared.
@@ -151,16 +152,21 @@ def test_rust_pipeline_matches_onnxruntime_and_reference(binary, tmp_path, name,
     total = 0
     for p, rgb, res in zip(paths, arrays, report["images"]):
         assert res["error"] is None and not res["resized"]
-        preds = sess.run(None, {sess.get_inputs()[0].name: ref_decode.preprocess(rgb, anchors)})[0]
-        ref = ref_decode.decode(preds, anchors, threshold=threshold, iou=iou, voting=voting)
+        outs = sess.run(None, {sess.get_inputs()[0].name: ref_decode.preprocess(rgb, anchors)})
+        fine = outs[1] if len(outs) > 1 else None
+        ref = ref_decode.decode(outs[0], anchors, threshold=threshold, iou=iou, voting=voting, preds_fine=fine)
         assert_same(res["detections"], [(b, s) for b, s, _ in ref], f"{name}/{p.name} vs ref_decode")
         assert [d["anchor"] for d in res["detections"]] == [a for _, _, a in ref]
         if train is not None:
-            boxes, scores = train.detect(preds, anchors, min_score=threshold, top_n=64, nms_iou=0.4, vote=voting)
+            boxes, scores = train.detect(outs if fine is not None else outs[0], anchors, min_score=threshold, top_n=64, nms_iou=0.4, vote=voting)
             assert_same(res["detections"], list(zip(boxes.tolist(), scores.tolist())),
                         f"{name}/{p.name} vs training decode.py")
         total += len(res["detections"])
     assert total > 0, f"{name}: no boxes on these scenes, so nothing was compared"
+    if "fine" in anchors:
+        n_coarse = 81 * anchors["grid"][0] * anchors["grid"][1]
+        assert any(d["anchor"] >= n_coarse for r in report["images"] for d in r["detections"]), \
+            f"{name}: no box came from the fine level, so its decode was not compared"
 
 
 def test_resized_images_match_the_reference_resize(binary, tmp_path):

@@ -99,9 +99,13 @@ def crop_offsets(boxes: np.ndarray, crop_hw=CROP_HW, full_hw=A.IMAGE_HW) -> list
 class Matcher:
     """Anchor polygons for one input size, and the SqueezeDet matching against them."""
 
-    def __init__(self, sizes_px, hw, extra_pos_iou=0.5, max_extra=6, near_iou=0.3, min_pos=1):
+    def __init__(self, sizes_px, hw, extra_pos_iou=0.5, max_extra=6, near_iou=0.3, min_pos=1, fine=False):
         self.fh, self.fw = A.grid_size(*hw)
-        self.anchors = A.train_anchors(sizes_px, self.fh, self.fw).reshape(-1, 5)
+        levels = [A.train_anchors(sizes_px, self.fh, self.fw).reshape(-1, 5)]
+        if fine:  # head "p8": the smallest sizes again at stride 8, after the coarse anchors
+            fh8, fw8 = A.fine_grid_size(*hw)
+            levels.append(A.train_anchors(A.fine_sizes(sizes_px), fh8, fw8, A.FINE_STRIDE, A.FINE_OFFSET_PX).reshape(-1, 5))
+        self.anchors = np.concatenate(levels)
         self.polys = shapely.polygons(corners(self.anchors))
         self.radius = 0.5 * np.hypot(self.anchors[:, 2], self.anchors[:, 3])
         self.extra_pos_iou = extra_pos_iou
@@ -192,15 +196,18 @@ def flip_boxes(boxes: np.ndarray, width: int) -> np.ndarray:
 
 
 class BatchMaker:
-    """Draws batches (crop or full frame) with targets laid out as the head's (K, Fh, Fw) anchors."""
+    """Draws batches (crop or full frame) with targets laid out as the head's (K, Fh, Fw) anchors, or,
+    with the fine level, flat over Matcher's anchor list (loss.flatten_preds's order either way)."""
 
-    def __init__(self, index: ShardIndex, sizes_px, batch: int, seed: int, full_every: int = 4, min_pos: int = 1):
+    def __init__(self, index: ShardIndex, sizes_px, batch: int, seed: int, full_every: int = 4, min_pos: int = 1,
+                 fine: bool = False):
         self.index = index
         self.batch = batch
         self.seed = seed
         self.full_every = full_every
-        self.m_crop = Matcher(sizes_px, CROP_HW, min_pos=min_pos)
-        self.m_full = Matcher(sizes_px, A.IMAGE_HW, min_pos=min_pos)
+        self.fine = fine
+        self.m_crop = Matcher(sizes_px, CROP_HW, min_pos=min_pos, fine=fine)
+        self.m_full = Matcher(sizes_px, A.IMAGE_HW, min_pos=min_pos, fine=fine)
 
     def make(self, step: int):
         self.rng = np.random.default_rng([self.seed, step])  # a resumed run draws what it would have
@@ -238,9 +245,10 @@ class BatchMaker:
             tms.append(tm)
             gts.append((gti, boxes))
         k, fh, fw = A.K, m.fh, m.fw
+        layout = (len(m.anchors),) if self.fine else (k, fh, fw)
 
         def grid(x, extra=()):
-            return np.stack(x).reshape(self.batch, k, fh, fw, *extra)
+            return np.stack(x).reshape(self.batch, *layout, *extra)
 
         return dict(
             image=np.stack(imgs),
@@ -250,6 +258,6 @@ class BatchMaker:
             near=grid(nears),
             ignore=grid(ignores),
             gt=gts,
-            anchors=m.anchors.reshape(k, fh, fw, 5),
+            anchors=m.anchors.reshape(*layout, 5),
             full=full,
         )

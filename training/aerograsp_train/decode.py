@@ -28,11 +28,13 @@ def safe_exp(x):
     return np.where(x <= 1.0, np.exp(np.minimum(x, 1.0)), math.e * x)
 
 
-def anchor_table(anchors: dict) -> np.ndarray:
-    """(81, Fh, Fw, 5) contract anchors from a parsed anchors.json."""
-    fh, fw = anchors["grid"]
+def anchor_table(anchors: dict, level: str | None = None) -> np.ndarray:
+    """(k, Fh, Fw, 5) contract anchors from a parsed anchors.json: the coarse level, or with
+    level="fine" the optional stride-8 level (its own `sizes_px` and `grid`, the same angles)."""
+    spec = anchors if level is None else anchors[level]
+    fh, fw = spec["grid"]
     H, W = anchors["input"]
-    sizes = anchors["sizes_px"]
+    sizes = spec["sizes_px"]
     angles = anchors["angles_rad"]
     na = len(angles)
     k = len(sizes) * na
@@ -50,19 +52,35 @@ def anchor_table(anchors: dict) -> np.ndarray:
 def decode_all(preds, anchors: dict):
     """preds (1, 486, Fh, Fw) or (486, Fh, Fw) -> boxes (N, 5), scores (N,), N = 81*Fh*Fw.
 
-    Row order: anchor k, then row i, then column j (index = (k*Fh + i)*Fw + j).
+    Row order: anchor k, then row i, then column j (index = (k*Fh + i)*Fw + j). A model with the fine
+    level gives (preds, preds_fine) and anchors.json a "fine" entry; its rows follow the coarse ones.
     """
+    levels = list(preds) if isinstance(preds, (tuple, list)) else [preds]
+    names = [None, "fine"][: len(levels)]
+    if len(levels) > 2:
+        raise ValueError(f"decode: {len(levels)} outputs given, expected preds and at most preds_fine")
+    if len(levels) == 2 and "fine" not in anchors:
+        raise ValueError("decode: preds_fine given but anchors.json has no \"fine\" level")
+    if len(levels) == 1 and "fine" in anchors:
+        raise ValueError("decode: anchors.json has a \"fine\" level but preds_fine is missing")
+    out = [_decode_level(p, anchors, name) for p, name in zip(levels, names)]
+    return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
+
+
+def _decode_level(preds, anchors: dict, level):
     p = np.asarray(preds, dtype=np.float64)
     if p.ndim == 4:
         if p.shape[0] != 1:
             raise ValueError(f"decode: batch of {p.shape[0]} given, expected 1")
         p = p[0]
-    fh, fw = anchors["grid"]
-    k = len(anchors["sizes_px"]) * len(anchors["angles_rad"])
+    spec = anchors if level is None else anchors[level]
+    fh, fw = spec["grid"]
+    k = len(spec["sizes_px"]) * len(anchors["angles_rad"])
+    name = "preds" if level is None else "preds_fine"
     if p.shape != (k * N_FIELDS, fh, fw):
-        raise ValueError(f"decode: preds shape {p.shape}, expected {(k * N_FIELDS, fh, fw)}")
+        raise ValueError(f"decode: {name} shape {p.shape}, expected {(k * N_FIELDS, fh, fw)}")
     p = p.reshape(k, N_FIELDS, fh, fw)
-    a = anchor_table(anchors)
+    a = anchor_table(anchors, level)
     cx = a[..., 0] + p[:, 0] * a[..., 2]
     cy = a[..., 1] + p[:, 1] * a[..., 3]
     w = a[..., 2] * safe_exp(p[:, 2])

@@ -18,6 +18,10 @@
   This is SSD's 3:1 hard-negative mining applied to SqueezeDet's squared confidence loss.
 - anchors around a mostly hidden ("difficult") bottle, the batch's `ignore`, are in no confidence term.
 N_obj counts the positives of the whole batch.
+
+Layout: the head's outputs (one (B, k*6, Fh, Fw) tensor, or a tuple of them for head "p8") are
+flattened to (B, N, 6) in anchor order (level, k, i, j), the order of data.Matcher's anchor list; the
+batch's arrays may come as grids or flat, their flat order is the same.
 """
 
 from __future__ import annotations
@@ -81,18 +85,29 @@ def hard_negative_term(conf: torch.Tensor, pos: torch.Tensor, near: torch.Tensor
 CONF_TARGETS = ("iou", "one")
 
 
-def squeezedet_loss(preds: torch.Tensor, batch: dict, hard_neg: float = 0.0, conf_target: str = "iou"):
+def flatten_preds(preds) -> torch.Tensor:
+    """One (B, k*6, Fh, Fw) tensor or a tuple of them -> (B, N, 6), anchors in (level, k, i, j) order."""
+    outs = []
+    for p in preds if isinstance(preds, (tuple, list)) else (preds,):
+        B, C, fh, fw = p.shape
+        outs.append(p.reshape(B, C // 6, 6, fh * fw).permute(0, 1, 3, 2).reshape(B, -1, 6))
+    return torch.cat(outs, 1) if len(outs) > 1 else outs[0]
+
+
+def squeezedet_loss(preds, batch: dict, hard_neg: float = 0.0, conf_target: str = "iou"):
     if conf_target not in CONF_TARGETS:
         raise ValueError(f"conf_target must be one of {CONF_TARGETS}, not {conf_target!r}")
-    B, C, fh, fw = preds.shape
-    p = preds.view(B, K, 6, fh, fw)
-    delta = p[:, :, :5].permute(0, 1, 3, 4, 2)  # B,K,fh,fw,5
-    conf = torch.sigmoid(p[:, :, 5])
-    pos_np = batch["pos"]
+    p = flatten_preds(preds)
+    B, N = p.shape[:2]
+    delta = p[..., :5]
+    conf = torch.sigmoid(p[..., 5])
+    pos_np = batch["pos"].reshape(B, -1)
+    if pos_np.shape[1] != N:
+        raise ValueError(f"loss: the batch has {pos_np.shape[1]} anchors an image, the head {N}")
     pos = torch.from_numpy(pos_np.astype(np.float32))
     n_obj = float(max(pos_np.sum(), 1))
-    tgt = torch.from_numpy(batch["target"])
-    tmask = torch.from_numpy(batch["theta_mask"])
+    tgt = torch.from_numpy(batch["target"].reshape(B, N, 5))
+    tmask = torch.from_numpy(batch["theta_mask"].reshape(B, N))
     d = delta - tgt
     dth = d[..., 4] - math.pi * torch.floor(d[..., 4] / math.pi + 0.5)
     bbox = 5.0 * (pos * ((d[..., :4] ** 2).sum(-1) + tmask * dth ** 2)).sum() / n_obj
@@ -102,21 +117,20 @@ def squeezedet_loss(preds: torch.Tensor, batch: dict, hard_neg: float = 0.0, con
     idx = np.nonzero(pos_np)
     if len(idx[0]):
         dl = delta.detach().numpy()[idx].astype(np.float64)
-        an = np.broadcast_to(batch["anchors"][None], (B,) + batch["anchors"].shape)[idx]
+        an = batch["anchors"].reshape(N, 5)[idx[1]]
         pred = decode_train(dl, an)
-        gt = np.stack([batch["gt"][bi][1][batch["gt"][bi][0].reshape(K, fh, fw)[k, i, j]]
-                       for bi, k, i, j in zip(*idx)])
+        gt = np.stack([batch["gt"][bi][1][batch["gt"][bi][0].reshape(-1)[n]] for bi, n in zip(*idx)])
         iou_t[idx] = pair_iou(pred, gt)
     iou_t = torch.from_numpy(iou_t)
     conf_t = iou_t if conf_target == "iou" else torch.ones_like(iou_t)
     conf_pos = 75.0 * (pos * (conf - conf_t) ** 2).sum() / n_obj
     # anchors on a mostly hidden bottle (data.Matcher's `ignore`) are no one's negatives
-    ignore = torch.from_numpy(batch["ignore"].astype(np.float32)) if "ignore" in batch else torch.zeros_like(pos)
+    ignore = torch.from_numpy(batch["ignore"].reshape(B, N).astype(np.float32)) if "ignore" in batch else torch.zeros_like(pos)
     conf_neg = 100.0 * ((1 - pos) * (1 - ignore) * conf ** 2).sum() / (pos.numel() - n_obj)
     total = bbox + conf_pos + conf_neg
     parts = {}
     if hard_neg > 0:
-        excluded = [batch[k] for k in ("near", "ignore") if k in batch]
+        excluded = [batch[k].reshape(B, N) for k in ("near", "ignore") if k in batch]
         hard = hard_neg * hard_negative_term(conf, pos, torch.from_numpy(np.logical_or.reduce(excluded)) if excluded else None)
         total = total + hard
         parts["conf_hard"] = hard.item()

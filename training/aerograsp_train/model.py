@@ -18,19 +18,36 @@ stride-16 cells, and what tells them from look-alike cans and sticks is finer th
 last conv starts at zero, so a model grown from a linear-head checkpoint starts out identical to it.
 It costs ~35 M MACs (+5 %). (A nonlinear branch on fire9 alone, 1x1 512-128-486, changed nothing:
 training/README.md.)
+
+head="p8" (ours, an option) keeps the linear head and adds a second output at stride 8: fire7's
+output (256 channels) through its own 3x3 depthwise + BN + ReLU and a 1x1 to 36*6 = 216 channels, the
+anchors of the 4 smallest sizes x 9 angles on the 29x52 grid (anchors.py "fine level"). The passthrough
+above gave small bottles finer features but left them one anchor centre per 16 px; this gives them
+anchors twice as dense. About 87 M MACs (+13 %). forward returns (coarse, fine).
+
+head="p8td" (ours, an option) is p8 with FPN's top-down path: fire9's output (the coarse head's input,
+512 channels) through a 1x1 to 128, upsampled 2x (nearest) and zero-padded to the fine grid, added to a
+1x1 128-channel lateral of fire7's output, then the depthwise 3x3 + 1x1 to 216. p8 alone localized small
+bottles better (box loss 0.72 vs 1.09) but told them from background worse (confidence terms up a
+quarter): fire7 has seen too little of the image to know a bottle from a stick. About 115 M MACs (+17 %).
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 import torchvision
 
+from .anchors import N_FINE_SIZES
+
 K = 81
 N_FIELDS = 6
-HEADS = ("linear", "fine")
-BRANCH_PREFIXES = ("fine_",)  # the fine head's own parameters
+HEADS = ("linear", "fine", "p8", "p8td")
+FINE_LEVEL_HEADS = ("p8", "p8td")  # the heads with a second, stride-8 output
+BRANCH_PREFIXES = ("fine_", "p8_")  # the fine and p8 heads' own parameters
 FINE_CHANNELS = 64
+P8TD_CHANNELS = 128
 FIRE5_END = 8  # features[:8] ends with fire5 (stride 8, 256 channels); features[8] is the last max-pool
 
 
@@ -76,12 +93,32 @@ class RotationSqueezeDet(nn.Module):
             self.fine_reduce = ConvBN(nn.Conv2d(256, FINE_CHANNELS, 2, stride=2))
             self.fine_head = nn.Conv2d(FINE_CHANNELS, K * N_FIELDS, 1, bias=False)
             nn.init.zeros_(self.fine_head.weight)
+        if head in FINE_LEVEL_HEADS:
+            c8 = 256 if head == "p8" else P8TD_CHANNELS
+            if head == "p8td":
+                self.p8_lat = ConvBN(nn.Conv2d(256, c8, 1))
+                self.p8_top = ConvBN(nn.Conv2d(512, c8, 1))
+            self.p8_dw = ConvBN(nn.Conv2d(c8, c8, 3, padding=1, groups=c8))
+            self.p8_out = nn.Conv2d(c8, N_FINE_SIZES * 9 * N_FIELDS, 1)
+            nn.init.normal_(self.p8_out.weight, std=1e-3)
+            with torch.no_grad():
+                b = self.p8_out.bias.view(-1, N_FIELDS)
+                b.zero_()
+                b[:, 5] = -4.0
 
     def forward(self, x):
         if self.head_kind == "linear":
             return self.head(torch.relu(self.head_dw(self.features(x))))
         f8 = self.features[:FIRE5_END](x)
-        out = self.head(torch.relu(self.head_dw(self.features[FIRE5_END:](f8))))
+        f16 = self.features[FIRE5_END:](f8)
+        out = self.head(torch.relu(self.head_dw(f16)))
+        if self.head_kind == "p8":
+            return out, self.p8_out(torch.relu(self.p8_dw(f8)))
+        if self.head_kind == "p8td":
+            top = F.interpolate(self.p8_top(f16), scale_factor=2.0, mode="nearest")
+            # 2*14 = 28 rows against fire7's 29 (ceil pools): the extra last row/column sees no top-down
+            top = F.pad(top, (0, f8.shape[3] - top.shape[3], 0, f8.shape[2] - top.shape[2]))
+            return out, self.p8_out(torch.relu(self.p8_dw(torch.relu(self.p8_lat(f8) + top))))
         return out + self.fine_head(torch.relu(self.fine_reduce(f8)))
 
 
@@ -139,10 +176,15 @@ def fuse(model: RotationSqueezeDet) -> nn.Module:
 class ExportWrapper(nn.Module):
     """Fused network + the constant that moves v_x, v_y onto the contract's anchor centres."""
 
-    def __init__(self, fused: nn.Module, offsets):
+    def __init__(self, fused: nn.Module, offsets, fine_offsets=None):
         super().__init__()
         self.net = fused
         self.register_buffer("offsets", torch.as_tensor(offsets).unsqueeze(0))
+        if fine_offsets is not None:
+            self.register_buffer("fine_offsets", torch.as_tensor(fine_offsets).unsqueeze(0))
 
     def forward(self, image):
-        return self.net(image) + self.offsets
+        out = self.net(image)
+        if isinstance(out, tuple):
+            return out[0] + self.offsets, out[1] + self.fine_offsets
+        return out + self.offsets

@@ -124,3 +124,46 @@ def test_only_the_fine_branch_gets_the_lr_multiplier():
     assert {id(p) for p in branch["params"]} == {id(p) for p in [*model.fine_reduce.parameters(),
                                                                  model.fine_head.weight]}
     assert len(base["params"]) + len(branch["params"]) == len(list(model.parameters()))
+
+
+@pytest.mark.parametrize("head", ["p8", "p8td"])
+def test_fine_level_heads_grow_with_the_coarse_output_unchanged(head):
+    ck, linear = _trained_linear_checkpoint()
+    grown = RotationSqueezeDet(head=head)
+    grow(grown, ck, torch.optim.SGD(grown.parameters(), lr=0.01, momentum=0.9))
+    linear.eval()
+    grown.eval()
+    x = torch.randn(1, 3, 160, 288)
+    with torch.no_grad():
+        coarse, fine = grown(x)
+        assert torch.equal(linear(x), coarse)
+    from aerograsp_train import anchors as A
+
+    assert fine.shape == (1, A.N_FINE_SIZES * 9 * 6, *A.fine_grid_size(160, 288))
+
+
+def test_fine_level_loss_reads_the_fine_output_in_matcher_order():
+    from aerograsp_train import anchors as A
+    from aerograsp_train.loss import squeezedet_loss
+
+    fh, fw, fh8, fw8 = 2, 3, 5, 6
+    sizes = [[20.0, 8.0]] * 9
+    anchors = np.concatenate([A.train_anchors(sizes, fh, fw).reshape(-1, 5),
+                              A.train_anchors(A.fine_sizes(sizes), fh8, fw8, A.FINE_STRIDE, A.FINE_OFFSET_PX).reshape(-1, 5)])
+    n_coarse, kf = 81 * fh * fw, A.N_FINE_SIZES * 9
+    k, i, j = 11, 3, 4
+    a = n_coarse + (k * fh8 + i) * fw8 + j
+    pos = np.zeros((1, len(anchors)), dtype=bool)
+    pos[0, a] = True
+    gt = anchors[a].copy()
+    batch = dict(pos=pos, target=np.zeros((1, len(anchors), 5), dtype=np.float32),
+                 theta_mask=np.ones((1, len(anchors)), dtype=np.float32), anchors=anchors,
+                 near=np.zeros_like(pos), ignore=np.zeros_like(pos),
+                 gt=[(np.where(pos[0], 0, -1), gt[None])])
+    coarse = torch.zeros(1, 81 * 6, fh, fw)
+    fine = torch.zeros(1, kf, 6, fh8, fw8)
+    fine[0, k, 0, i, j] = 0.3  # v_x of that one anchor
+    _, parts = squeezedet_loss((coarse, fine.reshape(1, kf * 6, fh8, fw8)), batch)
+    assert parts["bbox"] == pytest.approx(5.0 * 0.3 ** 2, rel=1e-5)
+    with pytest.raises(ValueError, match="anchors an image"):
+        squeezedet_loss(coarse, batch)

@@ -96,3 +96,58 @@ def test_crops_contain_their_boxes_and_flip_mirrors_angle():
     assert crop_offsets(np.array([[212.0, 120.0, 400.0, 20.0, 0.0]])) == []
     f = flip_boxes(b, 424)
     np.testing.assert_allclose(f[0], [324.0, 100.0, 40.0, 10.0, math.pi - 0.3])
+
+
+def test_fine_level_grid_centres_and_its_place_after_the_coarse_anchors():
+    assert A.fine_grid_size(240, 424) == (29, 52) and A.fine_grid_size(160, 288) == (19, 35)
+    m = Matcher(SIZES, (240, 424), fine=True)
+    n_coarse = 81 * 14 * 26
+    assert len(m.anchors) == n_coarse + 36 * 29 * 52
+    fine = m.anchors[n_coarse:].reshape(36, 29, 52, 5)
+    assert fine[0, 0, 0, 0] == 7.5 and fine[0, 3, 5, 0] == 8 * 5 + 7.5 and fine[0, 3, 5, 1] == 8 * 3 + 7.5
+    np.testing.assert_allclose(fine[9 * 3 + 2, 0, 0, 2:], [40, 10, 2 * math.pi / 9])  # size 3, angle 2
+    # a crop offset by a multiple of 16 sees the same fine anchors shifted, as the coarse ones
+    c = Matcher(SIZES, (160, 288), fine=True).anchors[81 * 9 * 17:].reshape(36, 19, 35, 5)
+    np.testing.assert_allclose(c[:, :, :, 2:], fine[:, :19, :35, 2:])
+
+
+def test_a_small_bottle_takes_fine_positives_and_a_large_one_keeps_coarse_ones():
+    m = Matcher(SIZES, (240, 424), fine=True, min_pos=3)
+    n_coarse = 81 * 14 * 26
+    # on a fine anchor centre, 8 px from the nearest coarse centres in x and y (the worst case at stride 16)
+    gts = np.array([[103.5, 55.5, 14.0, 5.0, 0.05], [250.0, 150.0, 150.0, 55.0, 1.0]])
+    pos, tgt, _, gti, _, _ = m.match(gts, np.array([True, True]))
+    small, large = np.nonzero(pos & (gti == 0))[0], np.nonzero(pos & (gti == 1))[0]
+    assert len(small) >= 3 and (small >= n_coarse).all()
+    assert len(large) >= 1 and (large < n_coarse).all()
+    best = max(rotated_iou(m.anchors[a], gts[0]) for a in small)
+    coarse_best = max(rotated_iou(a, gts[0]) for a in m.anchors[:n_coarse])
+    assert best > coarse_best + 0.2, (best, coarse_best)
+    for a in small:  # targets still decode back to the GT
+        an, t = m.anchors[a], tgt[a]
+        np.testing.assert_allclose([an[0] + t[0] * an[2], an[1] + t[1] * an[3]], gts[0][:2], atol=1e-4)
+
+
+def test_fine_export_offsets_and_decode_follow_the_coarse_rows():
+    fh, fw = 14, 26
+    fh8, fw8 = A.fine_grid_size(240, 424)
+    fs = A.fine_sizes(SIZES)
+    aj = A.anchors_json(SIZES, fh, fw, fine=True)
+    assert aj["fine"] == {"sizes_px": [[float(w), float(h)] for w, h in fs], "grid": [fh8, fw8]}
+    rng = np.random.default_rng(1)
+    raw = rng.normal(0, 0.3, (81 * 6, fh, fw))
+    raw8 = rng.normal(0, 0.3, (36 * 6, fh8, fw8))
+    preds = raw + A.export_offsets(SIZES, fh, fw)
+    preds8 = raw8 + A.export_offsets(fs, fh8, fw8, A.FINE_STRIDE, A.FINE_OFFSET_PX)
+    boxes, scores = D.decode_all((preds[None], preds8[None]), aj)
+    n = 81 * fh * fw
+    assert boxes.shape == (n + 36 * fh8 * fw8, 5)
+    only, _ = D.decode_all(preds[None], A.anchors_json(SIZES, fh, fw))
+    np.testing.assert_allclose(boxes[:n], only)
+    ta = A.train_anchors(fs, fh8, fw8, A.FINE_STRIDE, A.FINE_OFFSET_PX)
+    p = raw8.reshape(36, 6, fh8, fw8)
+    np.testing.assert_allclose(boxes[n:, 0], (ta[..., 0] + p[:, 0] * ta[..., 2]).reshape(-1), atol=1e-3)
+    np.testing.assert_allclose(boxes[n:, 1], (ta[..., 1] + p[:, 1] * ta[..., 3]).reshape(-1), atol=1e-3)
+    for bad, msg in [((preds[None], preds8[None]), "no \"fine\" level"), (preds[None], "preds_fine is missing")]:
+        with __import__("pytest").raises(ValueError, match=msg):
+            D.decode_all(bad, A.anchors_json(SIZES, fh, fw, fine=isinstance(bad, np.ndarray)))
