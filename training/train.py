@@ -64,9 +64,9 @@ def main(argv=None) -> int:
                     help="positives per GT at least: tops a small bottle up with its next best anchors (data.Matcher)")
     ap.add_argument("--conf-target", choices=["iou", "one"], default="iou",
                     help="what a positive anchor's confidence is trained toward: its box's IoU (SqueezeDet) or 1")
-    ap.add_argument("--head", choices=["linear", "fine", "p8", "p8td"], default=None,
+    ap.add_argument("--head", choices=["linear", "fine", "p8", "p8td", "p8td64"], default=None,
                     help="head design (model.py); default: the checkpoint's, or linear for a new run. "
-                         "A fine, p8 or p8td head given for a linear checkpoint grows it (model.grow)")
+                         "A fine, p8, p8td or p8td64 head given for a linear checkpoint grows it (model.grow)")
     ap.add_argument("--branch-lr-mult", type=float, default=10.0,
                     help="learning-rate multiplier of the fine head's own branch (model.param_groups)")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",

@@ -5,7 +5,7 @@
 # CLIP (default 1, SqueezeDet's) clips each parameter's gradient norm; 0 turns it off.
 # CONF (default iou, SqueezeDet's) is the positives' confidence target: iou or one.
 # MIN_POS (default 1) gives every GT at least that many positive anchors (data.Matcher).
-# HEAD (default: the checkpoint's) picks the head design: linear, fine, p8 or p8td (a linear checkpoint grows).
+# HEAD (default: the checkpoint's) picks the head design: linear, fine, p8, p8td or p8td64 (a linear checkpoint grows).
 # STEPS (default 60000) is where it stops; LR (default 0.01) is the base learning rate from this resume on (a step decay: resume with LR=0.001).
 cd "$(dirname "$0")"
 THREADS=${THREADS:-1}

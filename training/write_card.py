@@ -21,7 +21,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 - `models/rotation_squeezedet.onnx` ({size_mb} MB, opset 13): input `image` float32 1x3x240x424 (RGB,
   `(pixel/255 - mean)/std`, mean (0.485, 0.456, 0.406), std (0.229, 0.224, 0.225)); output `preds`
   float32 1x486x14x26, channel `k*6 + f`, f = (v_x, v_y, v_w, v_h, v_theta, conf_logit) — exactly
-  docs/CONTRACTS.md "Detector model". `models/anchors.json`: the 9 k-means sizes x 9 angles, grid, mean/std.
+  docs/CONTRACTS.md "Detector model".{fine_output} `models/anchors.json`: the 9 k-means sizes x 9 angles, grid, mean/std.
 - Reference decode + NMS: `training/aerograsp_train/decode.py` (numpy). Post-processing used for the
   figures below: top 64 scores, score >= {min_score}, greedy NMS at exact polygon IoU 0.4{voting}.
 
@@ -188,12 +188,19 @@ def failure_table(bd: dict, theta: dict | None = None, best: dict | None = None,
 
 def head_extra(head: str, grown: dict | None) -> str:
     """The card's sentence for a head beyond the linear one (model.py)."""
-    if head != "fine":
-        return ""
-    return ("\n  Plus (ours) a passthrough of finer features, as YOLOv2's: fire5's stride-8 output through a 2x2 stride-2 "
-            "conv to 64 channels (+BN, ReLU) and a 1x1 to 486, summed with the head (~35 M MACs, +5 %)"
-            + (f"; grown at step {grown['step']} beside the trained network, its last conv starting at zero and its "
-               f"learning rate {grown['branch_lr_mult']:g}x the base." if grown else "."))
+    grown_note = (f"; grown at step {grown['step']} beside the trained network, its last conv starting at zero and its "
+                  f"learning rate {grown['branch_lr_mult']:g}x the base." if grown else ".")
+    if head == "fine":
+        return ("\n  Plus (ours) a passthrough of finer features, as YOLOv2's: fire5's stride-8 output through a 2x2 stride-2 "
+                "conv to 64 channels (+BN, ReLU) and a 1x1 to 486, summed with the head (~35 M MACs, +5 %)" + grown_note)
+    if head in ("p8", "p8td", "p8td64"):
+        c = 64 if head == "p8td64" else 128
+        td = (f" with FPN's top-down path (fire9's output through a 1x1 to {c}, upsampled 2x, zero-padded to the grid, "
+              f"plus a 1x1 {c}-channel lateral of fire7's output)" if head != "p8" else " from fire7's output")
+        return ("\n  Plus (ours) a second output `preds_fine` at stride 8 (29x52): the 4 smallest sizes x 9 angles again,"
+                + td + ", a 3x3 depthwise conv (+BN, ReLU) and a 1x1 to 216 (docs/CONTRACTS.md, optional fine level)"
+                + grown_note.replace("last conv starting at zero", "last conv starting near zero"))
+    return ""
 
 
 def grown_segment(segs: list[dict]) -> dict | None:
@@ -318,7 +325,9 @@ def main(argv=None) -> int:
         return f"{v['median']} ({v['p99']})" if v else "not measured"
 
     text = TEMPLATE.format(
-        head_extra=head_extra(ck.get("head", "linear"), grown_segment(segs)), conf_note=conf_target_note(segs, ck["step"]),
+        head_extra=head_extra(ck.get("head", "linear"), grown_segment(segs)),
+        fine_output=(" Second output `preds_fine` float32 1x216x29x52, the contract's optional fine level (its sizes in"
+                     " anchors.json `fine`)." if ck.get("head") in ("p8", "p8td", "p8td64") else ""), conf_note=conf_target_note(segs, ck["step"]),
         match_note=match_note(segs, ck["step"]),
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
         min_score=ev["min_score"],

@@ -30,6 +30,7 @@ head="p8td" (ours, an option) is p8 with FPN's top-down path: fire9's output (th
 1x1 128-channel lateral of fire7's output, then the depthwise 3x3 + 1x1 to 216. p8 alone localized small
 bottles better (box loss 0.72 vs 1.09) but told them from background worse (confidence terms up a
 quarter): fire7 has seen too little of the image to know a bottle from a stick. About 115 M MACs (+17 %).
+head="p8td64" is the same with 64 channels instead of 128 (about 58 M MACs, +9 %), for tract's latency.
 """
 
 from __future__ import annotations
@@ -43,11 +44,11 @@ from .anchors import N_FINE_SIZES
 
 K = 81
 N_FIELDS = 6
-HEADS = ("linear", "fine", "p8", "p8td")
-FINE_LEVEL_HEADS = ("p8", "p8td")  # the heads with a second, stride-8 output
+HEADS = ("linear", "fine", "p8", "p8td", "p8td64")
+FINE_LEVEL_HEADS = ("p8", "p8td", "p8td64")  # the heads with a second, stride-8 output
+TOP_DOWN_CHANNELS = {"p8td": 128, "p8td64": 64}  # width of the p8td heads' fine branch
 BRANCH_PREFIXES = ("fine_", "p8_")  # the fine and p8 heads' own parameters
 FINE_CHANNELS = 64
-P8TD_CHANNELS = 128
 FIRE5_END = 8  # features[:8] ends with fire5 (stride 8, 256 channels); features[8] is the last max-pool
 
 
@@ -94,8 +95,8 @@ class RotationSqueezeDet(nn.Module):
             self.fine_head = nn.Conv2d(FINE_CHANNELS, K * N_FIELDS, 1, bias=False)
             nn.init.zeros_(self.fine_head.weight)
         if head in FINE_LEVEL_HEADS:
-            c8 = 256 if head == "p8" else P8TD_CHANNELS
-            if head == "p8td":
+            c8 = TOP_DOWN_CHANNELS.get(head, 256)
+            if head in TOP_DOWN_CHANNELS:
                 self.p8_lat = ConvBN(nn.Conv2d(256, c8, 1))
                 self.p8_top = ConvBN(nn.Conv2d(512, c8, 1))
             self.p8_dw = ConvBN(nn.Conv2d(c8, c8, 3, padding=1, groups=c8))
@@ -114,7 +115,7 @@ class RotationSqueezeDet(nn.Module):
         out = self.head(torch.relu(self.head_dw(f16)))
         if self.head_kind == "p8":
             return out, self.p8_out(torch.relu(self.p8_dw(f8)))
-        if self.head_kind == "p8td":
+        if self.head_kind in TOP_DOWN_CHANNELS:
             top = F.interpolate(self.p8_top(f16), scale_factor=2.0, mode="nearest")
             # 2*14 = 28 rows against fire7's 29 (ceil pools): the extra last row/column sees no top-down
             top = F.pad(top, (0, f8.shape[3] - top.shape[3], 0, f8.shape[2] - top.shape[2]))

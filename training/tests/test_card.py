@@ -96,6 +96,7 @@ def test_a_grown_fine_head_and_a_conf_target_are_read_from_the_segments(tmp_path
     assert "grown at step 27500" in write_card.head_extra("fine", write_card.grown_segment(segs))
     assert "learning rate 10x the base" in write_card.head_extra("fine", write_card.grown_segment(segs))
     assert write_card.head_extra("linear", None) == ""
+    assert "top-down" in write_card.head_extra("p8td", None) and "preds_fine" in write_card.head_extra("p8", None)
     assert write_card.conf_target_note(segs, 30000) == (" Positives' confidence target by segment: iou for steps "
                                                         "0-29000; one for steps 29000-30000 (one = 1 instead of the IoU).")
     assert write_card.grown_segment(segs[:1]) is None and write_card.conf_target_note(segs[:1], 100) == ""

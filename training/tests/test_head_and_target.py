@@ -126,7 +126,7 @@ def test_only_the_fine_branch_gets_the_lr_multiplier():
     assert len(base["params"]) + len(branch["params"]) == len(list(model.parameters()))
 
 
-@pytest.mark.parametrize("head", ["p8", "p8td"])
+@pytest.mark.parametrize("head", ["p8", "p8td", "p8td64"])
 def test_fine_level_heads_grow_with_the_coarse_output_unchanged(head):
     ck, linear = _trained_linear_checkpoint()
     grown = RotationSqueezeDet(head=head)
