@@ -11,8 +11,11 @@
 //! centres by the same formula on that grid. Its ids follow the coarse ones
 //! (`81·Fh·Fw + k·Fh8·Fw8 + i·Fw8 + j`), and top-N, NMS and voting run over both levels at once.
 //!
-//! Order of work, for speed: only the confidence plane is read for all 29,484 anchors; the best
-//! `top_n` logits (sigmoid is monotonic) are then thresholded, decoded and handed to NMS, and NMS's
+//! Order of work, for speed: only the confidence plane is read for all 29,484 anchors (83,772 with
+//! the fine level), and a logit that cannot reach the score threshold is dropped right there: the
+//! top-N of the survivors is the thresholded top-N of all (every anchor ranked above a survivor
+//! survives too), but at threshold 0.5 the select runs over tens of anchors, not all of them. The
+//! best `top_n` logits (sigmoid is monotonic) are then thresholded exactly, decoded and handed to NMS, and NMS's
 //! survivors to box voting (`vote.rs`). Boxes are normalized (w = long side, θ in [0, π)) and not
 //! clipped to the image: clipping an oriented box changes its shape, and a bottle cut by the border
 //! still has its true centre outside.
@@ -262,6 +265,18 @@ pub fn sigmoid(x: f64) -> f64 {
     1.0 / (1.0 + (-x).exp())
 }
 
+/// A logit below this cannot score `threshold` or more: the inverse sigmoid, lowered by a margin
+/// far above f32 rounding so the exact score test after the top-N cut stays the one that decides.
+fn min_logit_for(threshold: f64) -> f32 {
+    if !(threshold > 0.0) {
+        return f32::NEG_INFINITY;
+    }
+    if threshold >= 1.0 {
+        return 30.0; // sigmoid rounds to 1.0 in f64 only from a logit of ~37 on
+    }
+    ((threshold / (1.0 - threshold)).ln() - 1e-3) as f32
+}
+
 /// Decodes `preds` frame after frame, reusing its buffers (no allocation once warm).
 #[derive(Debug)]
 pub struct Decoder {
@@ -330,12 +345,20 @@ impl Decoder {
         )
     }
 
-    /// Pushes (logit, id) of every anchor of one level whose logit is a number.
-    fn push_candidates(&mut self, data: &[f32], per_cell: usize, hw: usize, first_id: usize) {
+    /// Pushes (logit, id) of every anchor of one level whose logit is at least `min_logit` (NaN
+    /// never is).
+    fn push_candidates(
+        &mut self,
+        data: &[f32],
+        per_cell: usize,
+        hw: usize,
+        first_id: usize,
+        min_logit: f32,
+    ) {
         for k in 0..per_cell {
             let plane = &data[(k * FIELDS + FIELDS - 1) * hw..][..hw];
             for (cell, &logit) in plane.iter().enumerate() {
-                if !logit.is_nan() {
+                if logit >= min_logit {
                     self.candidates.push((logit, first_id + k * hw + cell));
                 }
             }
@@ -392,11 +415,12 @@ impl Decoder {
                 )))
             }
         };
+        let min_logit = min_logit_for(cfg.score_threshold);
         self.candidates.clear();
-        self.push_candidates(preds, ANCHORS_PER_CELL, hw, 0);
+        self.push_candidates(preds, ANCHORS_PER_CELL, hw, 0, min_logit);
         if let Some((data, per_cell, hw8)) = fine {
             let first = self.anchors.coarse_count();
-            self.push_candidates(data, per_cell, hw8, first);
+            self.push_candidates(data, per_cell, hw8, first, min_logit);
         }
         let top_n = cfg.top_n.min(self.candidates.len());
         if top_n == 0 {
@@ -705,6 +729,44 @@ mod tests {
             .unwrap()
             .fine
             .is_none());
+    }
+
+    #[test]
+    fn dropping_hopeless_logits_early_keeps_the_result_exact() {
+        let mut d = Decoder::new(fine_anchors());
+        let (mut coarse, mut fine) = (quiet_preds(), quiet_fine());
+        let hw = 29 * 52;
+        // Scores on both sides of 0.5 and exactly at logit 0, spread over both levels.
+        let mut n = 0;
+        for (i, logit) in [-0.2f32, -0.0001, 0.0, 0.0001, 0.7, 2.0, 40.0]
+            .iter()
+            .enumerate()
+        {
+            coarse[index(i % 9, 5, i, 2 * i)] = *logit;
+            fine[((9 + i) * FIELDS + 5) * hw + 3 * i * 52 + 4 * i] = *logit;
+            n += 2 * usize::from(*logit >= 0.0);
+        }
+        let cfg = DecodeConfig {
+            vote: false,
+            nms_iou: 1.0, // nothing overlaps more than itself: every thresholded box stays
+            ..DecodeConfig::default()
+        };
+        assert_eq!(d.decode(&coarse, Some(&fine), &cfg).unwrap().len(), n);
+        for (t, want) in [
+            (0.0, 64),
+            (1.0, 2),
+            (sigmoid(0.7f32 as f64), 6),
+            (sigmoid(0.7f32 as f64) + 1e-12, 4),
+        ] {
+            let cfg = DecodeConfig {
+                score_threshold: t,
+                ..cfg
+            };
+            let got = d.decode(&coarse, Some(&fine), &cfg).unwrap().len();
+            assert_eq!(got, want, "threshold {t}");
+        }
+        assert_eq!(min_logit_for(-1.0), f32::NEG_INFINITY);
+        assert!((min_logit_for(0.5) + 1e-3).abs() < 1e-6);
     }
 
     #[test]
