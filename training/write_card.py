@@ -186,6 +186,10 @@ def failure_table(bd: dict, theta: dict | None = None, best: dict | None = None,
                f"{best['precision']}, recall {best['recall']}).\n" if best and best.get("threshold") is not None else ""))
 
 
+# model.FINE_LEVEL_HEADS, written out: the card (and its CI tests) run without torch, which model.py imports
+FINE_LEVEL_HEADS = ("p8", "p8td", "p8td64")
+
+
 def head_extra(head: str, grown: dict | None) -> str:
     """The card's sentence for a head beyond the linear one (model.py)."""
     grown_note = (f"; grown at step {grown['step']} beside the trained network, its last conv starting at zero and its "
@@ -193,7 +197,7 @@ def head_extra(head: str, grown: dict | None) -> str:
     if head == "fine":
         return ("\n  Plus (ours) a passthrough of finer features, as YOLOv2's: fire5's stride-8 output through a 2x2 stride-2 "
                 "conv to 64 channels (+BN, ReLU) and a 1x1 to 486, summed with the head (~35 M MACs, +5 %)" + grown_note)
-    if head in ("p8", "p8td", "p8td64"):
+    if head in FINE_LEVEL_HEADS:
         c = 64 if head == "p8td64" else 128
         td = (f" with FPN's top-down path (fire9's output through a 1x1 to {c}, upsampled 2x, zero-padded to the grid, "
               f"plus a 1x1 {c}-channel lateral of fire7's output)" if head != "p8" else " from fire7's output")
@@ -327,7 +331,7 @@ def main(argv=None) -> int:
     text = TEMPLATE.format(
         head_extra=head_extra(ck.get("head", "linear"), grown_segment(segs)),
         fine_output=(" Second output `preds_fine` float32 1x216x29x52, the contract's optional fine level (its sizes in"
-                     " anchors.json `fine`)." if ck.get("head") in ("p8", "p8td", "p8td64") else ""), conf_note=conf_target_note(segs, ck["step"]),
+                     " anchors.json `fine`)." if ck.get("head") in FINE_LEVEL_HEADS else ""), conf_note=conf_target_note(segs, ck["step"]),
         match_note=match_note(segs, ck["step"]),
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
         min_score=ev["min_score"],

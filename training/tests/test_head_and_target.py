@@ -167,3 +167,10 @@ def test_fine_level_loss_reads_the_fine_output_in_matcher_order():
     assert parts["bbox"] == pytest.approx(5.0 * 0.3 ** 2, rel=1e-5)
     with pytest.raises(ValueError, match="anchors an image"):
         squeezedet_loss(coarse, batch)
+
+
+def test_the_card_knows_every_fine_level_head():
+    import write_card
+    from aerograsp_train.model import FINE_LEVEL_HEADS
+
+    assert write_card.FINE_LEVEL_HEADS == FINE_LEVEL_HEADS
