@@ -129,17 +129,19 @@ def main(argv=None) -> int:
     H, W = A.IMAGE_HW
     fh, fw = A.grid_size(H, W)
     fine = model.head_kind in FINE_LEVEL_HEADS
-    fh8, fw8 = A.fine_grid_size(H, W)
-    fine_off = A.export_offsets(A.fine_sizes(sizes), fh8, fw8, A.FINE_STRIDE, A.FINE_OFFSET_PX) if fine else None
-    wrapper = ExportWrapper(fuse(model), A.export_offsets(sizes, fh, fw), fine_off).eval()
+    levels = A.levels(sizes, (H, W), fine)  # (sizes, Fh, Fw, stride, offset_px) per output
+    offsets = [A.export_offsets(*lv) for lv in levels]
+    # p8td's upsampled coarse grid (2*Fh x 2*Fw) is padded to the fine one
+    top_down_pad = (levels[1][1] - 2 * fh, levels[1][2] - 2 * fw) if fine else (0, 0)
+    wrapper = ExportWrapper(fuse(model), *offsets).eval()
     os.makedirs(args.out_dir, exist_ok=True)
     onnx_path = os.path.join(args.out_dir, "rotation_squeezedet.onnx")
     x = torch.randn(1, 3, H, W)
     outputs = ["preds", "preds_fine"] if fine else ["preds"]
     torch.onnx.export(wrapper, x, onnx_path, opset_version=args.opset, input_names=["image"],
                       output_names=outputs, dynamo=False)
-    _constant_pads(onnx_path, [(1, A.K * 6, fh, fw), (1, len(fine_off), fh8, fw8)] if fine else [(1, A.K * 6, fh, fw)],
-                   top_down_pad=(fh8 - 2 * fh, fw8 - 2 * fw))
+    _constant_pads(onnx_path, [(1, len(off), gh, gw) for off, (_, gh, gw, _, _) in zip(offsets, levels)],
+                   top_down_pad=top_down_pad)
     _separable_pools(onnx_path)
     aj = A.anchors_json(sizes, fh, fw, fine=fine)
     with open(os.path.join(args.out_dir, "anchors.json"), "w") as f:
@@ -154,17 +156,14 @@ def main(argv=None) -> int:
         raws, refs = model(x), wrapper(x)
     raws = [r.numpy() for r in (raws if fine else (raws,))]
     refs = [r.numpy() for r in (refs if fine else (refs,))]
-    levels = [(sizes, fh, fw, A.STRIDE, A.OFFSET_PX)]
-    if fine:
-        levels.append((A.fine_sizes(sizes), fh8, fw8, A.FINE_STRIDE, A.FINE_OFFSET_PX))
     b_contract, _ = D.decode_all(outs if fine else outs[0], aj)
     err_ort = err_fuse = err_dec = 0.0
     row = 0
-    for out, raw, ref, (sz, gh, gw, stride, off_px) in zip(outs, raws, refs, levels):
+    for out, raw, ref, off, (sz, gh, gw, stride, off_px) in zip(outs, raws, refs, offsets, levels):
         k = len(sz) * A.N_ANGLES
         assert out.shape == (1, k * 6, gh, gw), out.shape
         err_ort = max(err_ort, float(np.abs(out - ref).max()))
-        err_fuse = max(err_fuse, float(np.abs(ref - (raw + A.export_offsets(sz, gh, gw, stride, off_px)[None])).max()))
+        err_fuse = max(err_fuse, float(np.abs(ref - (raw + off[None])).max()))
         ta = A.train_anchors(sz, gh, gw, stride, off_px)
         p = raw[0].reshape(k, 6, gh, gw)
         cx = (ta[..., 0] + p[:, 0] * ta[..., 2]).reshape(-1)

@@ -56,6 +56,15 @@ def fine_sizes(sizes_px) -> list:
     return [list(s) for s in sizes_px[:N_FINE_SIZES]]
 
 
+def levels(sizes_px, hw, fine: bool) -> list[tuple]:
+    """(sizes, Fh, Fw, stride, offset_px) of each output for an input of `hw`: the coarse level, then the
+    fine one where the head has it (the order of the outputs and of data.Matcher's anchor list)."""
+    out = [(sizes_px, *grid_size(*hw), STRIDE, OFFSET_PX)]
+    if fine:
+        out.append((fine_sizes(sizes_px), *fine_grid_size(*hw), FINE_STRIDE, FINE_OFFSET_PX))
+    return out
+
+
 def anchor_shapes(sizes_px) -> np.ndarray:
     """(len(sizes)*9, 3) array of (w_a, h_a, theta_a) in anchor order k = s*9 + a."""
     out = np.zeros((len(sizes_px) * N_ANGLES, 3))

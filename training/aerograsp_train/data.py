@@ -101,11 +101,8 @@ class Matcher:
 
     def __init__(self, sizes_px, hw, extra_pos_iou=0.5, max_extra=6, near_iou=0.3, min_pos=1, fine=False):
         self.fh, self.fw = A.grid_size(*hw)
-        levels = [A.train_anchors(sizes_px, self.fh, self.fw).reshape(-1, 5)]
-        if fine:  # head "p8": the smallest sizes again at stride 8, after the coarse anchors
-            fh8, fw8 = A.fine_grid_size(*hw)
-            levels.append(A.train_anchors(A.fine_sizes(sizes_px), fh8, fw8, A.FINE_STRIDE, A.FINE_OFFSET_PX).reshape(-1, 5))
-        self.anchors = np.concatenate(levels)
+        # with a fine-level head, the smallest sizes again at stride 8, after the coarse anchors
+        self.anchors = np.concatenate([A.train_anchors(*lv).reshape(-1, 5) for lv in A.levels(sizes_px, hw, fine)])
         self.polys = shapely.polygons(corners(self.anchors))
         self.radius = 0.5 * np.hypot(self.anchors[:, 2], self.anchors[:, 3])
         self.extra_pos_iou = extra_pos_iou

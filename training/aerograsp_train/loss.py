@@ -19,7 +19,7 @@
 - anchors around a mostly hidden ("difficult") bottle, the batch's `ignore`, are in no confidence term.
 N_obj counts the positives of the whole batch.
 
-Layout: the head's outputs (one (B, k*6, Fh, Fw) tensor, or a tuple of them for head "p8") are
+Layout: the head's outputs (one (B, k*6, Fh, Fw) tensor, or a tuple of them for a fine-level head) are
 flattened to (B, N, 6) in anchor order (level, k, i, j), the order of data.Matcher's anchor list; the
 batch's arrays may come as grids or flat, their flat order is the same.
 """
