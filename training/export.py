@@ -115,11 +115,11 @@ def main(argv=None) -> int:
 
     info = {}
     ck = torch.load(args.ckpt, map_location="cpu", weights_only=False) if args.ckpt else None
-    model = RotationSqueezeDet(head=ck.get("head", "linear") if ck else "linear")
+    model = RotationSqueezeDet(head=ck.get("head", "linear") if ck else "linear", ranks=ck.get("ranks") if ck else None)
     if ck is not None:
         model.load_state_dict(ck["model"])
         sizes = ck["sizes_px"]
-        info = dict(step=ck["step"], run=ck.get("run"), head=ck.get("head", "linear"))
+        info = dict(step=ck["step"], run=ck.get("run"), head=ck.get("head", "linear"), **({"ranks": ck["ranks"]} if ck.get("ranks") else {}))
     else:
         if not args.anchors:
             ap.error("a random init needs --anchors")

@@ -69,6 +69,10 @@ def main(argv=None) -> int:
                          "A fine, p8, p8td or p8td64 head given for a linear checkpoint grows it (model.grow)")
     ap.add_argument("--branch-lr-mult", type=float, default=10.0,
                     help="learning-rate multiplier of the fine head's own branch (model.param_groups)")
+    ap.add_argument("--low-rank", default=None, metavar="NAME=RANK,...",
+                    help="factorize plain 1x1 output convs, e.g. head=96,p8_out=48 (aerograsp_train/lowrank.py); for "
+                         "a checkpoint without them they start from the outputs on calibration training images")
+    ap.add_argument("--calib-images", type=int, default=200, help="training images the low-rank factors start from")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                     help="bf16 autocast (fp32 master weights) where the CPU has AVX-512 BF16; auto picks it then")
     args = ap.parse_args(argv)
@@ -80,6 +84,8 @@ def main(argv=None) -> int:
     from aerograsp_train import anchors as A
     from aerograsp_train.data import BatchMaker, ShardIndex
     from aerograsp_train.loss import squeezedet_loss
+    from aerograsp_train.data import load_image
+    from aerograsp_train.lowrank import factorize, parse_ranks
     from aerograsp_train.model import FINE_LEVEL_HEADS, RotationSqueezeDet, grow, param_groups
 
     torch.set_num_threads(args.threads)
@@ -89,7 +95,17 @@ def main(argv=None) -> int:
     ck = torch.load(last, map_location="cpu", weights_only=False) if os.path.exists(last) else None
     ck_head = ck.get("head", "linear") if ck else None
     head = args.head or ck_head or "linear"
-    model = RotationSqueezeDet(head=head).to(memory_format=torch.channels_last)
+    ck_ranks = ck.get("ranks", {}) if ck else {}
+    try:
+        ranks = parse_ranks(args.low_rank) if args.low_rank is not None else ck_ranks
+    except ValueError as e:
+        print(f"train: --low-rank: {e}", file=sys.stderr)
+        return 2
+    if ranks != ck_ranks and (ck is None or ck_ranks):
+        print(f"train: --low-rank {args.low_rank!r}: " + ("factorizing needs a trained checkpoint" if ck is None else
+              f"{last} is already factorized as {ck_ranks}"), file=sys.stderr)
+        return 2
+    model = RotationSqueezeDet(head=head, ranks=ck_ranks).to(memory_format=torch.channels_last)
     bf16 = args.precision == "bf16" or (args.precision == "auto" and bf16_supported(torch))
     opt = torch.optim.SGD(param_groups(model, args.branch_lr_mult), lr=args.lr, momentum=0.9, weight_decay=1e-4)
     step = 0
@@ -117,11 +133,27 @@ def main(argv=None) -> int:
     if not index.items:
         print(f"train: no finished shards under {args.data}", file=sys.stderr)
         return 1
+    if ranks != ck_ranks:
+        calib = index.items[:: max(1, len(index.items) // args.calib_images)][: args.calib_images]
+        dropped = factorize(model, ranks, (torch.from_numpy(load_image(it["path"]))[None] for it in calib))
+        model.to(memory_format=torch.channels_last)
+        # the untouched parameters keep their momentum; the new factors start without
+        new_opt = torch.optim.SGD(param_groups(model, args.branch_lr_mult), lr=args.lr, momentum=0.9, weight_decay=1e-4)
+        for g in new_opt.param_groups:
+            for p in g["params"]:
+                if p in opt.state:
+                    new_opt.state[p] = opt.state[p]
+        opt = new_opt
+        factor_note = (f"# step {step}: factorized {ranks} from {len(calib)} training images, output variance dropped "
+                       f"{ {k: round(v, 5) for k, v in dropped.items()} }\n")
+    else:
+        factor_note = ""
     maker = BatchMaker(index, sizes, args.batch, args.seed, args.full_every, args.min_pos, fine=head in FINE_LEVEL_HEADS)
     log = open(os.path.join(run_dir, "log.txt"), "a")
     log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {'resume' if resumed else 'start'} at step {step}, "
               f"{len(index.items)} images, {sum(int(it['difficult'].sum()) for it in index.items)} hidden boxes ignored, "
               f"{'bf16' if bf16 else 'fp32'}, args {vars(args)}\n")
+    log.write(factor_note)
     log.flush()
     import signal
 
@@ -183,7 +215,7 @@ def main(argv=None) -> int:
                                   **{k: round(v, 4) for k, v in parts.items()})) + "\n")
         log.flush()
         if step % args.ckpt_every == 0 or step == args.steps or stop["sig"] is not None:
-            save(last, dict(model=model.state_dict(), opt=opt.state_dict(), head=head, step=step, sizes_px=sizes, run=args.run,
+            save(last, dict(model=model.state_dict(), opt=opt.state_dict(), head=head, ranks=ranks, step=step, sizes_px=sizes, run=args.run,
                             images=len(index.items), ema_loss=ema))
             if step % 500 == 0:
                 shutil.copy(last, os.path.join(run_dir, f"step_{step:06d}.pt"))

@@ -207,6 +207,21 @@ def head_extra(head: str, grown: dict | None) -> str:
     return ""
 
 
+def low_rank_note(ranks: dict | None, log_path: str) -> str:
+    """The card's sentence for output convs trained factorized (aerograsp_train/lowrank.py), if any."""
+    if not ranks:
+        return ""
+    at = None
+    if os.path.exists(log_path):
+        for line in open(log_path):
+            m = re.match(r"# step (\d+): factorized", line)
+            at = int(m.group(1)) if m else at
+    parts = ", ".join(f"`{name}` to rank {r}" for name, r in ranks.items())
+    return (f"\n  The plain 1x1 output convs are factorized into two 1x1 convs each ({parts}): started "
+            + (f"at step {at} " if at is not None else "")
+            + "from the leading principal directions of their outputs on training images, then trained on.")
+
+
 def grown_segment(segs: list[dict]) -> dict | None:
     """The first segment started with a head other than linear (where it was grown), if any."""
     return next((sg for sg in segs if sg["head"] not in (None, "linear")), None)
@@ -329,7 +344,8 @@ def main(argv=None) -> int:
         return f"{v['median']} ({v['p99']})" if v else "not measured"
 
     text = TEMPLATE.format(
-        head_extra=head_extra(ck.get("head", "linear"), grown_segment(segs)),
+        head_extra=head_extra(ck.get("head", "linear"), grown_segment(segs))
+        + low_rank_note(ck.get("ranks"), os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt")),
         fine_output=(" Second output `preds_fine` float32 1x216x29x52, the contract's optional fine level (its sizes in"
                      " anchors.json `fine`)." if ck.get("head") in FINE_LEVEL_HEADS else ""), conf_note=conf_target_note(segs, ck["step"]),
         match_note=match_note(segs, ck["step"]),

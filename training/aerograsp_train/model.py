@@ -41,6 +41,7 @@ from torch import nn
 import torchvision
 
 from .anchors import N_FINE_SIZES
+from .lowrank import apply_shapes
 
 K = 81
 N_FIELDS = 6
@@ -75,7 +76,9 @@ def _replace(module: nn.Module):
 
 
 class RotationSqueezeDet(nn.Module):
-    def __init__(self, head: str = "linear"):
+    """`ranks` gives the output convs a checkpoint saved factorized (lowrank.py) their two-conv shape."""
+
+    def __init__(self, head: str = "linear", ranks: dict[str, int] | None = None):
         super().__init__()
         if head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, not {head!r}")
@@ -106,6 +109,7 @@ class RotationSqueezeDet(nn.Module):
                 b = self.p8_out.bias.view(-1, N_FIELDS)
                 b.zero_()
                 b[:, 5] = -4.0
+        apply_shapes(self, ranks or {})
 
     def forward(self, x):
         if self.head_kind == "linear":

@@ -121,3 +121,13 @@ def test_min_pos_and_the_hidden_bottle_ignore_are_read_from_the_segments(tmp_pat
     assert "N by segment: 1 for steps 0-29000; 3 for steps 29000-30000." in note
     assert "no positive and no negative anchors for steps 27500-30000;" in note
     assert write_card.match_note(segs[:1], 100) == ""
+
+
+def test_factorized_output_convs_get_a_sentence_with_the_step_they_started(tmp_path):
+    p = tmp_path / "log.txt"
+    p.write_text("# step 35500: factorized {'head': 96, 'p8_out': 48} from 200 training images, output variance dropped "
+                 "{'head': 0.0087, 'p8_out': 0.0041}\n")
+    note = write_card.low_rank_note({"head": 96, "p8_out": 48}, str(p))
+    assert "`head` to rank 96, `p8_out` to rank 48" in note and "at step 35500" in note
+    assert write_card.low_rank_note(None, str(p)) == "" and write_card.low_rank_note({}, str(p)) == ""
+    assert "at step" not in write_card.low_rank_note({"head": 96}, str(tmp_path / "missing.txt"))
