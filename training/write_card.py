@@ -50,7 +50,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 - Matching: SqueezeDet's one best unclaimed anchor per GT by exact polygon IoU (candidates pre-ranked by the
   paper's IoU*, wrapped, top 160 computed exactly), nearest-anchor fallback; plus (ours) anchors with IoU >= 0.5
   (at most 6 per GT) as positives.{match_note}
-- Schedule: SGD momentum 0.9, weight decay 1e-4, linear warm-up over the first 300 steps, per-tensor gradient
+{recovered_line}- Schedule: SGD momentum 0.9, weight decay 1e-4, linear warm-up over the first 300 steps, per-tensor gradient
   clip by segment: {clip_segments} (SqueezeDet's 1.0; 0 = off), batch 20; base lr by segment (from the run's log: each start/resume and its arguments):
   {lr_segments} (train.py also halves it every 10k steps). 3 of 4 steps use 160x288 crops aligned to the stride (boxes whole
   inside), every 4th a full 240x424 frame; horizontal flips.
@@ -222,6 +222,22 @@ def low_rank_note(ranks: dict | None, log_path: str) -> str:
             + "from the leading principal directions of their outputs on training images, then trained on.")
 
 
+def recovered_line(log_path: str) -> str:
+    """The card's bullet for a run rebuilt from an exported model (recover.py): whose steps came before, and
+    where their schedule is written down. Empty for a run with its whole history in its log."""
+    if not os.path.exists(log_path):
+        return ""
+    for line in open(log_path):
+        m = re.match(r"# \S+ \S+ recovered at step (\d+) from (\S+)(?: of commit (\w+))? \(run (\S+)\)", line)
+        if m:
+            step, src, commit, run = m.groups()
+            where = f"`git show {commit}:models/MODEL_CARD.md`" if commit else "that model's card"
+            return (f"- Steps 0-{step} are run {run}'s. Its checkpoints were lost, so this run restarted from {src} "
+                    f"(`training/recover.py`: BatchNorm unfolded with statistics from training images, momentum from zero); "
+                    f"the schedule of those steps is in {where}. The segments below start at step {step}.\n")
+    return ""
+
+
 def grown_segment(segs: list[dict]) -> dict | None:
     """The first segment started with a head other than linear (where it was grown), if any."""
     return next((sg for sg in segs if sg["head"] not in (None, "linear")), None)
@@ -349,6 +365,7 @@ def main(argv=None) -> int:
         fine_output=(" Second output `preds_fine` float32 1x216x29x52, the contract's optional fine level (its sizes in"
                      " anchors.json `fine`)." if ck.get("head") in FINE_LEVEL_HEADS else ""), conf_note=conf_target_note(segs, ck["step"]),
         match_note=match_note(segs, ck["step"]),
+        recovered_line=recovered_line(os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt")),
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
         min_score=ev["min_score"],
         voting=(", then box voting (each kept box := the score-weighted mean of the candidates overlapping it by more "

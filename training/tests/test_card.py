@@ -131,3 +131,22 @@ def test_factorized_output_convs_get_a_sentence_with_the_step_they_started(tmp_p
     assert "`head` to rank 96, `p8_out` to rank 48" in note and "at step 35500" in note
     assert write_card.low_rank_note(None, str(p)) == "" and write_card.low_rank_note({}, str(p)) == ""
     assert "at step" not in write_card.low_rank_note({"head": 96}, str(tmp_path / "missing.txt"))
+
+
+def test_a_recovered_run_says_whose_steps_came_before_and_where_their_schedule_is(tmp_path):
+    p = tmp_path / "log.txt"
+    p.write_text("# 2026-12-14 11:30:00 recovered at step 33000 from models/rotation_squeezedet.onnx of commit c96432a "
+                 "(run r18): BN unfolded, statistics from 200 training images, momentum zero; steps 0-33000 are r18's\n"
+                 f"# 2026-12-14 11:31:00 resume at step 33000, 22000 images, bf16, args {ARGS % (0.002, 2)}\n")
+    line = write_card.recovered_line(str(p))
+    assert line.startswith("- Steps 0-33000 are run r18's.") and line.endswith("\n")
+    assert "`git show c96432a:models/MODEL_CARD.md`" in line and "start at step 33000" in line
+    # the recovery line is no segment of its own: the first one is the resume after it
+    assert [sg["step"] for sg in write_card.run_segments(str(p), 34000)] == [33000]
+    no_commit = tmp_path / "other.txt"
+    no_commit.write_text("# 2026-12-14 11:30:00 recovered at step 500 from x.onnx (run r1): momentum zero\n")
+    assert "that model's card" in write_card.recovered_line(str(no_commit))
+    assert write_card.recovered_line(str(tmp_path / "missing.txt")) == ""
+    plain = tmp_path / "plain.txt"
+    plain.write_text(f"# 2026-12-13 13:57:48 start at step 0, 2000 images, args {ARGS % (0.01, 1)}\n")
+    assert write_card.recovered_line(str(plain)) == ""
