@@ -47,6 +47,21 @@ def head_of(names: set[str], shapes: dict) -> tuple[str, dict]:
     return head, ranks
 
 
+def source_of(name: str, convbns: set[str]) -> str | None:
+    """The ONNX initializer a model parameter starts from: a ConvBN's conv weight is the folded weight and its
+    BN bias the folded bias (gamma, running mean and variance start as the identity: None); any other
+    parameter has its own."""
+    owner, _, leaf = name.rpartition(".")
+    base, _, part = owner.rpartition(".")
+    if base not in convbns or part not in ("conv", "bn"):
+        return f"net.{name}"
+    if (part, leaf) == ("conv", "weight"):
+        return f"net.{base}.weight"
+    if (part, leaf) == ("bn", "bias"):
+        return f"net.{base}.bias"
+    return None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--onnx", default=os.path.join(ROOT, "models", "rotation_squeezedet.onnx"))
@@ -87,28 +102,29 @@ def main(argv=None) -> int:
 
     # 1. the folded network in the model's own modules: BN as identity (mean 0, var 1 - eps, gamma 1, beta b')
     state = model.state_dict()
-    loaded = set()
+    sources = {name: source_of(name, set(convbns)) for name in state}
+    for name, src in sources.items():
+        if src is None:
+            continue
+        if src not in weights:
+            print(f"recover: {args.onnx} has no {src} for the {head} model's {name}", file=sys.stderr)
+            return 1
+        if weights[src].shape != tuple(state[name].shape):
+            print(f"recover: {args.onnx}: {src} is {list(weights[src].shape)}, the {head} model's {name} wants "
+                  f"{list(state[name].shape)}", file=sys.stderr)
+            return 1
     with torch.no_grad():
         for name, p in state.items():
-            mod, _, leaf = name.rpartition(".")
-            owner = mod.rpartition(".")[0] if mod.endswith((".conv", ".bn")) and mod.rpartition(".")[0] in convbns else None
-            if owner is None:
-                src = f"net.{name}"
-                if src not in weights:
-                    print(f"recover: {args.onnx} has no {src} for {name}", file=sys.stderr)
-                    return 1
+            src = sources[name]
+            if name.endswith(".bn.weight"):
+                p.fill_(1.0)
+            elif name.endswith(".bn.running_mean"):
+                p.zero_()
+            elif name.endswith(".bn.running_var"):
+                p.fill_(1.0 - convbns[name.rsplit(".", 2)[0]].bn.eps)
+            elif src is not None:
                 p.copy_(torch.from_numpy(weights[src]))
-                loaded.add(src)
-            elif mod.endswith(".conv"):
-                p.copy_(torch.from_numpy(weights[f"net.{owner}.weight"]))
-                loaded.add(f"net.{owner}.weight")
-            else:
-                bn = convbns[owner].bn
-                value = dict(weight=1.0, bias=torch.from_numpy(weights[f"net.{owner}.bias"]),
-                             running_mean=0.0, running_var=1.0 - bn.eps).get(leaf)
-                if value is not None:
-                    p.copy_(value if torch.is_tensor(value) else torch.full_like(p, value))
-                    loaded.add(f"net.{owner}.bias")
+    loaded = {src for src in sources.values() if src is not None}
     left = sorted(k for k in weights if k.startswith("net.") and k not in loaded)
     if left:
         print(f"recover: {args.onnx} has weights the {head} model does not: {left}", file=sys.stderr)
@@ -147,7 +163,7 @@ def main(argv=None) -> int:
             var = (s2 / cnt - mu * mu).clamp(min=0)
             w = m.conv.weight.double()
             norm = w.flatten(1).norm(dim=1).clamp(min=1e-12)
-            c = norm / (2.0 ** 0.5)  # kaiming_uniform_(relu): E|w_row|^2 = fan_in * 2 / fan_in
+            c = norm / (2.0 ** 0.5)  # model.ConvBN's Kaiming init (variance 2 / fan_in) has E|w_row|^2 = 2
             bn = m.bn
             b_fold = bn.bias.double().clone()
             m.conv.weight.copy_((w / c.view(-1, *[1] * (w.dim() - 1))).float())

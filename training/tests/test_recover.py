@@ -97,3 +97,36 @@ def test_head_of_reads_the_design_and_ranks_from_initializer_names():
     assert recover.head_of(set(shapes) | {"net.p8_dw.weight"}, shapes) == ("p8td64", {"head": 96})
     assert recover.head_of({"net.p8_dw.weight"}, {}) == ("p8", {})
     assert recover.head_of({"net.head.weight"}, {}) == ("linear", {})
+
+
+def test_source_of_maps_convbn_parameters_to_the_folded_initializers():
+    cbs = {"features.0", "p8_lat"}
+    assert recover.source_of("features.0.conv.weight", cbs) == "net.features.0.weight"
+    assert recover.source_of("features.0.bn.bias", cbs) == "net.features.0.bias"
+    assert recover.source_of("features.0.bn.weight", cbs) is None
+    assert recover.source_of("features.0.bn.running_var", cbs) is None
+    assert recover.source_of("head.weight", cbs) == "net.head.weight"
+    assert recover.source_of("head.0.bias", cbs) == "net.head.0.bias"
+
+
+def test_a_graph_whose_shapes_do_not_fit_is_refused_by_name(tmp_path, monkeypatch, capsys):
+    import onnx
+    from onnx import numpy_helper
+
+    model = _trained_looking("linear")
+    ck = tmp_path / "src.pt"
+    torch.save(dict(model=model.state_dict(), head="linear", step=5, sizes_px=SIZES, run="r0"), ck)
+    out = tmp_path / "models"
+    assert export.main(["--ckpt", str(ck), "--out-dir", str(out)]) == 0
+    path = out / "rotation_squeezedet.onnx"
+    m = onnx.load(path)
+    for i, init in enumerate(m.graph.initializer):
+        if init.name == "net.head_dw.bias":
+            m.graph.initializer[i].CopyFrom(numpy_helper.from_array(np.zeros(7, np.float32), init.name))
+    onnx.save(m, path)
+    monkeypatch.setattr(recover, "HERE", str(tmp_path))
+    args = ["--onnx", str(path), "--anchors", str(out / "anchors.json"), "--run", "r9", "--source-run", "r0",
+            "--step", "5", "--data", str(_shard(tmp_path / "train"))]
+    assert recover.main(args) == 1
+    assert "net.head_dw.bias is [7]" in capsys.readouterr().err
+    assert not (tmp_path / "runs" / "r9" / "last.pt").exists()
