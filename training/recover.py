@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     from onnx import numpy_helper
 
     from aerograsp_train import anchors as A
-    from aerograsp_train.data import ShardIndex, load_image
+    from aerograsp_train.data import ShardIndex, load_image, spread
     from aerograsp_train.model import ConvBN, FINE_LEVEL_HEADS, ExportWrapper, RotationSqueezeDet, fuse
 
     torch.set_num_threads(max(1, int(os.environ.get("OMP_NUM_THREADS", "1"))))
@@ -136,7 +136,7 @@ def main(argv=None) -> int:
     if not index.items:
         print(f"recover: no finished shards under {args.data} to calibrate on", file=sys.stderr)
         return 1
-    calib = index.items[:: max(1, len(index.items) // args.calib_images)][: args.calib_images]
+    calib = spread(index.items, args.calib_images)
     sums = {n: [0, 0.0, 0.0] for n in convbns}
 
     def hook(name):
@@ -182,7 +182,7 @@ def main(argv=None) -> int:
     with torch.no_grad():
         ours = wrapper(x)
         ours = ours if isinstance(ours, tuple) else (ours,)
-        batch = torch.stack([torch.from_numpy(load_image(it["path"])) for it in index.items[1:: max(1, len(index.items) // 20)][:20]])
+        batch = torch.stack([torch.from_numpy(load_image(it["path"])) for it in spread(index.items, 20, start=1)])
         ref_eval = model(batch)
         calibrated = {k: v.clone() for k, v in model.state_dict().items()}
         model.train()

@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     from aerograsp_train import anchors as A
     from aerograsp_train.data import BatchMaker, ShardIndex
     from aerograsp_train.loss import squeezedet_loss
-    from aerograsp_train.data import load_image
+    from aerograsp_train.data import load_image, spread
     from aerograsp_train.lowrank import factorize, parse_ranks
     from aerograsp_train.model import FINE_LEVEL_HEADS, RotationSqueezeDet, grow, param_groups
 
@@ -134,7 +134,7 @@ def main(argv=None) -> int:
         print(f"train: no finished shards under {args.data}", file=sys.stderr)
         return 1
     if ranks != ck_ranks:
-        calib = index.items[:: max(1, len(index.items) // args.calib_images)][: args.calib_images]
+        calib = spread(index.items, args.calib_images)
         dropped = factorize(model, ranks, (torch.from_numpy(load_image(it["path"]))[None] for it in calib))
         model.to(memory_format=torch.channels_last)
         # the untouched parameters keep their momentum; the new factors start without

@@ -71,6 +71,11 @@ class ShardIndex:
         return new
 
 
+def spread(items: list, n: int, start: int = 0) -> list:
+    """At most n of `items`, evenly spaced from `start` (calibration images drawn across every shard)."""
+    return items[start:: max(1, len(items) // max(1, n))][:n]
+
+
 def load_image(path: str) -> np.ndarray:
     """JPEG -> float32 CHW normalised as the contract's input."""
     img = np.asarray(Image.open(path).convert("RGB"), dtype=np.float32) / 255.0

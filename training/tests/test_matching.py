@@ -151,3 +151,13 @@ def test_fine_export_offsets_and_decode_follow_the_coarse_rows():
     for bad, msg in [((preds[None], preds8[None]), "no \"fine\" level"), (preds[None], "preds_fine is missing")]:
         with __import__("pytest").raises(ValueError, match=msg):
             D.decode_all(bad, A.anchors_json(SIZES, fh, fw, fine=isinstance(bad, np.ndarray)))
+
+
+def test_spread_draws_evenly_across_the_items_and_never_more_than_asked():
+    from aerograsp_train.data import spread
+
+    items = list(range(100))
+    assert spread(items, 4) == [0, 25, 50, 75]
+    assert spread(items, 20, start=1)[:3] == [1, 6, 11] and len(spread(items, 20, start=1)) == 20
+    assert spread(items[:3], 10) == [0, 1, 2]
+    assert spread([], 5) == []
