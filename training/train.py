@@ -82,9 +82,8 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     from aerograsp_train import anchors as A
-    from aerograsp_train.data import BatchMaker, ShardIndex
+    from aerograsp_train.data import BatchMaker, ShardIndex, load_image, spread
     from aerograsp_train.loss import squeezedet_loss
-    from aerograsp_train.data import load_image, spread
     from aerograsp_train.lowrank import factorize, parse_ranks
     from aerograsp_train.model import FINE_LEVEL_HEADS, RotationSqueezeDet, grow, param_groups
 

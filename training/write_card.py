@@ -303,7 +303,8 @@ def main(argv=None) -> int:
     sitl = [f for f in shards if "shard_sitl_" in f]
     n_sitl = sum(len(json.load(open(f))["images"]) for f in sitl)
     n_sitl_pos = sum(1 for f in sitl for it in json.load(open(f))["images"] if it["boxes"])
-    since = [ln.split()[2].rstrip(":") for ln in open(os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt"))
+    log_path = os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt")
+    since = [ln.split()[2].rstrip(":") for ln in open(log_path)
              if ln.startswith("# step ") and "index now" in ln and int(ln.split()[5]) > n_train][:1]
     sitl_line = (f"- Plus {n_sitl} images of the SITL world itself (`training/gen_sitl_data.py`, {len(sitl)} shards, "
                  f"seeds 700000+): random poses around sitl's bottle on its cube, {n_sitl_pos} with the bottle fully "
@@ -317,7 +318,7 @@ def main(argv=None) -> int:
     n_all_boxes = sum(len(it["boxes"]) for it in test_items)
     hidden, incl_hidden_row = hidden_line(ev, n_all_boxes)
 
-    segs = run_segments(os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt"), ck["step"])
+    segs = run_segments(log_path, ck["step"])
     lr_segments = "; ".join(f"{lr:g} for steps {a}-{b}" for lr, a, b in _spans(segs, ck["step"], "lr")) or "0.01"
     hard = [f"{w:g} for steps {a}-{b}" for w, a, b in _spans(segs, ck["step"], "hard_neg")]
     prec = [f"{p} for steps {a}-{b}" for p, a, b in _spans(segs, ck["step"], "precision")]
@@ -361,11 +362,11 @@ def main(argv=None) -> int:
 
     text = TEMPLATE.format(
         head_extra=head_extra(ck.get("head", "linear"), grown_segment(segs))
-        + low_rank_note(ck.get("ranks"), os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt")),
+        + low_rank_note(ck.get("ranks"), log_path),
         fine_output=(" Second output `preds_fine` float32 1x216x29x52, the contract's optional fine level (its sizes in"
                      " anchors.json `fine`)." if ck.get("head") in FINE_LEVEL_HEADS else ""), conf_note=conf_target_note(segs, ck["step"]),
         match_note=match_note(segs, ck["step"]),
-        recovered_line=recovered_line(os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt")),
+        recovered_line=recovered_line(log_path),
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
         min_score=ev["min_score"],
         voting=(", then box voting (each kept box := the score-weighted mean of the candidates overlapping it by more "

@@ -87,7 +87,7 @@ def test_the_recovered_model_is_the_exported_one_in_eval_mode(tmp_path, head, mo
             norms = mod.conv.weight.flatten(1).norm(dim=1)
             assert torch.allclose(norms, torch.full_like(norms, 2 ** 0.5), rtol=1e-4)
     assert "recovered at step 1234 from" in (runs / "r9" / "log.txt").read_text()
-    assert (runs / "r9" / "step_001234.pt").exists()  
+    assert (runs / "r9" / "step_001234.pt").exists()  # where branch.py starts a branch
     # a second recovery into the same run is refused: nothing is overwritten
     assert recover.main(args) == 1
 
