@@ -304,7 +304,7 @@ def main(argv=None) -> int:
                     default=Path(os.environ.get("AEROGRASP_BIN", DEFAULT_BIN)),
                     help="the aerograsp binary (default $AEROGRASP_BIN or target/release/aerograsp)")
     ap.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="the ONNX model")
-    ap.add_argument("--threshold", type=float, default=0.5, help="detector score threshold")
+    ap.add_argument("--threshold", type=float, default=0.4, help="detector score threshold (the daemon's default)")
     ap.add_argument("--iou-min", type=float, default=0.5, help="IoU for a detection to count")
     ap.add_argument("--annotate", action="store_true",
                     help="also write the detector's boxes drawn on each frame to OUT/annotated/")

@@ -221,7 +221,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--nms-iou", type=float, default=None, help="NMS IoU threshold (default: decode.NMS_IOU)")
     ap.add_argument("--no-vote", action="store_true", help="NMS output as is, without box voting")
-    ap.add_argument("--operating-score", type=float, default=0.5,
+    ap.add_argument("--operating-score", type=float, default=0.4,
                     help="the daemon's score_threshold: misses and false positives are counted there")
     ap.add_argument("--bench", action="store_true", help="also time onnxruntime at 1 and 2 threads")
     ap.add_argument("--out", help="write the JSON result here too")
@@ -302,6 +302,7 @@ def main(argv=None) -> int:
         theta_err_deg_p95=round(float(np.percentile(th_err, 95)), 2) if th_err else None,
         theta_err_n=len(th_err), angle_defined_gts=n_valid_gt, min_score=args.min_score,
         iou="exact polygon", nms=dict(top_n=D.TOP_N, iou=nms_iou, vote=not args.no_vote),
+        score_calibration=(anchors.get("score_calibration") or {}).get("fitted_on"), operating_score=args.operating_score,
         breakdown=dict(breakdown(gt_records, fp_scores, args.operating_score), fp_kinds=fp_kind_counts),
         theta_by_aspect=theta_by_aspect(th_err, th_aspect),
         theta_by_size_px=theta_by_size(th_err, th_size),

@@ -1,5 +1,6 @@
 #!/bin/sh
-# Export the latest checkpoint of run $1 (default r1; env CKPT for another) to models/, evaluate it on N test images ($2,
+# Export the latest checkpoint of run $1 (default r1; env CKPT for another) to models/, fit its score calibration on
+# the validation split, evaluate it on N test images ($2,
 # default 300) and write models/MODEL_CARD.md (env STATUS, NOTES: the card's status line and notes). Training may keep running meanwhile.
 set -e
 cd "$(dirname "$0")/.."
@@ -12,6 +13,8 @@ mkdir -p training/runs/$RUN/eval
 cp "${CKPT:-training/runs/$RUN/last.pt}" training/runs/$RUN/eval/exported.pt
 nice -n 10 $PY training/export.py --ckpt training/runs/$RUN/eval/exported.pt 2>/dev/null | tail -1 > training/runs/$RUN/eval/export.json
 cat training/runs/$RUN/eval/export.json
+# the score calibration of the new file, fitted on the validation split (export wrote anchors.json afresh)
+nice -n 10 $PY training/calibrate.py > training/runs/$RUN/eval/calibration.json
 nice -n 10 $PY training/evaluate.py --max-images "$N" --bench --out training/runs/$RUN/eval/eval.json
 # the deployed path's latency (tract, with onnxruntime in the same run) and the SITL-frame check, when the
 # release binary exists; pause training first for figures worth quoting
@@ -24,4 +27,4 @@ if [ -x "$BIN" ]; then
     && EXTRA="$EXTRA --sitl-eval training/runs/$RUN/eval/sitl_eval.json"
 fi
 nice -n 10 $PY training/write_card.py --ckpt training/runs/$RUN/eval/exported.pt --eval training/runs/$RUN/eval/eval.json \
-  --export-json training/runs/$RUN/eval/export.json $EXTRA ${STATUS:+--status "$STATUS"} ${NOTES:+--notes "$NOTES"}
+  --export-json training/runs/$RUN/eval/export.json --calibration training/runs/$RUN/eval/calibration.json $EXTRA ${STATUS:+--status "$STATUS"} ${NOTES:+--notes "$NOTES"}

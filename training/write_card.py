@@ -23,7 +23,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
   float32 1x486x14x26, channel `k*6 + f`, f = (v_x, v_y, v_w, v_h, v_theta, conf_logit) — exactly
   docs/CONTRACTS.md "Detector model".{fine_output} `models/anchors.json`: the 9 k-means sizes x 9 angles, grid, mean/std.
 - Reference decode + NMS: `training/aerograsp_train/decode.py` (numpy). Post-processing used for the
-  figures below: top 64 scores, score >= {min_score}, greedy NMS at exact polygon IoU 0.4{voting}.
+  figures below: top 64 scores, score >= {min_score}, greedy NMS at exact polygon IoU 0.4{voting}{calibration}.
 
 ## Model
 - Backbone: torchvision `squeezenet1_1(weights=None).features`, from scratch (no ImageNet weights), BatchNorm
@@ -222,6 +222,20 @@ def low_rank_note(ranks: dict | None, log_path: str) -> str:
             + "from the leading principal directions of their outputs on training images, then trained on.")
 
 
+def calibration_note(path: str | None) -> str:
+    """The post-processing sentence's tail for a model whose anchors.json has a score calibration."""
+    if not path:
+        return ""
+    with open(path) as f:
+        c = json.load(f)
+    b, ho = c["block"], c["held_out"]
+    checks = ", ".join(f"{h['raw']} -> {h['calibrated']}" for h in ho)
+    return (f", then the score calibration in anchors.json (training/aerograsp_train/calibrate.py): each kept box's "
+            f"score := a logistic fit of {', '.join(b['features'])}, on {b['fitted_on']}; candidates from raw score "
+            f"{b['candidate_min_score']}, and the score thresholds here and in the daemon apply to the calibrated score. "
+            f"Held out (fitted on half the validation images, scored on the other half, both ways): AP@0.5 {checks}")
+
+
 def recovered_line(log_path: str) -> str:
     """The card's bullet for a run rebuilt from an exported model (recover.py): whose steps came before, and
     where their schedule is written down. Empty for a run with its whole history in its log."""
@@ -291,6 +305,7 @@ def main(argv=None) -> int:
     ap.add_argument("--notes", default="", help="a paragraph on what the results mean, put under the table")
     ap.add_argument("--tract-bench", help="`aerograsp bench detect --json` output, saved to a file")
     ap.add_argument("--sitl-eval", help="sitl/eval_camera_detection.py --json output, saved to a file")
+    ap.add_argument("--calibration", help="training/calibrate.py's printed json, saved to a file")
     ap.add_argument("--out", default=os.path.join(ROOT, "models", "MODEL_CARD.md"))
     args = ap.parse_args(argv)
     import torch
@@ -366,7 +381,7 @@ def main(argv=None) -> int:
         fine_output=(" Second output `preds_fine` float32 1x216x29x52, the contract's optional fine level (its sizes in"
                      " anchors.json `fine`)." if ck.get("head") in FINE_LEVEL_HEADS else ""), conf_note=conf_target_note(segs, ck["step"]),
         match_note=match_note(segs, ck["step"]),
-        recovered_line=recovered_line(log_path),
+        recovered_line=recovered_line(log_path), calibration=calibration_note(args.calibration),
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
         min_score=ev["min_score"],
         voting=(", then box voting (each kept box := the score-weighted mean of the candidates overlapping it by more "

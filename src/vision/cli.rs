@@ -35,8 +35,9 @@ pub struct DetectArgs {
     /// anchors.json (default: beside the model).
     #[arg(long, value_name = "PATH")]
     pub anchors: Option<PathBuf>,
-    /// Minimum score (sigmoid of the confidence logit).
-    #[arg(long, default_value_t = 0.5)]
+    /// Minimum score: the calibrated score where anchors.json has a `score_calibration`, else the
+    /// sigmoid of the confidence logit (DecodeConfig::score_threshold).
+    #[arg(long, default_value_t = 0.4)]
     pub threshold: f64,
     /// Overlap measure for NMS: the paper's IoU* (approx) or the polygon IoU (exact).
     #[arg(long, value_enum, default_value_t = IouKind::Exact)]

@@ -25,11 +25,12 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+use super::calibrate::{CalibrationFile, ScoreCalibration, Support};
 use super::error::VisionError;
 use super::iou::IouKind;
 use super::nms::nms_into;
 use super::obb::{wrap_pi, Obb};
-use super::vote::vote_in_place;
+use super::vote::vote_and_support;
 
 pub const SIZES: usize = 9;
 pub const ANGLES: usize = 9;
@@ -48,7 +49,9 @@ pub struct Detection {
 /// Post-processing knobs (CLI flags / detector config).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DecodeConfig {
-    /// Minimum sigmoid(conf_logit) to keep a box, applied after the top-N cut.
+    /// Minimum score to keep a box: sigmoid(conf_logit) after the top-N cut, or, for a model with a
+    /// score calibration, the calibrated score after NMS (candidates then come from the
+    /// calibration's own `candidate_min_score`).
     pub score_threshold: f64,
     /// How many best-scoring anchors are decoded at all (SqueezeDet's TOP_N_DETECTION = 64).
     pub top_n: usize,
@@ -63,7 +66,9 @@ pub struct DecodeConfig {
 impl Default for DecodeConfig {
     fn default() -> Self {
         Self {
-            score_threshold: 0.5,
+            // The committed model's calibrated scores: best F1 on the validation split at 0.42
+            // (training/README.md, "Session 10"); SqueezeDet's raw-score default was 0.5.
+            score_threshold: 0.4,
             top_n: 64,
             nms_iou: 0.4,
             iou: IouKind::Exact,
@@ -83,6 +88,8 @@ struct AnchorsFile {
     std: [f32; 3],
     #[serde(default)]
     fine: Option<FineFile>,
+    #[serde(default)]
+    score_calibration: Option<CalibrationFile>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -143,6 +150,8 @@ pub struct Anchors {
     pub std: [f32; 3],
     /// The second, finer level, where the model has one.
     pub fine: Option<FineLevel>,
+    /// The score calibration fitted for this model (`calibrate.rs`), where it has one.
+    pub calibration: Option<ScoreCalibration>,
     /// Where it was read from, for error messages.
     pub path: PathBuf,
 }
@@ -224,6 +233,10 @@ impl Anchors {
         if let Some(n) = f.mean.iter().position(|m| !m.is_finite()) {
             return Err(err(format!("mean[{n}] is not finite")));
         }
+        let calibration = (f.score_calibration.as_ref())
+            .map(ScoreCalibration::from_file)
+            .transpose()
+            .map_err(err)?;
         Ok(Self {
             sizes_px,
             angles_rad,
@@ -232,6 +245,7 @@ impl Anchors {
             mean: f.mean,
             std: f.std,
             fine,
+            calibration,
             path: path.to_path_buf(),
         })
     }
@@ -284,6 +298,7 @@ pub struct Decoder {
     candidates: Vec<(f32, usize)>,
     boxes: Vec<Detection>,
     kept: Vec<Detection>,
+    supports: Vec<Support>,
 }
 
 fn by_score_then_id(a: &(f32, usize), b: &(f32, usize)) -> Ordering {
@@ -300,6 +315,7 @@ impl Decoder {
             candidates: Vec::with_capacity(n),
             boxes: Vec::new(),
             kept: Vec::new(),
+            supports: Vec::new(),
         }
     }
 
@@ -365,8 +381,10 @@ impl Decoder {
         }
     }
 
-    /// Top-N by score, threshold, decode, NMS, then box voting when `cfg.vote`. `preds` is the flat
-    /// NCHW tensor; `preds_fine` the fine level's, exactly when anchors.json has one.
+    /// Top-N by score, threshold, decode, NMS, then box voting when `cfg.vote`, then the score
+    /// calibration where the model has one (re-sorted best first, `cfg.score_threshold` applied to
+    /// the calibrated score). `preds` is the flat NCHW tensor; `preds_fine` the fine level's,
+    /// exactly when anchors.json has one.
     pub fn decode(
         &mut self,
         preds: &[f32],
@@ -415,7 +433,11 @@ impl Decoder {
                 )))
             }
         };
-        let min_logit = min_logit_for(cfg.score_threshold);
+        let floor = match &self.anchors.calibration {
+            Some(cal) => cal.candidate_min_score,
+            None => cfg.score_threshold,
+        };
+        let min_logit = min_logit_for(floor);
         self.candidates.clear();
         self.push_candidates(preds, ANCHORS_PER_CELL, hw, 0, min_logit);
         if let Some((data, per_cell, hw8)) = fine {
@@ -437,7 +459,7 @@ impl Decoder {
         for n in 0..self.candidates.len() {
             let (logit, id) = self.candidates[n];
             let score = sigmoid(logit as f64);
-            if score < cfg.score_threshold {
+            if score < floor {
                 break;
             }
             match self.decode_anchor(preds, preds_fine, id) {
@@ -450,8 +472,30 @@ impl Decoder {
             }
         }
         nms_into(&self.boxes, cfg.nms_iou, cfg.iou, &mut self.kept);
-        if cfg.vote {
-            vote_in_place(&mut self.kept, &self.boxes, cfg.nms_iou, cfg.iou);
+        let calibrated = self.anchors.calibration.is_some();
+        if cfg.vote || calibrated {
+            let pool = &self.boxes;
+            vote_and_support(
+                &mut self.kept,
+                pool,
+                cfg.nms_iou,
+                cfg.iou,
+                cfg.vote,
+                &mut self.supports,
+            );
+        }
+        if let Some(cal) = &self.anchors.calibration {
+            for (det, &support) in self.kept.iter_mut().zip(&self.supports) {
+                det.score = cal.score(&det.obb, det.score, support);
+            }
+            // Ties (equal calibrated scores) go to the lower anchor id, as NMS order would.
+            self.kept.sort_unstable_by(|a, b| {
+                (b.score.partial_cmp(&a.score))
+                    .unwrap_or(Ordering::Equal)
+                    .then(a.anchor.cmp(&b.anchor))
+            });
+            let threshold = cfg.score_threshold;
+            self.kept.retain(|d| d.score >= threshold);
         }
         Ok(&self.kept)
     }
@@ -525,6 +569,67 @@ mod tests {
         assert!((b.theta_rad - (PI / 3.0 + 0.1)).abs() < 1e-6);
         assert!((dets[0].score - sigmoid(3.0)).abs() < 1e-9);
         assert_eq!(dets[0].anchor, k * 14 * 26 + i * 26 + j);
+    }
+
+    fn calibrated_anchors(cal: serde_json::Value) -> Result<Anchors, VisionError> {
+        let sizes: Vec<[f64; 2]> = (0..9)
+            .map(|s| [20.0 + 10.0 * s as f64, 8.0 + 2.0 * s as f64])
+            .collect();
+        let angles: Vec<f64> = (0..9).map(|a| a as f64 * PI / 9.0).collect();
+        let text = serde_json::json!({
+            "sizes_px": sizes, "angles_rad": angles, "input": [240, 424], "grid": [14, 26],
+            "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225], "score_calibration": cal
+        })
+        .to_string();
+        Anchors::parse(&text, Path::new("cal-anchors.json"))
+    }
+
+    #[test]
+    fn calibration_rescores_reorders_and_thresholds_the_calibrated_score() {
+        // Score = sigmoid(2·ln(voters) − 1): a box backed by 3 candidates beats a stronger lone one.
+        let cal = serde_json::json!({"candidate_min_score": 0.05, "features": ["log_voters"],
+                                     "weights": [2.0], "bias": -1.0});
+        let mut d = Decoder::new(calibrated_anchors(cal).unwrap());
+        let mut p = quiet_preds();
+        p[index(0, 5, 3, 2)] = 3.0; // lone, raw 0.95
+                                    // A cluster in cell (10, 20): sizes 0, 1, 2 at angle 0, regressed to the same 20×8 box, raw 0.10–0.12.
+        for (s, logit) in [(0usize, -2.0f32), (1, -2.1), (2, -2.2)] {
+            let k = s * 9;
+            p[index(k, 2, 10, 20)] = (20.0 / (20.0 + 10.0 * s as f32)).ln();
+            p[index(k, 3, 10, 20)] = (8.0 / (8.0 + 2.0 * s as f32)).ln();
+            p[index(k, 5, 10, 20)] = logit;
+        }
+        let cfg = DecodeConfig::default(); // threshold 0.4: the raw cluster would not pass it
+        let dets = d.decode(&p, None, &cfg).unwrap().to_vec();
+        let want_lone = sigmoid(-1.0);
+        assert_eq!(dets.len(), 1, "{dets:?}");
+        let sup3 = sigmoid(2.0 * 3f64.ln() - 1.0);
+        assert!((dets[0].score - sup3).abs() < 1e-9, "{dets:?}");
+        assert_eq!(dets[0].anchor, 10 * 26 + 20);
+        let all = DecodeConfig {
+            score_threshold: 0.0,
+            ..cfg
+        };
+        let dets = d.decode(&p, None, &all).unwrap().to_vec();
+        assert_eq!(dets.len(), 2, "{dets:?}");
+        assert!((dets[1].score - want_lone).abs() < 1e-9);
+        assert_eq!(dets[1].anchor, 3 * 26 + 2);
+        // Without voting the kept box stays, its support is the same.
+        let no_vote = DecodeConfig { vote: false, ..all };
+        let plain = d.decode(&p, None, &no_vote).unwrap().to_vec();
+        assert_eq!(plain[0].score, dets[0].score);
+    }
+
+    #[test]
+    fn a_bad_calibration_block_is_refused_naming_the_field() {
+        let cal = serde_json::json!({"candidate_min_score": 0.05, "features": ["log_voters", "logit"],
+                                     "weights": [2.0, f64::MAX], "bias": -1.0, "note": "x"});
+        let e = calibrated_anchors(cal).unwrap_err().to_string();
+        assert!(e.contains("cal-anchors.json") && e.contains("note"), "{e}");
+        let cal = serde_json::json!({"candidate_min_score": 0.05, "features": ["log_voters", "area"],
+                                     "weights": [2.0, 1.0], "bias": -1.0});
+        let e = calibrated_anchors(cal).unwrap_err().to_string();
+        assert!(e.contains("score_calibration.features[1]"), "{e}");
     }
 
     #[test]
@@ -747,6 +852,7 @@ mod tests {
             n += 2 * usize::from(*logit >= 0.0);
         }
         let cfg = DecodeConfig {
+            score_threshold: 0.5, // logit 0 sits exactly on it
             vote: false,
             nms_iou: 1.0, // nothing overlaps more than itself: every thresholded box stays
             ..DecodeConfig::default()

@@ -1,12 +1,13 @@
 //! Vision: frame sources, the oriented-box detector (tract), decoding, IoU and NMS, and target
 //! localization from depth (DESIGN.md: "frame stream ──► detect ──► localize").
 //!
-//! Pure parts (`obb`, `iou`, `nms`, `vote`, `decode`, `localize`, the frame parser in `frame`) are plain
+//! Pure parts (`obb`, `iou`, `nms`, `vote`, `calibrate`, `decode`, `localize`, the frame parser in `frame`) are plain
 //! functions tested without sockets or models; `detector` owns tract and runs on its own thread
 //! (`DetectorWorker`), never on the async reactor; `pipeline` is the async task that feeds it
 //! frames and publishes the newest located detections on a watch channel.
 
 pub mod bench;
+pub mod calibrate;
 pub mod cli;
 pub mod decode;
 pub mod detector;

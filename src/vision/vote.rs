@@ -13,6 +13,7 @@
 //! the anchor id stay those of the kept box. The Python decodes (training/aerograsp_train/decode.py,
 //! tests/py/ref_decode.py) do the same and are checked against this one.
 
+use super::calibrate::Support;
 use super::decode::Detection;
 use super::iou::IouKind;
 use super::obb::{wrap_pi, Obb};
@@ -29,19 +30,42 @@ pub fn vote_in_place(
     kind: IouKind,
 ) {
     for det in kept.iter_mut() {
-        det.obb = vote_one(&det.obb, pool, iou_threshold, kind);
+        det.obb = vote_one(&det.obb, pool, iou_threshold, kind).0;
     }
 }
 
-fn vote_one(center: &Obb, pool: &[Detection], iou_threshold: f64, kind: IouKind) -> Obb {
+/// The voters' count and score sum of each box in `kept` (into `supports`, cleared first), and, when
+/// `vote`, the vote itself as [`vote_in_place`]: one pass over the pool for both, since the score
+/// calibration (`calibrate.rs`) reads the support of the boxes voting averages.
+pub fn vote_and_support(
+    kept: &mut [Detection],
+    pool: &[Detection],
+    iou_threshold: f64,
+    kind: IouKind,
+    vote: bool,
+    supports: &mut Vec<Support>,
+) {
+    supports.clear();
+    for det in kept.iter_mut() {
+        let (voted, support) = vote_one(&det.obb, pool, iou_threshold, kind);
+        if vote {
+            det.obb = voted;
+        }
+        supports.push(support);
+    }
+}
+
+fn vote_one(center: &Obb, pool: &[Detection], iou_threshold: f64, kind: IouKind) -> (Obb, Support) {
     let (mut sw, mut scx, mut scy, mut slw, mut slh, mut ssin, mut scos) =
         (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    let mut voters = 0;
     for cand in pool {
         // The kept box itself is in the pool; IoU with itself is 1, so every vote has a voter.
         if kind.iou(center, &cand.obb) <= iou_threshold {
             continue;
         }
         let (b, wt) = (cand.obb, cand.score);
+        voters += 1;
         sw += wt;
         scx += wt * b.cx;
         scy += wt * b.cy;
@@ -50,8 +74,12 @@ fn vote_one(center: &Obb, pool: &[Detection], iou_threshold: f64, kind: IouKind)
         ssin += wt * (2.0 * b.theta_rad).sin();
         scos += wt * (2.0 * b.theta_rad).cos();
     }
+    let support = Support {
+        voters,
+        score_sum: sw,
+    };
     if sw <= 0.0 || !sw.is_finite() {
-        return *center;
+        return (*center, support);
     }
     // Voters at right angles to each other cancel: the mean direction is then undefined, so the kept
     // box keeps its own.
@@ -68,11 +96,7 @@ fn vote_one(center: &Obb, pool: &[Detection], iou_threshold: f64, kind: IouKind)
         theta_rad,
     )
     .normalized();
-    if voted.is_finite() {
-        voted
-    } else {
-        *center
-    }
+    (if voted.is_finite() { voted } else { *center }, support)
 }
 
 #[cfg(test)]
@@ -136,5 +160,23 @@ mod tests {
         let v = voted(a, &[a, b], IouKind::Exact);
         assert_eq!(v.obb.theta_rad, a.obb.theta_rad);
         assert!(v.obb.is_finite());
+    }
+
+    #[test]
+    fn support_counts_the_voters_with_or_without_the_vote() {
+        let a = det(100.0, 40.0, 10.0, 0.75);
+        let b = det(104.0, 50.0, 14.0, 0.25);
+        let far = det(300.0, 40.0, 10.0, 0.5);
+        let pool = [a, b, far];
+        for vote in [true, false] {
+            let mut kept = [a, far];
+            let mut sup = vec![Support::default(); 5];
+            vote_and_support(&mut kept, &pool, 0.4, IouKind::Exact, vote, &mut sup);
+            assert_eq!(sup.iter().map(|s| s.voters).collect::<Vec<_>>(), vec![2, 1]);
+            assert!(
+                (sup[0].score_sum - 1.0).abs() < 1e-12 && (sup[1].score_sum - 0.5).abs() < 1e-12
+            );
+            assert_eq!(kept[0].obb == a.obb, !vote, "vote={vote}");
+        }
     }
 }

@@ -5,7 +5,10 @@ training author's `training/aerograsp_train/decode.py`; the cross-check compares
 pipeline with each. Same post-processing as the Rust side: top-N by score (ties: lower anchor id
 first, id = k*Fh*Fw + i*Fw + j), keep score >= threshold, normalize (w = long side, θ in [0, π)),
 greedy NMS (only kept boxes suppress) with the exact polygon IoU (shapely) or the paper's IoU*, then
-box voting (each kept box := score-weighted mean of the candidates overlapping it by > nms_iou).
+box voting (each kept box := score-weighted mean of the candidates overlapping it by > nms_iou), then,
+where anchors.json has a `score_calibration`, each kept box's score := sigmoid(bias + weights · features)
+of its raw score, its sides and its voters (count and score sum), candidates taken from the block's
+`candidate_min_score` and the threshold applied to the new score, best first (ties: lower anchor id).
 """
 
 from __future__ import annotations
@@ -94,11 +97,24 @@ def _level(preds, anchors: dict, spec: dict, first_id: int):
     return logits, first_id + np.arange(logits.size), box
 
 
+def calibrated_score(cal: dict, box, raw: float, voters: int, voter_sum: float) -> float:
+    """The contract's score calibration of one kept box (features by name, see docs/CONTRACTS.md)."""
+    r = min(max(raw, 1e-7), 1 - 1e-7)
+    long_px, short_px = max(max(box[2], box[3]), 0.5), max(min(box[2], box[3]), 0.5)
+    value = {"logit": math.log(r) - math.log1p(-r), "log_long_px": math.log(long_px), "log_short_px": math.log(short_px),
+             "log_long_px_sq": math.log(long_px) ** 2, "log_voters": math.log(max(voters, 1)),
+             "log_voter_score_sum": math.log(max(voter_sum, 1e-7))}
+    z = cal["bias"] + sum(w * value[n] for n, w in zip(cal["features"], cal["weights"]))
+    return 1 / (1 + math.exp(-z)) if z >= 0 else math.exp(z) / (1 + math.exp(z))
+
+
 def decode(preds, anchors: dict, threshold=0.5, top_n=64, nms_iou=0.4, iou="exact", voting=True, preds_fine=None):
     """preds (1, 486, Fh, Fw) [+ preds_fine (1, n*54, Fh8, Fw8) where anchors.json has a "fine" level, its
     ids after the coarse ones] -> list of (box [cx, cy, w, h, theta], score, anchor id), best first."""
     if (preds_fine is None) != ("fine" not in anchors):
         raise ValueError("ref_decode: preds_fine must be given exactly when anchors.json has a fine level")
+    cal = anchors.get("score_calibration")
+    floor = threshold if cal is None else cal["candidate_min_score"]
     levels = [_level(preds, anchors, anchors, 0)]
     if preds_fine is not None:
         fh, fw = anchors["grid"]
@@ -112,7 +128,7 @@ def decode(preds, anchors: dict, threshold=0.5, top_n=64, nms_iou=0.4, iou="exac
     for n in order:
         aid, logit = int(ids[n]), float(lg[n])
         score = 1 / (1 + math.exp(-logit))
-        if score < threshold:
+        if score < floor:
             break
         lv = levels[1] if len(levels) > 1 and aid >= levels[1][1][0] else levels[0]
         out.append((normalize(lv[2](aid)), score, aid))
@@ -121,9 +137,14 @@ def decode(preds, anchors: dict, threshold=0.5, top_n=64, nms_iou=0.4, iou="exac
     for cand in out:
         if all(f(k[0], cand[0]) <= nms_iou for k in kept):
             kept.append(cand)
+    support = [[(b2, s2) for b2, s2, _ in out if f(b, b2) > nms_iou] for b, _, _ in kept]
     if voting:
         kept = [(vote(b, out, nms_iou, f), s, a) for b, s, a in kept]
-    return kept
+    if cal is None:
+        return kept
+    rescored = [(b, calibrated_score(cal, b, s, len(v), sum(s2 for _, s2 in v)), a) for (b, s, a), v in zip(kept, support)]
+    rescored.sort(key=lambda d: (-d[1], d[2]))
+    return [d for d in rescored if d[1] >= threshold]
 
 
 def resize_bilinear(rgb: np.ndarray, dw: int, dh: int) -> np.ndarray:

@@ -20,8 +20,10 @@ import importlib
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -80,9 +82,30 @@ def training_decode():
     return None
 
 
+def calibrated_stand_in() -> Path:
+    """The fine stand-in with a made-up score calibration (every feature, weights chosen to reorder the
+    boxes), written to a temporary directory once per run."""
+    global _CALIBRATED
+    if _CALIBRATED is None:
+        d = Path(tempfile.mkdtemp(prefix="aerograsp-calibrated-"))
+        shutil.copy(FIXTURES / "fine" / "stub_detector.onnx", d / "stub_detector.onnx")
+        anchors = json.loads((FIXTURES / "fine" / "anchors.json").read_text())
+        anchors["score_calibration"] = dict(
+            candidate_min_score=0.3, bias=-1.5, fitted_on="made up for the cross-check",
+            features=["logit", "log_long_px", "log_short_px", "log_long_px_sq", "log_voters", "log_voter_score_sum"],
+            weights=[0.8, 1.2, -0.7, -0.1, 1.5, -0.4])
+        (d / "anchors.json").write_text(json.dumps(anchors))
+        _CALIBRATED = d / "stub_detector.onnx"
+    return _CALIBRATED
+
+
+_CALIBRATED = None
+
+
 def models() -> list[tuple[str, Path, float]]:
     out = [("stand-in", FIXTURES / "stub_detector.onnx", 0.5),
-           ("stand-in-fine", FIXTURES / "fine" / "stub_detector.onnx", 0.5)]  # with preds_fine
+           ("stand-in-fine", FIXTURES / "fine" / "stub_detector.onnx", 0.5),  # with preds_fine
+           ("stand-in-calibrated", calibrated_stand_in(), 0.4)]  # with a score calibration
     real = Path(os.environ.get("AEROGRASP_MODEL", REPO / "models" / "rotation_squeezedet.onnx"))
     if real.is_file() and (real.parent / "anchors.json").is_file():
         # Early checkpoints score everything low: threshold 0 keeps the top-N, so boxes are compared.
@@ -163,6 +186,16 @@ def test_rust_pipeline_matches_onnxruntime_and_reference(binary, tmp_path, name,
                         f"{name}/{p.name} vs training decode.py")
         total += len(res["detections"])
     assert total > 0, f"{name}: no boxes on these scenes, so nothing was compared"
+    if "score_calibration" in anchors:
+        raw = {k: v for k, v in anchors.items() if k != "score_calibration"}
+        rescored = [[round(d["score"], 6) for d in r["detections"]] for r in report["images"]]
+        plain = []
+        for rgb in arrays:
+            outs = sess.run(None, {sess.get_inputs()[0].name: ref_decode.preprocess(rgb, raw)})
+            ref = ref_decode.decode(outs[0], raw, threshold=threshold, iou=iou, voting=voting,
+                                    preds_fine=outs[1] if len(outs) > 1 else None)
+            plain.append([round(s, 6) for _, s, _ in ref])
+        assert rescored != plain, f"{name}: the calibration changed no score, so it was not compared"
     if "fine" in anchors:
         n_coarse = 81 * anchors["grid"][0] * anchors["grid"][1]
         assert any(d["anchor"] >= n_coarse for r in report["images"] for d in r["detections"]), \

@@ -4,7 +4,8 @@ The Rust cross-check imports this with the test venv (numpy, onnxruntime, shapel
 nothing here may import torch. Post-processing (ours; the contract fixes only the decode):
 keep the TOP_N highest scores (SqueezeDet's TOP_N_DETECTION = 64), drop scores below `min_score`,
 then greedy NMS (a box suppressed by a kept box only) with exact rotated polygon IoU > `nms_iou`,
-then box voting (`vote_boxes`, as Rust `vision::vote`).
+then box voting (`vote_boxes`, as Rust `vision::vote`), then the score calibration where anchors.json
+has one (calibrate.py, as Rust `vision::calibrate`).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import math
 
 import numpy as np
 
+from . import calibrate
 from .geometry import canonical, rotated_iou
 
 TOP_N = 64
@@ -101,6 +103,18 @@ def nms(boxes, scores, nms_iou: float = NMS_IOU):
     return np.array(keep, dtype=np.int64)
 
 
+def voters_of(cb, k: int, vote_iou: float):
+    """Mask of the candidates (canonical boxes cb) overlapping candidate k by more than vote_iou, k included."""
+    return np.array([rotated_iou(cb[k], c) > vote_iou for c in cb])
+
+
+def voter_support(boxes, scores, keep, vote_iou: float):
+    """(count, summed score) of each kept box's voters: the calibration's evidence (calibrate.py)."""
+    cb = np.stack(canonical(*np.asarray(boxes, dtype=np.float64).T), axis=1)
+    masks = [voters_of(cb, k, vote_iou) for k in keep]
+    return [int(m.sum()) for m in masks], [float(scores[m].sum()) for m in masks]
+
+
 def vote_boxes(boxes, scores, keep, vote_iou: float):
     """Box voting: each kept box -> the score-weighted mean of the boxes overlapping it by > vote_iou
     (itself included). Centre arithmetic, sides geometric, theta the doubled-angle circular mean (1 and
@@ -109,7 +123,7 @@ def vote_boxes(boxes, scores, keep, vote_iou: float):
     cb = np.stack(canonical(*np.asarray(boxes, dtype=np.float64).T), axis=1)
     out = np.empty((len(keep), 5))
     for n, k in enumerate(keep):
-        m = np.array([rotated_iou(cb[k], c) > vote_iou for c in cb])
+        m = voters_of(cb, k, vote_iou)
         wt = scores[m]
         sw = wt.sum()
         if not sw > 0:  # all voters scored 0 (a threshold of 0 on saturated logits): nothing to weigh
@@ -125,18 +139,32 @@ def vote_boxes(boxes, scores, keep, vote_iou: float):
 
 def detect(preds, anchors: dict, min_score: float = MIN_SCORE, top_n: int = TOP_N, nms_iou: float = NMS_IOU,
            vote: bool = True):
-    """Full post-processing: decode, top-N, score threshold, NMS, box voting (unless vote=False).
-    Returns (boxes (M,5), scores (M,))."""
+    """Full post-processing: decode, top-N, score threshold, NMS, box voting (unless vote=False), and the
+    score calibration where anchors.json has one (calibrate.py: candidates from its candidate_min_score,
+    `min_score` then applies to the calibrated score, best first). Returns (boxes (M,5), scores (M,))."""
+    cal = anchors.get("score_calibration")
+    if cal is not None:
+        calibrate.check(cal)
     boxes, scores = decode_all(preds, anchors)
     top = np.argsort(-scores, kind="stable")[:top_n]
-    top = top[scores[top] >= min_score]
+    top = top[scores[top] >= (cal["candidate_min_score"] if cal is not None else min_score)]
     b, s = boxes[top], scores[top]
     keep = nms(b, s, nms_iou)
     if len(keep) == 0:
         return np.zeros((0, 5)), np.zeros((0,))
-    if vote:
-        return vote_boxes(b, s, keep, nms_iou), s[keep]
-    return b[keep], s[keep]
+    out = vote_boxes(b, s, keep, nms_iou) if vote else b[keep]
+    if cal is None:
+        return out, s[keep]
+    counts, sums = voter_support(b, s, keep, nms_iou)
+    new = np.array([calibrate.calibrated(cal, box, s[k], c, v) for box, k, c, v in zip(out, keep, counts, sums)])
+    order = np.argsort(-new, kind="stable")
+    order = order[new[order] >= min_score]
+    return out[order].reshape(-1, 5), new[order]
+
+
+def without_calibration(anchors: dict) -> dict:
+    """The same table with the score calibration left out: raw network scores (what calibrate.py fits on)."""
+    return {k: v for k, v in anchors.items() if k != "score_calibration"}
 
 
 def load_anchors(path) -> dict:

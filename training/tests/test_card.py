@@ -150,3 +150,16 @@ def test_a_recovered_run_says_whose_steps_came_before_and_where_their_schedule_i
     plain = tmp_path / "plain.txt"
     plain.write_text(f"# 2026-12-13 13:57:48 start at step 0, 2000 images, args {ARGS % (0.01, 1)}\n")
     assert write_card.recovered_line(str(plain)) == ""
+
+
+def test_calibration_note_reads_calibrate_py_output(tmp_path):
+    import json
+
+    p = tmp_path / "calibration.json"
+    p.write_text(json.dumps({"block": {"candidate_min_score": 0.05, "features": ["logit", "log_voters"], "weights": [1, 2],
+                                       "bias": 0, "fitted_on": "training/data/val, 500 images"},
+                             "held_out": [{"raw": 0.634, "calibrated": 0.675}, {"raw": 0.616, "calibrated": 0.656}]}))
+    note = write_card.calibration_note(str(p))
+    assert "logit, log_voters" in note and "training/data/val, 500 images" in note
+    assert "0.634 -> 0.675, 0.616 -> 0.656" in note
+    assert write_card.calibration_note(None) == ""
