@@ -16,7 +16,9 @@
 //! top-N of the survivors is the thresholded top-N of all (every anchor ranked above a survivor
 //! survives too), but at threshold 0.5 the select runs over tens of anchors, not all of them. The
 //! best `top_n` logits (sigmoid is monotonic) are then thresholded exactly, decoded and handed to NMS, and NMS's
-//! survivors to box voting (`vote.rs`). Boxes are normalized (w = long side, θ in [0, π)) and not
+//! survivors to box voting (`vote.rs`), then to the score calibration where anchors.json has one
+//! (`calibrate.rs`; its candidates start at its own raw-score floor, 0.05, so the select then runs
+//! over more anchors: decode+NMS 0.17 → 0.50 ms, docs/detector-performance.md). Boxes are normalized (w = long side, θ in [0, π)) and not
 //! clipped to the image: clipping an oriented box changes its shape, and a bottle cut by the border
 //! still has its true centre outside.
 
@@ -474,10 +476,9 @@ impl Decoder {
         nms_into(&self.boxes, cfg.nms_iou, cfg.iou, &mut self.kept);
         let calibrated = self.anchors.calibration.is_some();
         if cfg.vote || calibrated {
-            let pool = &self.boxes;
             vote_and_support(
                 &mut self.kept,
-                pool,
+                &self.boxes,
                 cfg.nms_iou,
                 cfg.iou,
                 cfg.vote,
