@@ -507,16 +507,20 @@ mod tests {
     use super::*;
     use std::f64::consts::PI;
 
-    pub(crate) fn test_anchors() -> Anchors {
+    /// The test table's anchors.json: sizes 20×8, 30×10, …, the 9 angles, the 14×26 grid.
+    fn test_anchors_json() -> serde_json::Value {
         let sizes: Vec<[f64; 2]> = (0..9)
             .map(|s| [20.0 + 10.0 * s as f64, 8.0 + 2.0 * s as f64])
             .collect();
         let angles: Vec<f64> = (0..9).map(|a| a as f64 * PI / 9.0).collect();
-        let text = serde_json::json!({
+        serde_json::json!({
             "sizes_px": sizes, "angles_rad": angles, "input": [240, 424], "grid": [14, 26],
             "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]
         })
-        .to_string();
+    }
+
+    pub(crate) fn test_anchors() -> Anchors {
+        let text = test_anchors_json().to_string();
         Anchors::parse(&text, Path::new("test-anchors.json")).unwrap()
     }
 
@@ -573,16 +577,9 @@ mod tests {
     }
 
     fn calibrated_anchors(cal: serde_json::Value) -> Result<Anchors, VisionError> {
-        let sizes: Vec<[f64; 2]> = (0..9)
-            .map(|s| [20.0 + 10.0 * s as f64, 8.0 + 2.0 * s as f64])
-            .collect();
-        let angles: Vec<f64> = (0..9).map(|a| a as f64 * PI / 9.0).collect();
-        let text = serde_json::json!({
-            "sizes_px": sizes, "angles_rad": angles, "input": [240, 424], "grid": [14, 26],
-            "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225], "score_calibration": cal
-        })
-        .to_string();
-        Anchors::parse(&text, Path::new("cal-anchors.json"))
+        let mut v = test_anchors_json();
+        v["score_calibration"] = cal;
+        Anchors::parse(&v.to_string(), Path::new("cal-anchors.json"))
     }
 
     #[test]
