@@ -44,23 +44,16 @@ def collect(onnx: str, anchors: dict, data: str, max_images: int):
     for it in ShardIndex(data).items[:max_images]:
         outs = sess.run(None, {"image": load_image(it["path"])[None]})
         preds = outs if len(outs) > 1 else outs[0]
-        boxes, scores = D.decode_all(preds, raw)
-        top = np.argsort(-scores, kind="stable")[: D.TOP_N]
-        top = top[scores[top] >= C.CANDIDATE_MIN_SCORE]
-        b, s = boxes[top], scores[top]
-        keep = D.nms(b, s, D.NMS_IOU)
+        voted, raw_scores, counts, sums = D.kept_boxes(preds, raw, C.CANDIDATE_MIN_SCORE)
         rows, tps = [], []
-        if len(keep):
-            voted = D.vote_boxes(b, s, keep, D.NMS_IOU)
-            counts, sums = D.voter_support(b, s, keep, D.NMS_IOU)
+        if len(voted):
             gts = it["boxes"]
             iou = np.array([[rotated_iou(v, g) for g in gts] for v in voted]).reshape(len(voted), len(gts))
             matched, _ = match_detections(iou, 0.5, difficult=it["difficult"])
             for n, m in enumerate(matched):
                 if m is None:
                     continue
-                f = C.feature_values(voted[n], s[keep[n]], counts[n], sums[n])
-                rows.append(dict(f, raw=float(s[keep[n]])))
+                rows.append(dict(C.feature_values(voted[n], raw_scores[n], counts[n], sums[n]), raw=float(raw_scores[n])))
                 tps.append(m >= 0)
         images.append((rows, tps, int((~it["difficult"]).sum())))
     return images

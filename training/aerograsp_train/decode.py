@@ -103,29 +103,21 @@ def nms(boxes, scores, nms_iou: float = NMS_IOU):
     return np.array(keep, dtype=np.int64)
 
 
-def voters_of(cb, k: int, vote_iou: float):
-    """Mask of the candidates (canonical boxes cb) overlapping candidate k by more than vote_iou, k included."""
-    return np.array([rotated_iou(cb[k], c) > vote_iou for c in cb])
-
-
-def voter_support(boxes, scores, keep, vote_iou: float):
-    """(count, summed score) of each kept box's voters: the calibration's evidence (calibrate.py)."""
-    cb = np.stack(canonical(*np.asarray(boxes, dtype=np.float64).T), axis=1)
-    masks = [voters_of(cb, k, vote_iou) for k in keep]
-    return [int(m.sum()) for m in masks], [float(scores[m].sum()) for m in masks]
-
-
-def vote_boxes(boxes, scores, keep, vote_iou: float):
-    """Box voting: each kept box -> the score-weighted mean of the boxes overlapping it by > vote_iou
-    (itself included). Centre arithmetic, sides geometric, theta the doubled-angle circular mean (1 and
-    179 deg average to 0, not 90); voters at right angles to each other leave the kept box's theta.
+def vote_and_support(boxes, scores, keep, vote_iou: float):
+    """Box voting and the voters' support in one pass: each kept box -> the score-weighted mean of the
+    boxes overlapping it by > vote_iou (itself included), and the count and summed score of those voters
+    (the score calibration's evidence, calibrate.py). Centre arithmetic, sides geometric, theta the
+    doubled-angle circular mean (1 and 179 deg average to 0, not 90); voters at right angles to each other
+    leave the kept box's theta. Returns (voted boxes (M,5), counts (M,), score sums (M,)).
     """
     cb = np.stack(canonical(*np.asarray(boxes, dtype=np.float64).T), axis=1)
     out = np.empty((len(keep), 5))
+    counts, sums = np.zeros(len(keep), dtype=np.int64), np.zeros(len(keep))
     for n, k in enumerate(keep):
-        m = voters_of(cb, k, vote_iou)
+        m = np.array([rotated_iou(cb[k], c) > vote_iou for c in cb])
         wt = scores[m]
         sw = wt.sum()
+        counts[n], sums[n] = int(m.sum()), float(sw)
         if not sw > 0:  # all voters scored 0 (a threshold of 0 on saturated logits): nothing to weigh
             out[n] = cb[k]
             continue
@@ -134,7 +126,26 @@ def vote_boxes(boxes, scores, keep, vote_iou: float):
         th = (0.5 * math.atan2(ssin, scos)) % math.pi if math.hypot(ssin, scos) > 1e-9 * sw else cb[k, 4]
         sides = np.exp(np.sum(wt[:, None] * np.log(np.maximum(v[:, 2:4], 1e-9)), axis=0) / sw)
         out[n] = np.stack(canonical(np.sum(wt * v[:, 0]) / sw, np.sum(wt * v[:, 1]) / sw, sides[0], sides[1], th))
-    return out
+    return out, counts, sums
+
+
+def vote_boxes(boxes, scores, keep, vote_iou: float):
+    """Box voting alone (vote_and_support's boxes)."""
+    return vote_and_support(boxes, scores, keep, vote_iou)[0]
+
+
+def kept_boxes(preds, anchors: dict, floor: float, top_n: int = TOP_N, nms_iou: float = NMS_IOU, vote: bool = True):
+    """Decode, top-N, raw-score floor, NMS, then box voting unless vote=False; the raw scores and the voters'
+    support come along. Returns (boxes (M,5), raw scores (M,), voter counts (M,), voter score sums (M,))."""
+    boxes, scores = decode_all(preds, anchors)
+    top = np.argsort(-scores, kind="stable")[:top_n]
+    top = top[scores[top] >= floor]
+    b, s = boxes[top], scores[top]
+    keep = nms(b, s, nms_iou)
+    if len(keep) == 0:
+        return np.zeros((0, 5)), np.zeros((0,)), np.zeros((0,), dtype=np.int64), np.zeros((0,))
+    voted, counts, sums = vote_and_support(b, s, keep, nms_iou)
+    return (voted if vote else b[keep]), s[keep], counts, sums
 
 
 def detect(preds, anchors: dict, min_score: float = MIN_SCORE, top_n: int = TOP_N, nms_iou: float = NMS_IOU,
@@ -143,20 +154,12 @@ def detect(preds, anchors: dict, min_score: float = MIN_SCORE, top_n: int = TOP_
     score calibration where anchors.json has one (calibrate.py: candidates from its candidate_min_score,
     `min_score` then applies to the calibrated score, best first). Returns (boxes (M,5), scores (M,))."""
     cal = anchors.get("score_calibration")
-    if cal is not None:
-        calibrate.check(cal)
-    boxes, scores = decode_all(preds, anchors)
-    top = np.argsort(-scores, kind="stable")[:top_n]
-    top = top[scores[top] >= (cal["candidate_min_score"] if cal is not None else min_score)]
-    b, s = boxes[top], scores[top]
-    keep = nms(b, s, nms_iou)
-    if len(keep) == 0:
-        return np.zeros((0, 5)), np.zeros((0,))
-    out = vote_boxes(b, s, keep, nms_iou) if vote else b[keep]
     if cal is None:
-        return out, s[keep]
-    counts, sums = voter_support(b, s, keep, nms_iou)
-    new = np.array([calibrate.calibrated(cal, box, s[k], c, v) for box, k, c, v in zip(out, keep, counts, sums)])
+        out, raw, _, _ = kept_boxes(preds, anchors, min_score, top_n, nms_iou, vote)
+        return out, raw
+    calibrate.check(cal)
+    out, raw, counts, sums = kept_boxes(preds, anchors, cal["candidate_min_score"], top_n, nms_iou, vote)
+    new = np.array([calibrate.calibrated(cal, *row) for row in zip(out, raw, counts, sums)])
     order = np.argsort(-new, kind="stable")
     order = order[new[order] >= min_score]
     return out[order].reshape(-1, 5), new[order]
