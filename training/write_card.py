@@ -94,7 +94,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
   that the detector generalizes.
 - Bottles are always fully inside the frame in training (no truncated bottles); behaviour on bottles cut by
   the image border is unknown. Bottles smaller than about 10 px are rare in the data.
-- {step} steps is far from converged (SqueezeDet trains for tens of thousands): treat detections as a smoke
+{calibration_limit}- {step} steps is far from converged (SqueezeDet trains for tens of thousands): treat detections as a smoke
   test of the pipeline, not as a perception system. Training continues from `training/runs/{run}/last.pt`
   (see training/README.md).
 """
@@ -220,6 +220,12 @@ def low_rank_note(ranks: dict | None, log_path: str) -> str:
     return (f"\n  The plain 1x1 output convs are factorized into two 1x1 convs each ({parts}): started "
             + (f"at step {at} " if at is not None else "")
             + "from the leading principal directions of their outputs on training images, then trained on.")
+
+
+CALIBRATION_LIMIT = """- The score calibration was fitted on validation images of the same synthetic distribution: on real
+  images neither its probabilities nor its gain in AP are known until it is refitted on labelled frames of
+  the real camera (`training/calibrate.py --data DIR` takes any split in the shard format).
+"""
 
 
 def calibration_note(path: str | None) -> str:
@@ -382,6 +388,7 @@ def main(argv=None) -> int:
                      " anchors.json `fine`)." if ck.get("head") in FINE_LEVEL_HEADS else ""), conf_note=conf_target_note(segs, ck["step"]),
         match_note=match_note(segs, ck["step"]),
         recovered_line=recovered_line(log_path), calibration=calibration_note(args.calibration),
+        calibration_limit=CALIBRATION_LIMIT if args.calibration else "",
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
         min_score=ev["min_score"],
         voting=(", then box voting (each kept box := the score-weighted mean of the candidates overlapping it by more "
