@@ -13,6 +13,7 @@
 
 use serde::Deserialize;
 
+use super::decode::sigmoid;
 use super::obb::Obb;
 
 /// Raw scores are clamped into [ε, 1 − ε] before their logit, as the Python fit does.
@@ -161,17 +162,12 @@ impl ScoreCalibration {
 
     /// The calibrated score of a kept box, in (0, 1).
     pub fn score(&self, obb: &Obb, raw_score: f64, support: Support) -> f64 {
-        let z = self.bias
-            + (self.terms.iter())
-                .map(|&(f, w)| w * f.value(obb, raw_score, support))
-                .sum::<f64>();
-        // Split by sign so neither branch's exp overflows.
-        if z >= 0.0 {
-            1.0 / (1.0 + (-z).exp())
-        } else {
-            let e = z.exp();
-            e / (1.0 + e)
-        }
+        sigmoid(
+            self.bias
+                + (self.terms.iter())
+                    .map(|&(f, w)| w * f.value(obb, raw_score, support))
+                    .sum::<f64>(),
+        )
     }
 }
 
