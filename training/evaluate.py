@@ -12,6 +12,10 @@ contract's reference decode + NMS (aerograsp_train.decode), and reports:
 - where it fails: recall at IoU 0.5 by bottle look, shape, tilt, box length and camera height, and
   false positives per image at the operating threshold (`breakdown`);
 - optionally (--bench) onnxruntime latency, median and p99, at 1 and 2 threads.
+
+With `--detector target/release/aerograsp` the detections come from the Rust binary instead
+(`aerograsp detect --json`: tract, its decoder, NMS with `--detector-iou exact` or the paper's `approx`
+IoU*, voting and calibration), scored the same way: the AP of what the drone runs.
 """
 
 from __future__ import annotations
@@ -204,6 +208,43 @@ def theta_by_size(errors_deg, long_sides_px, edges=(0.0, 40.0, 80.0, 1e9)) -> di
     return theta_by(errors_deg, long_sides_px, edges)
 
 
+DETECTOR_CHUNK = 100  # images per `aerograsp detect` call: one model load each, short argument lists
+
+
+def detector_boxes(doc: dict, paths: list[str]) -> dict:
+    """`aerograsp detect --json`'s document -> {image path: (boxes (N,5) cx,cy,w,h,theta_rad; scores (N,))}.
+    Raises ValueError naming the image when the binary reports an error for it or leaves it out."""
+    import numpy as np
+
+    out = {}
+    for im in doc.get("images", []):
+        if im.get("error"):
+            raise ValueError(f"{im.get('image')}: {im['error']}")
+        dets = im.get("detections") or []
+        boxes = np.array([[d["cx"], d["cy"], d["w"], d["h"], d["theta_rad"]] for d in dets], dtype=np.float64).reshape(-1, 5)
+        out[im["image"]] = (boxes, np.array([d["score"] for d in dets], dtype=np.float64))
+    missing = [p for p in paths if p not in out]
+    if missing:
+        raise ValueError(f"{missing[0]}: not in the detector's output ({len(missing)} image(s) missing)")
+    return out
+
+
+def run_detector(binary: str, paths: list[str], onnx: str, anchors: str, min_score: float, iou: str) -> dict:
+    """Detections of the Rust binary on `paths`, DETECTOR_CHUNK images per call."""
+    import subprocess
+
+    out = {}
+    for i in range(0, len(paths), DETECTOR_CHUNK):
+        chunk = paths[i:i + DETECTOR_CHUNK]
+        cmd = [binary, "detect", "--json", "--threshold", str(min_score), "--iou", iou, "--model", onnx,
+               "--anchors", anchors, *chunk]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise ValueError(f"{binary} detect exited {r.returncode} on {chunk[0]}..: {r.stderr.strip()[-400:]}")
+        out.update(detector_boxes(json.loads(r.stdout), chunk))
+    return out
+
+
 def main(argv=None) -> int:
     import numpy as np
     import onnxruntime as ort
@@ -225,7 +266,12 @@ def main(argv=None) -> int:
                     help="the daemon's score_threshold: misses and false positives are counted there")
     ap.add_argument("--bench", action="store_true", help="also time onnxruntime at 1 and 2 threads")
     ap.add_argument("--out", help="write the JSON result here too")
+    ap.add_argument("--detector", metavar="BIN", help="score the Rust binary's detections (BIN detect --json), not onnxruntime's")
+    ap.add_argument("--detector-iou", choices=["exact", "approx"], default="exact", help="the binary's NMS overlap (--iou)")
     args = ap.parse_args(argv)
+    if args.detector and (args.nms_iou is not None or args.no_vote):
+        print("evaluate: --nms-iou and --no-vote apply to the Python decode, not to --detector", file=sys.stderr)
+        return 2
 
     anchors = D.load_anchors(args.anchors)
     nms_iou = D.NMS_IOU if args.nms_iou is None else args.nms_iou
@@ -238,6 +284,14 @@ def main(argv=None) -> int:
     if not items:
         print(f"evaluate: no test images under {args.data}", file=sys.stderr)
         return 1
+    rust = None
+    if args.detector:
+        try:
+            rust = run_detector(args.detector, [it["path"] for it in items], args.onnx, args.anchors, args.min_score,
+                                args.detector_iou)
+        except (OSError, ValueError) as e:
+            print(f"evaluate: --detector: {e}", file=sys.stderr)
+            return 1
     res = {0.5: ([], []), 0.25: ([], [])}
     res_incl_hidden = ([], [])  # AP@0.5 the way it was counted before labels recorded visibility
     n_gt = n_gt_all = 0
@@ -247,10 +301,13 @@ def main(argv=None) -> int:
     fp_kind_counts = dict.fromkeys(FP_KINDS, 0)
     by_size = {k: ([], [], [0]) for k in SIZE_RANGES}
     for it in items:
-        x = load_image(it["path"])[None]
-        outs = sess.run(None, {"image": x})  # preds, and preds_fine where the model has the fine level
-        preds = outs if len(outs) > 1 else outs[0]
-        boxes, scores = D.detect(preds, anchors, min_score=args.min_score, nms_iou=nms_iou, vote=not args.no_vote)
+        if rust is not None:
+            boxes, scores = rust[it["path"]]
+        else:
+            x = load_image(it["path"])[None]
+            outs = sess.run(None, {"image": x})  # preds, and preds_fine where the model has the fine level
+            preds = outs if len(outs) > 1 else outs[0]
+            boxes, scores = D.detect(preds, anchors, min_score=args.min_score, nms_iou=nms_iou, vote=not args.no_vote)
         gts, hard = it["boxes"], it["difficult"]
         n_gt += int((~hard).sum())
         n_gt_all += len(gts)
@@ -301,7 +358,9 @@ def main(argv=None) -> int:
         theta_err_deg_median=round(float(np.median(th_err)), 2) if th_err else None,
         theta_err_deg_p95=round(float(np.percentile(th_err, 95)), 2) if th_err else None,
         theta_err_n=len(th_err), angle_defined_gts=n_valid_gt, min_score=args.min_score,
-        iou="exact polygon", nms=dict(top_n=D.TOP_N, iou=nms_iou, vote=not args.no_vote),
+        iou="exact polygon",
+        nms=(dict(detector=os.path.basename(args.detector), iou=args.detector_iou) if args.detector
+             else dict(top_n=D.TOP_N, iou=nms_iou, vote=not args.no_vote)),
         score_calibration=(anchors.get("score_calibration") or {}).get("fitted_on"), operating_score=args.operating_score,
         breakdown=dict(breakdown(gt_records, fp_scores, args.operating_score), fp_kinds=fp_kind_counts),
         theta_by_aspect=theta_by_aspect(th_err, th_aspect),
