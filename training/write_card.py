@@ -66,7 +66,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
   cube; 0, 1 or 2 bottles a frame (10 % none); procedural floor/wall/sky textures; random sun/fill/head
   lights and shadows; camera height 0.35-3 m, pitch down 20-90 deg, roll +-12 deg; up to 10 distractors
   (cans, boxes, sticks, leaves, stones); exposure, gamma, white balance, Gaussian and motion blur, noise, JPEG.
-{sitl_line}- Labels: the bottle's 3D geometry projected; the box is aligned with the projected bottle axis; boxes with
+{sitl_line}{growth_line}- Labels: the bottle's 3D geometry projected; the box is aligned with the projected bottle axis; boxes with
   w/h < 1.2 (upright bottles seen from above) have their angle masked ({n_masked} of {n_all_boxes} test boxes).
 {hidden_line}- Test split: {n_test} images, shard seeds 900000+ (training shards use 1000+; never shared).
 
@@ -302,6 +302,36 @@ def conf_target_note(segs: list[dict], last_step: int) -> str:
             + " (one = 1 instead of the IoU).")
 
 
+def index_events(log_path: str, last_step: int) -> list[tuple[int, int]]:
+    """(step, images) each time the run's training index changed size up to last_step, from the log's
+    "# step S: index now N images" lines and the image count of its start and resume lines."""
+    events = []
+    for ln in open(log_path):
+        m = re.match(r"# (?:\S+ \S+ (?:start|resume) at step (\d+), (\d+) images|step (\d+): index now (\d+) images)", ln)
+        if not m:
+            continue
+        step, n = (int(m.group(1)), int(m.group(2))) if m.group(1) else (int(m.group(3)), int(m.group(4)))
+        if step <= last_step and (not events or events[-1][1] != n):
+            events.append((step, n))
+    return events
+
+
+def first_step_beyond(events: list[tuple[int, int]], n: int) -> int | None:
+    """The first step at which the index held more than n images."""
+    return next((s for s, k in events if k > n), None)
+
+
+def growth_line(events: list[tuple[int, int]], n_before: int) -> str:
+    """A card line for training shards that joined the index while the run trained (more than n_before images),
+    or "" when none did."""
+    later = [(s, k) for s, k in events if k > n_before]
+    if not later:
+        return ""
+    start = [k for s, k in events if s < later[0][0]]
+    return (f"- More training shards were rendered while the run trained and joined its index (ShardIndex.refresh): "
+            f"{start[-1] if start else '?'} images before step {later[0][0]}, {later[-1][1]} from step {later[-1][0]}.\n")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--ckpt", required=True)
@@ -325,8 +355,12 @@ def main(argv=None) -> int:
     n_sitl = sum(len(json.load(open(f))["images"]) for f in sitl)
     n_sitl_pos = sum(1 for f in sitl for it in json.load(open(f))["images"] if it["boxes"])
     log_path = os.path.join(HERE, "runs", ck.get("run") or "r1", "log.txt")
-    since = [ln.split()[2].rstrip(":") for ln in open(log_path)
-             if ln.startswith("# step ") and "index now" in ln and int(ln.split()[5]) > n_train][:1]
+    # the SITL shards joined the index after the training shards rendered before them (by file time)
+    sitl_rendered = min((os.path.getmtime(f) for f in shards if "shard_sitl_" in f), default=None)
+    n_train_then = sum(len(json.load(open(f))["images"]) for f in shards
+                       if "shard_sitl_" not in f and sitl_rendered is not None and os.path.getmtime(f) < sitl_rendered)
+    events = index_events(log_path, ck["step"])
+    since = [first_step_beyond(events, n_train_then)] if first_step_beyond(events, n_train_then) is not None else []
     sitl_line = (f"- Plus {n_sitl} images of the SITL world itself (`training/gen_sitl_data.py`, {len(sitl)} shards, "
                  f"seeds 700000+): random poses around sitl's bottle on its cube, {n_sitl_pos} with the bottle fully "
                  f"visible (labelled by `sitl/aerograsp_sitl/camera_truth.py`), the rest with no bottle in view; "
@@ -394,7 +428,7 @@ def main(argv=None) -> int:
         voting=(", then box voting (each kept box := the score-weighted mean of the candidates overlapping it by more "
                 "than 0.4; training/README.md)") if ev.get("nms", {}).get("vote") else "", dec_err=f'{ex["max_px_contract_vs_train_decode"]:.1e}' if ex else "?",
         sizes=", ".join(f"{w:g}x{h:g}" for w, h in ck["sizes_px"]), ema=round(ck.get("ema_loss") or 0, 3),
-        n_train=n_train, n_shards=len(shards), sitl_line=sitl_line, sitl_eval=sitl_eval, latency=latency, ck_images=ck.get("images"), n_masked=n_masked,
+        n_train=n_train, n_shards=len(shards), sitl_line=sitl_line, growth_line=growth_line(events, n_train_then + n_sitl), sitl_eval=sitl_eval, latency=latency, ck_images=ck.get("images"), n_masked=n_masked,
         n_all_boxes=n_all_boxes, hidden_line=hidden, incl_hidden_row=incl_hidden_row,
         n_test=ev["test_images"], ap50=ev["ap50_all_point"],
         ap25=ev["ap25_all_point"], th_med=ev["theta_err_deg_median"], th_p95=ev["theta_err_deg_p95"],

@@ -167,3 +167,21 @@ def test_calibration_note_reads_calibrate_py_output(tmp_path):
 
 def test_the_calibration_limit_is_a_list_item():
     assert write_card.CALIBRATION_LIMIT.startswith("- ") and write_card.CALIBRATION_LIMIT.endswith(".\n")
+
+
+def test_the_index_history_comes_from_start_resume_and_refresh_lines(tmp_path):
+    p = tmp_path / "log.txt"
+    p.write_text("# 2026-12-14 11:25:12 resume at step 33000, 21500 images, 359 hidden boxes ignored, args {}\n"
+                 "# step 33000: index now 21750 images\n"
+                 '{"step": 33001, "loss": 1.0}\n'
+                 "# step 33050: index now 22000 images\n"
+                 "# 2026-12-14 13:45:39 resume at step 37505, 22000 images, args {}\n"
+                 "# step 45100: index now 22750 images\n"
+                 "# step 45150: index now 23500 images\n")
+    ev = write_card.index_events(str(p), last_step=45120)
+    assert ev == [(33000, 21500), (33000, 21750), (33050, 22000), (45100, 22750)]
+    assert write_card.first_step_beyond(ev, 20000) == 33000
+    assert write_card.first_step_beyond(ev, 30000) is None
+    line = write_card.growth_line(write_card.index_events(str(p), last_step=50000), 22000)
+    assert "22000 images before step 45100, 23500 from step 45150" in line
+    assert write_card.growth_line(ev, 30000) == ""
