@@ -178,6 +178,9 @@ fn annotate_path(out: &Path, image: &Path, several: bool) -> PathBuf {
 pub fn detect_images(args: &DetectArgs) -> Result<DetectReport, VisionError> {
     let cfg = config(args).map_err(VisionError::Config)?;
     let mut det = Detector::load(&cfg)?;
+    if let Some(caveat) = super::decode::calibration_caveat(det.anchors(), &cfg.decode) {
+        eprintln!("aerograsp detect: warning: {caveat}");
+    }
     let several = args.images.len() > 1;
     if let (Some(out), true) = (&args.annotate, several) {
         std::fs::create_dir_all(out).map_err(|e| VisionError::Image {

@@ -309,6 +309,19 @@ fn by_score_then_id(a: &(f32, usize), b: &(f32, usize)) -> Ordering {
         .then(a.1.cmp(&b.1))
 }
 
+/// Why these settings do not fit this model's score calibration, where they do not: its voter
+/// features were counted with the exact IoU, and IoU* counts other voters, so the scores drift
+/// off the fit (committed model, test split: AP@0.5 0.657 exact, 0.636 approx).
+pub fn calibration_caveat(anchors: &Anchors, cfg: &DecodeConfig) -> Option<String> {
+    (anchors.calibration.is_some() && cfg.iou == IouKind::Approx).then(|| {
+        format!(
+            "iou = approx, but the score calibration in {} was fitted on exact-IoU voters: \
+             its scores are off the fit (use iou = exact)",
+            anchors.path.display()
+        )
+    })
+}
+
 impl Decoder {
     pub fn new(anchors: Anchors) -> Self {
         let n = anchors.anchor_count();
@@ -616,6 +629,29 @@ mod tests {
         let no_vote = DecodeConfig { vote: false, ..all };
         let plain = d.decode(&p, None, &no_vote).unwrap().to_vec();
         assert_eq!(plain[0].score, dets[0].score);
+    }
+
+    #[test]
+    fn approx_iou_with_a_calibration_gets_a_caveat_naming_the_file() {
+        let cal = serde_json::json!({
+            "candidate_min_score": 0.05, "features": ["logit"], "weights": [1.0], "bias": 0.0,
+            "fitted_on": "t"
+        });
+        let calibrated = calibrated_anchors(cal).unwrap();
+        let approx = DecodeConfig {
+            iou: IouKind::Approx,
+            ..DecodeConfig::default()
+        };
+        let caveat = calibration_caveat(&calibrated, &approx).expect("a caveat");
+        assert!(
+            caveat.contains(&calibrated.path.display().to_string()),
+            "{caveat}"
+        );
+        assert_eq!(
+            calibration_caveat(&calibrated, &DecodeConfig::default()),
+            None
+        );
+        assert_eq!(calibration_caveat(&test_anchors(), &approx), None);
     }
 
     #[test]

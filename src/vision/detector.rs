@@ -23,7 +23,7 @@ use std::time::{Duration, Instant};
 use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 
-use super::decode::{Anchors, DecodeConfig, Decoder, Detection};
+use super::decode::{calibration_caveat, Anchors, DecodeConfig, Decoder, Detection};
 use super::error::VisionError;
 use super::frame::Frame;
 use super::localize::{localize, Target};
@@ -228,6 +228,9 @@ impl Detector {
         } else {
             Executor::multithread(cfg.threads)
         };
+        if let Some(caveat) = calibration_caveat(&anchors, &cfg.decode) {
+            tracing::warn!("{caveat}");
+        }
         let mut lut = [[0f32; 256]; 3];
         for (c, table) in lut.iter_mut().enumerate() {
             for (v, out) in table.iter_mut().enumerate() {
