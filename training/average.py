@@ -132,7 +132,7 @@ def main(argv=None) -> int:
         seen = reestimate_bn(model, (torch.from_numpy(maker.make(BN_SEED_STEP + i)["image"])
                                      for i in range(args.bn_batches)))
     out = dict(model=model.state_dict(), head=head, ranks=ranks, step=steps[-1], sizes_px=sizes, run=args.run,
-               averaged_from=steps, bn=args.bn if args.bn == "average" else f"reestimated on {seen} training batches")
+               images=cks[-1].get("images"), ema_loss=cks[-1].get("ema_loss"), averaged_from=steps, bn=args.bn if args.bn == "average" else f"reestimated on {seen} training batches")
     tmp = args.out + ".tmp"
     torch.save(out, tmp)
     os.replace(tmp, args.out)

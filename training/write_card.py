@@ -54,7 +54,7 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
   clip by segment: {clip_segments} (SqueezeDet's 1.0; 0 = off), batch 20; base lr by segment (from the run's log: each start/resume and its arguments):
   {lr_segments} (train.py also halves it every 10k steps). 3 of 4 steps use 160x288 crops aligned to the stride (boxes whole
   inside), every 4th a full 240x424 frame; horizontal flips.
-- Steps: **{step}** ({ema} smoothed loss at the end). CPU only ({threads} torch threads), at nice 19 on a shared 2-core machine.
+- Steps: **{step}** ({ema} smoothed loss at the end). CPU only ({threads} torch threads), at nice 19 on a shared 2-core machine.{averaged}
   Precision by segment: {precision_segments} (bf16: torch autocast on AVX-512 BF16 with fp32 master weights,
   BN statistics and loss, channels-last; 2.9x faster a step here).
 
@@ -242,6 +242,16 @@ def calibration_note(path: str | None) -> str:
             f"Held out (fitted on half the validation images, scored on the other half, both ways): AP@0.5 {checks}")
 
 
+def averaged_note(ck: dict) -> str:
+    """The steps line's tail for a checkpoint that average.py made from several."""
+    steps = ck.get("averaged_from")
+    if not steps:
+        return ""
+    every = steps[1] - steps[0] if len(steps) > 1 else 0
+    return (f"\n  The weights are the uniform average of the run's {len(steps)} checkpoints at steps {steps[0]}-{steps[-1]}"
+            f" ({f'every {every}; ' if every else ''}`training/average.py`, SWA); BN statistics {ck.get('bn', '?')}.")
+
+
 def recovered_line(log_path: str) -> str:
     """The card's bullet for a run rebuilt from an exported model (recover.py): whose steps came before, and
     where their schedule is written down. Empty for a run with its whole history in its log."""
@@ -421,7 +431,7 @@ def main(argv=None) -> int:
         fine_output=(" Second output `preds_fine` float32 1x216x29x52, the contract's optional fine level (its sizes in"
                      " anchors.json `fine`)." if ck.get("head") in FINE_LEVEL_HEADS else ""), conf_note=conf_target_note(segs, ck["step"]),
         match_note=match_note(segs, ck["step"]),
-        recovered_line=recovered_line(log_path), calibration=calibration_note(args.calibration),
+        recovered_line=recovered_line(log_path), averaged=averaged_note(ck), calibration=calibration_note(args.calibration),
         calibration_limit=CALIBRATION_LIMIT if args.calibration else "",
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
         min_score=ev["min_score"],

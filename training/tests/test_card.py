@@ -185,3 +185,9 @@ def test_the_index_history_comes_from_start_resume_and_refresh_lines(tmp_path):
     line = write_card.growth_line(write_card.index_events(str(p), last_step=50000), 22000)
     assert "22000 images before step 45100, 23500 from step 45150" in line
     assert write_card.growth_line(ev, 30000) == ""
+
+
+def test_an_averaged_checkpoint_says_what_it_averaged():
+    note = write_card.averaged_note(dict(averaged_from=[40500, 41000, 41500], bn="reestimated on 50 training batches"))
+    assert "3 checkpoints at steps 40500-41500 (every 500; `training/average.py`" in note and "reestimated on 50 training batches" in note
+    assert write_card.averaged_note(dict(step=5)) == ""
