@@ -68,8 +68,9 @@ pub struct DecodeConfig {
 impl Default for DecodeConfig {
     fn default() -> Self {
         Self {
-            // The committed model's calibrated scores: best F1 on the validation split at 0.42
-            // (training/README.md, "Session 10"); SqueezeDet's raw-score default was 0.5.
+            // The committed model's calibrated scores: F1 on the validation split is flat from 0.25
+            // to 0.45 (0.673-0.681), and 0.4 has fewer false positives than the top at 0.31
+            // (training/README.md, "Session 11"); SqueezeDet's raw-score default was 0.5.
             score_threshold: 0.4,
             top_n: 64,
             nms_iou: 0.4,
@@ -311,7 +312,7 @@ fn by_score_then_id(a: &(f32, usize), b: &(f32, usize)) -> Ordering {
 
 /// Why these settings do not fit this model's score calibration, where they do not: its voter
 /// features were counted with the exact IoU, and IoU* counts other voters, so the scores drift
-/// off the fit (committed model, test split: AP@0.5 0.657 exact, 0.636 approx).
+/// off the fit (committed model, test split: AP@0.5 0.682 exact, 0.669 approx).
 pub fn calibration_caveat(anchors: &Anchors, cfg: &DecodeConfig) -> Option<String> {
     (anchors.calibration.is_some() && cfg.iou == IouKind::Approx).then(|| {
         format!(
