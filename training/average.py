@@ -128,11 +128,13 @@ def main(argv=None) -> int:
         if not index.items:
             print(f"average: no finished shards under {args.data}", file=sys.stderr)
             return 1
-        maker = BatchMaker(index, sizes, 20, 7, 4, 5, fine=head in FINE_LEVEL_HEADS)
+        # train.py's default batch size, seed and full-frame share, and r24's min_pos (targets only: BN never sees them)
+        maker = BatchMaker(index, sizes, batch=20, seed=7, full_every=4, min_pos=5, fine=head in FINE_LEVEL_HEADS)
         seen = reestimate_bn(model, (torch.from_numpy(maker.make(BN_SEED_STEP + i)["image"])
                                      for i in range(args.bn_batches)))
     out = dict(model=model.state_dict(), head=head, ranks=ranks, step=steps[-1], sizes_px=sizes, run=args.run,
-               images=cks[-1].get("images"), ema_loss=cks[-1].get("ema_loss"), averaged_from=steps, bn=args.bn if args.bn == "average" else f"reestimated on {seen} training batches")
+               images=cks[-1].get("images"), ema_loss=cks[-1].get("ema_loss"), averaged_from=steps,
+               bn=args.bn if args.bn == "average" else f"reestimated on {seen} training batches")
     tmp = args.out + ".tmp"
     torch.save(out, tmp)
     os.replace(tmp, args.out)

@@ -278,7 +278,7 @@ def main(argv=None) -> int:
     so = ort.SessionOptions()
     so.intra_op_num_threads = args.threads
     so.inter_op_num_threads = 1
-    sess = ort.InferenceSession(args.onnx, so, providers=["CPUExecutionProvider"])
+    sess = None if args.detector else ort.InferenceSession(args.onnx, so, providers=["CPUExecutionProvider"])
     index = ShardIndex(args.data)
     items = index.items[: args.max_images]
     if not items:

@@ -370,11 +370,11 @@ def main(argv=None) -> int:
     n_train_then = sum(len(json.load(open(f))["images"]) for f in shards
                        if "shard_sitl_" not in f and sitl_rendered is not None and os.path.getmtime(f) < sitl_rendered)
     events = index_events(log_path, ck["step"])
-    since = [first_step_beyond(events, n_train_then)] if first_step_beyond(events, n_train_then) is not None else []
+    sitl_since = first_step_beyond(events, n_train_then)
     sitl_line = (f"- Plus {n_sitl} images of the SITL world itself (`training/gen_sitl_data.py`, {len(sitl)} shards, "
                  f"seeds 700000+): random poses around sitl's bottle on its cube, {n_sitl_pos} with the bottle fully "
                  f"visible (labelled by `sitl/aerograsp_sitl/camera_truth.py`), the rest with no bottle in view; "
-                 f"partly visible frames dropped. In the run's index from step {since[-1] if since else '?'}.\n"
+                 f"partly visible frames dropped. In the run's index from step {'?' if sitl_since is None else sitl_since}.\n"
                  if sitl else "")
     shards = [f for f in shards if "shard_sitl_" not in f]
     test = sorted(glob.glob(os.path.join(HERE, "data", "test", "shard_*", "labels.json")))
