@@ -238,10 +238,18 @@ def run_detector(binary: str, paths: list[str], onnx: str, anchors: str, min_sco
         chunk = paths[i:i + DETECTOR_CHUNK]
         cmd = [binary, "detect", "--json", "--threshold", str(min_score), "--iou", iou, "--model", onnx,
                "--anchors", anchors, *chunk]
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        if r.returncode != 0:
+        try:
+            r = subprocess.run(cmd, capture_output=True, text=True, timeout=120 + 2 * len(chunk))
+        except subprocess.TimeoutExpired as e:
+            raise ValueError(f"{binary} detect: no answer within {e.timeout:.0f} s on {chunk[0]}..") from e
+        # exit 1 with a report: some image failed, and detector_boxes names it (sitl/eval_camera_detection.py alike)
+        if r.returncode not in (0, 1) or not r.stdout.strip():
             raise ValueError(f"{binary} detect exited {r.returncode} on {chunk[0]}..: {r.stderr.strip()[-400:]}")
-        out.update(detector_boxes(json.loads(r.stdout), chunk))
+        try:
+            doc = json.loads(r.stdout)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{binary} detect --json: unreadable output on {chunk[0]}.. ({e})") from e
+        out.update(detector_boxes(doc, chunk))
     return out
 
 

@@ -56,6 +56,15 @@ def test_a_failing_binary_is_reported_with_its_exit_status(tmp_path):
 
 
 @pytest.mark.skipif(not (os.path.exists(BINARY) and os.path.exists(MODEL)), reason="needs target/release/aerograsp")
+def test_an_unreadable_image_is_named_from_the_report(tmp_path):
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not a png")
+    with pytest.raises(ValueError, match="bad.png: ") as e:
+        E.run_detector(BINARY, [str(bad)], MODEL, os.path.join(ROOT, "models", "anchors.json"), 0.05, "exact")
+    assert "exited" not in str(e.value)  # the report's own error for the image, not the exit status
+
+
+@pytest.mark.skipif(not (os.path.exists(BINARY) and os.path.exists(MODEL)), reason="needs target/release/aerograsp")
 def test_the_real_binary_output_reads_back(tmp_path):
     from PIL import Image
 
