@@ -1,5 +1,9 @@
 """Fit the score calibration (aerograsp_train/calibrate.py) of an exported model on the validation split and
-write it into its anchors.json as `score_calibration`.
+write it into its anchors.json: as `score_calibration`, or with `--iou approx` as `score_calibration_approx`.
+
+The voter features (how many candidates overlap a kept box, and their score sum) depend on which IoU the
+NMS and voting measure, so each IoU gets its own fit; the block of the other IoU is kept as it is. A true
+positive is always one at exact IoU 0.5 (the AP's matching), whichever IoU the post-processing uses.
 
 The model runs in onnxruntime with its raw scores (any calibration already in the file is left out), every
 kept box of the post-processing (candidates from raw score 0.05) becomes one row: its features and whether
@@ -9,6 +13,7 @@ scored on the odd ones and the other way round, AP@0.5 raw -> calibrated.
 
     training/.venv/bin/python training/calibrate.py                # models/, training/data/val
     training/.venv/bin/python training/calibrate.py --dry-run      # the check and the weights only
+    training/.venv/bin/python training/calibrate.py --iou approx   # the block for config iou = "approx"
 
 The file is rewritten only after a successful fit (a temporary file, then a rename).
 """
@@ -25,7 +30,7 @@ ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 
 
-def collect(onnx: str, anchors: dict, data: str, max_images: int):
+def collect(onnx: str, anchors: dict, data: str, max_images: int, iou: str = "exact"):
     """Per image: (feature rows, TP flags, GT count) of the kept boxes at raw scores."""
     import numpy as np
     import onnxruntime as ort
@@ -44,12 +49,12 @@ def collect(onnx: str, anchors: dict, data: str, max_images: int):
     for it in ShardIndex(data).items[:max_images]:
         outs = sess.run(None, {"image": load_image(it["path"])[None]})
         preds = outs if len(outs) > 1 else outs[0]
-        voted, raw_scores, counts, sums = D.kept_boxes(preds, raw, C.CANDIDATE_MIN_SCORE)
+        voted, raw_scores, counts, sums = D.kept_boxes(preds, raw, C.CANDIDATE_MIN_SCORE, iou=iou)
         rows, tps = [], []
         if len(voted):
             gts = it["boxes"]
-            iou = np.array([[rotated_iou(v, g) for g in gts] for v in voted]).reshape(len(voted), len(gts))
-            matched, _ = match_detections(iou, 0.5, difficult=it["difficult"])
+            overlaps = np.array([[rotated_iou(v, g) for g in gts] for v in voted]).reshape(len(voted), len(gts))
+            matched, _ = match_detections(overlaps, 0.5, difficult=it["difficult"])
             for n, m in enumerate(matched):
                 if m is None:
                     continue
@@ -69,19 +74,21 @@ def _ap(images, score_of) -> float:
 
 def main(argv=None) -> int:
     from aerograsp_train import calibrate as C
-    from aerograsp_train.decode import without_calibration
+    from aerograsp_train.decode import CALIBRATION_KEY
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--onnx", default=os.path.join(ROOT, "models", "rotation_squeezedet.onnx"))
     ap.add_argument("--anchors", default=os.path.join(ROOT, "models", "anchors.json"))
     ap.add_argument("--data", default=os.path.join(HERE, "data", "val"))
     ap.add_argument("--max-images", type=int, default=500)
+    ap.add_argument("--iou", choices=sorted(CALIBRATION_KEY), default="exact",
+                    help="the IoU of the NMS and voting the fit is for (config [vision] iou); picks the block written")
     ap.add_argument("--dry-run", action="store_true", help="print the check and the weights, write nothing")
     args = ap.parse_args(argv)
 
     with open(args.anchors) as f:
         anchors = json.load(f)
-    images = collect(args.onnx, anchors, args.data, args.max_images)
+    images = collect(args.onnx, anchors, args.data, args.max_images, args.iou)
     names = list(C.FEATURES)
 
     def fitted(part):
@@ -99,19 +106,21 @@ def main(argv=None) -> int:
     weights, bias = C.fit(rows, tps, names)
     split = os.path.relpath(os.path.abspath(args.data), ROOT)
     block = dict(candidate_min_score=C.CANDIDATE_MIN_SCORE, features=names, weights=weights, bias=bias,
-                 fitted_on=f"{split}, {len(images)} images, {len(rows)} kept boxes, {sum(tps)} true positives at IoU 0.5")
-    C.check(block)
-    report = dict(block=block, ap50_raw_all=round(_ap(images, lambda r: r["raw"]), 4),
+                 fitted_on=f"{split}, {len(images)} images, {len(rows)} kept boxes, {sum(tps)} true positives at IoU 0.5"
+                 f"{', NMS and voting with IoU*' if args.iou == 'approx' else ''}")
+    key = CALIBRATION_KEY[args.iou]
+    C.check(block, key)
+    report = dict(key=key, block=block, ap50_raw_all=round(_ap(images, lambda r: r["raw"]), 4),
                   held_out=[dict(raw=round(r, 4), calibrated=round(c, 4)) for r, c in check])
     print(json.dumps(report))
     if args.dry_run:
         return 0
-    out = dict(without_calibration(anchors), score_calibration=block)
+    out = dict(anchors, **{key: block})
     tmp = args.anchors + ".tmp"
     with open(tmp, "w") as f:
         json.dump(out, f, indent=1)
     os.replace(tmp, args.anchors)
-    print(f"calibrate: wrote score_calibration into {args.anchors}", file=sys.stderr)
+    print(f"calibrate: wrote {key} into {args.anchors}", file=sys.stderr)
     return 0
 
 

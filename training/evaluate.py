@@ -369,7 +369,8 @@ def main(argv=None) -> int:
         iou="exact polygon",
         nms=(dict(detector=os.path.basename(args.detector), iou=args.detector_iou) if args.detector
              else dict(top_n=D.TOP_N, iou=nms_iou, vote=not args.no_vote)),
-        score_calibration=(anchors.get("score_calibration") or {}).get("fitted_on"), operating_score=args.operating_score,
+        score_calibration=(D.calibration_for(anchors, args.detector_iou if args.detector else "exact") or {}).get("fitted_on"),
+        operating_score=args.operating_score,
         breakdown=dict(breakdown(gt_records, fp_scores, args.operating_score), fp_kinds=fp_kind_counts),
         theta_by_aspect=theta_by_aspect(th_err, th_aspect),
         theta_by_size_px=theta_by_size(th_err, th_size),

@@ -15,6 +15,8 @@ nice -n 10 $PY training/export.py --ckpt training/runs/$RUN/eval/exported.pt 2>/
 cat training/runs/$RUN/eval/export.json
 # the score calibration of the new file, fitted on the validation split (export wrote anchors.json afresh)
 nice -n 10 $PY training/calibrate.py > training/runs/$RUN/eval/calibration.json
+# and the one for config iou = "approx" (NMS and voting with IoU* count other voters)
+nice -n 10 $PY training/calibrate.py --iou approx > training/runs/$RUN/eval/calibration_approx.json
 nice -n 10 $PY training/evaluate.py --max-images "$N" --bench --out training/runs/$RUN/eval/eval.json
 # the deployed path's latency (tract, with onnxruntime in the same run) and the SITL-frame check, when the
 # release binary exists; pause training first for figures worth quoting
@@ -27,4 +29,5 @@ if [ -x "$BIN" ]; then
     && EXTRA="$EXTRA --sitl-eval training/runs/$RUN/eval/sitl_eval.json"
 fi
 nice -n 10 $PY training/write_card.py --ckpt training/runs/$RUN/eval/exported.pt --eval training/runs/$RUN/eval/eval.json \
-  --export-json training/runs/$RUN/eval/export.json --calibration training/runs/$RUN/eval/calibration.json $EXTRA ${STATUS:+--status "$STATUS"} ${NOTES:+--notes "$NOTES"}
+  --export-json training/runs/$RUN/eval/export.json --calibration training/runs/$RUN/eval/calibration.json \
+  --calibration-approx training/runs/$RUN/eval/calibration_approx.json $EXTRA ${STATUS:+--status "$STATUS"} ${NOTES:+--notes "$NOTES"}

@@ -242,6 +242,17 @@ def calibration_note(path: str | None) -> str:
             f"Held out (fitted on half the validation images, scored on the other half, both ways): AP@0.5 {checks}")
 
 
+def approx_calibration_note(path: str | None) -> str:
+    """The tail for anchors.json's second fit, `score_calibration_approx` (calibrate.py --iou approx)."""
+    if not path:
+        return ""
+    with open(path) as f:
+        c = json.load(f)
+    checks = ", ".join(f"{h['raw']} -> {h['calibrated']}" for h in c["held_out"])
+    return (f"; for config `iou = \"approx\"` a second fit, `score_calibration_approx`, the same way with NMS and "
+            f"voting at the paper's IoU* (held out, AP@0.5 with IoU* post-processing: {checks})")
+
+
 def averaged_note(ck: dict) -> str:
     """The steps line's tail for a checkpoint that average.py made from several."""
     steps = ck.get("averaged_from")
@@ -352,6 +363,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tract-bench", help="`aerograsp bench detect --json` output, saved to a file")
     ap.add_argument("--sitl-eval", help="sitl/eval_camera_detection.py --json output, saved to a file")
     ap.add_argument("--calibration", help="training/calibrate.py's printed json, saved to a file")
+    ap.add_argument("--calibration-approx", help="the same of calibrate.py --iou approx")
     ap.add_argument("--out", default=os.path.join(ROOT, "models", "MODEL_CARD.md"))
     args = ap.parse_args(argv)
     import torch
@@ -431,7 +443,7 @@ def main(argv=None) -> int:
         fine_output=(" Second output `preds_fine` float32 1x216x29x52, the contract's optional fine level (its sizes in"
                      " anchors.json `fine`)." if ck.get("head") in FINE_LEVEL_HEADS else ""), conf_note=conf_target_note(segs, ck["step"]),
         match_note=match_note(segs, ck["step"]),
-        recovered_line=recovered_line(log_path), averaged=averaged_note(ck), calibration=calibration_note(args.calibration),
+        recovered_line=recovered_line(log_path), averaged=averaged_note(ck), calibration=calibration_note(args.calibration) + approx_calibration_note(args.calibration_approx),
         calibration_limit=CALIBRATION_LIMIT if args.calibration else "",
         status=args.status, step=ck["step"], run=ck.get("run"), size_mb=ex.get("size_mb", "?"),
         min_score=ev["min_score"],

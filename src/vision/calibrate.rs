@@ -108,9 +108,10 @@ pub struct ScoreCalibration {
 }
 
 impl ScoreCalibration {
-    /// Checks the block; the error names the field (prefixed `score_calibration.`).
-    pub(super) fn from_file(f: &CalibrationFile) -> Result<Self, String> {
-        let at = |field: &str, msg: String| format!("score_calibration.{field}: {msg}");
+    /// Checks the block; the error names the field, prefixed by the block's key in anchors.json
+    /// (`block`: `score_calibration` or `score_calibration_approx`).
+    pub(super) fn from_file(f: &CalibrationFile, block: &str) -> Result<Self, String> {
+        let at = |field: &str, msg: String| format!("{block}.{field}: {msg}");
         if !(f.candidate_min_score.is_finite() && (0.0..1.0).contains(&f.candidate_min_score)) {
             return Err(at(
                 "candidate_min_score",
@@ -177,7 +178,7 @@ mod tests {
 
     fn parse(v: serde_json::Value) -> Result<ScoreCalibration, String> {
         let f: CalibrationFile = serde_json::from_value(v).map_err(|e| e.to_string())?;
-        ScoreCalibration::from_file(&f)
+        ScoreCalibration::from_file(&f, "score_calibration")
     }
 
     fn block(features: &[&str], weights: &[f64]) -> serde_json::Value {

@@ -17,7 +17,8 @@
 //! survives too), but at threshold 0.5 the select runs over tens of anchors, not all of them. The
 //! best `top_n` logits (sigmoid is monotonic) are then thresholded exactly, decoded and handed to NMS, and NMS's
 //! survivors to box voting (`vote.rs`), then to the score calibration where anchors.json has one
-//! (`calibrate.rs`; its candidates start at its own raw-score floor, 0.05, so the select then runs
+//! for the IoU in use (`score_calibration` for the exact IoU, `score_calibration_approx` for IoU*:
+//! the voter features depend on which IoU counts the voters; `calibrate.rs`; its candidates start at its own raw-score floor, 0.05, so the select then runs
 //! over more anchors: decode+NMS 0.17 → 0.50 ms, docs/detector-performance.md). Boxes are normalized (w = long side, θ in [0, π)) and not
 //! clipped to the image: clipping an oriented box changes its shape, and a bottle cut by the border
 //! still has its true centre outside.
@@ -93,6 +94,8 @@ struct AnchorsFile {
     fine: Option<FineFile>,
     #[serde(default)]
     score_calibration: Option<CalibrationFile>,
+    #[serde(default)]
+    score_calibration_approx: Option<CalibrationFile>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -153,8 +156,11 @@ pub struct Anchors {
     pub std: [f32; 3],
     /// The second, finer level, where the model has one.
     pub fine: Option<FineLevel>,
-    /// The score calibration fitted for this model (`calibrate.rs`), where it has one.
+    /// The score calibration fitted for this model with exact-IoU NMS and voting (`calibrate.rs`),
+    /// where it has one.
     pub calibration: Option<ScoreCalibration>,
+    /// The one fitted with IoU* NMS and voting (anchors.json `score_calibration_approx`).
+    pub calibration_approx: Option<ScoreCalibration>,
     /// Where it was read from, for error messages.
     pub path: PathBuf,
 }
@@ -237,7 +243,11 @@ impl Anchors {
             return Err(err(format!("mean[{n}] is not finite")));
         }
         let calibration = (f.score_calibration.as_ref())
-            .map(ScoreCalibration::from_file)
+            .map(|c| ScoreCalibration::from_file(c, "score_calibration"))
+            .transpose()
+            .map_err(err)?;
+        let calibration_approx = (f.score_calibration_approx.as_ref())
+            .map(|c| ScoreCalibration::from_file(c, "score_calibration_approx"))
             .transpose()
             .map_err(err)?;
         Ok(Self {
@@ -249,6 +259,7 @@ impl Anchors {
             std: f.std,
             fine,
             calibration,
+            calibration_approx,
             path: path.to_path_buf(),
         })
     }
@@ -266,6 +277,19 @@ impl Anchors {
     /// Anchors of both levels.
     pub fn anchor_count(&self) -> usize {
         self.coarse_count() + self.fine.as_ref().map_or(0, FineLevel::anchor_count)
+    }
+
+    /// The score calibration that post-processing with `iou` applies: the one fitted with that
+    /// IoU, else (IoU* on a file fitted with the exact IoU only, which `calibration_caveat` warns
+    /// about) the exact one.
+    pub fn calibration_for(&self, iou: IouKind) -> Option<&ScoreCalibration> {
+        match iou {
+            IouKind::Exact => self.calibration.as_ref(),
+            IouKind::Approx => self
+                .calibration_approx
+                .as_ref()
+                .or(self.calibration.as_ref()),
+        }
     }
 }
 
@@ -310,14 +334,18 @@ fn by_score_then_id(a: &(f32, usize), b: &(f32, usize)) -> Ordering {
         .then(a.1.cmp(&b.1))
 }
 
-/// Why these settings do not fit this model's score calibration, where they do not: its voter
-/// features were counted with the exact IoU, and IoU* counts other voters, so the scores drift
-/// off the fit (committed model, test split: AP@0.5 0.682 exact, 0.669 approx).
+/// Why these settings do not fit this model's score calibration, where they do not: a file with
+/// only the exact-IoU fit, used with IoU*, whose voters are other ones, so the scores drift off
+/// the fit (`training/calibrate.py --iou approx` writes the block that fits).
 pub fn calibration_caveat(anchors: &Anchors, cfg: &DecodeConfig) -> Option<String> {
-    (anchors.calibration.is_some() && cfg.iou == IouKind::Approx).then(|| {
+    (cfg.iou == IouKind::Approx
+        && anchors.calibration.is_some()
+        && anchors.calibration_approx.is_none())
+    .then(|| {
         format!(
-            "iou = approx, but the score calibration in {} was fitted on exact-IoU voters: \
-             its scores are off the fit (use iou = exact)",
+            "iou = approx, but {} has no score_calibration_approx, and its score_calibration \
+             was fitted on exact-IoU voters: its scores are off the fit (use iou = exact, or \
+             fit one with training/calibrate.py --iou approx)",
             anchors.path.display()
         )
     })
@@ -449,7 +477,7 @@ impl Decoder {
                 )))
             }
         };
-        let floor = match &self.anchors.calibration {
+        let floor = match self.anchors.calibration_for(cfg.iou) {
             Some(cal) => cal.candidate_min_score,
             None => cfg.score_threshold,
         };
@@ -488,8 +516,7 @@ impl Decoder {
             }
         }
         nms_into(&self.boxes, cfg.nms_iou, cfg.iou, &mut self.kept);
-        let calibrated = self.anchors.calibration.is_some();
-        if cfg.vote || calibrated {
+        if cfg.vote || self.anchors.calibration_for(cfg.iou).is_some() {
             vote_and_support(
                 &mut self.kept,
                 &self.boxes,
@@ -499,7 +526,7 @@ impl Decoder {
                 &mut self.supports,
             );
         }
-        if let Some(cal) = &self.anchors.calibration {
+        if let Some(cal) = self.anchors.calibration_for(cfg.iou) {
             for (det, &support) in self.kept.iter_mut().zip(&self.supports) {
                 det.score = cal.score(&det.obb, det.score, support);
             }
@@ -638,7 +665,7 @@ mod tests {
             "candidate_min_score": 0.05, "features": ["logit"], "weights": [1.0], "bias": 0.0,
             "fitted_on": "t"
         });
-        let calibrated = calibrated_anchors(cal).unwrap();
+        let calibrated = calibrated_anchors(cal.clone()).unwrap();
         let approx = DecodeConfig {
             iou: IouKind::Approx,
             ..DecodeConfig::default()
@@ -653,6 +680,42 @@ mod tests {
             None
         );
         assert_eq!(calibration_caveat(&test_anchors(), &approx), None);
+        // A file with the IoU* fit too needs no caveat.
+        let mut v = test_anchors_json();
+        v["score_calibration"] = cal.clone();
+        v["score_calibration_approx"] = cal;
+        let both = Anchors::parse(&v.to_string(), Path::new("both.json")).unwrap();
+        assert_eq!(calibration_caveat(&both, &approx), None);
+    }
+
+    #[test]
+    fn each_iou_applies_the_calibration_fitted_with_it() {
+        // Exact: score = sigmoid(logit) as raw; approx: sigmoid(logit - 1). A lone box, raw 0.95.
+        let mut v = test_anchors_json();
+        v["score_calibration"] = serde_json::json!({"candidate_min_score": 0.05,
+            "features": ["logit"], "weights": [1.0], "bias": 0.0});
+        v["score_calibration_approx"] = serde_json::json!({"candidate_min_score": 0.05,
+            "features": ["logit"], "weights": [1.0], "bias": -1.0});
+        let mut d = Decoder::new(Anchors::parse(&v.to_string(), Path::new("both.json")).unwrap());
+        let mut p = quiet_preds();
+        p[index(0, 5, 3, 2)] = 3.0;
+        let exact = DecodeConfig::default();
+        let approx = DecodeConfig {
+            iou: IouKind::Approx,
+            ..exact
+        };
+        let e = d.decode(&p, None, &exact).unwrap().to_vec();
+        let a = d.decode(&p, None, &approx).unwrap().to_vec();
+        assert_eq!((e.len(), a.len()), (1, 1), "{e:?} {a:?}");
+        assert!((e[0].score - sigmoid(3.0)).abs() < 1e-6, "{e:?}");
+        assert!((a[0].score - sigmoid(2.0)).abs() < 1e-6, "{a:?}");
+        // Without the IoU* block, IoU* falls back to the exact fit.
+        v.as_object_mut()
+            .unwrap()
+            .remove("score_calibration_approx");
+        let mut d = Decoder::new(Anchors::parse(&v.to_string(), Path::new("one.json")).unwrap());
+        let a = d.decode(&p, None, &approx).unwrap().to_vec();
+        assert!((a[0].score - sigmoid(3.0)).abs() < 1e-6, "{a:?}");
     }
 
     #[test]
@@ -663,8 +726,14 @@ mod tests {
         assert!(e.contains("cal-anchors.json") && e.contains("note"), "{e}");
         let cal = serde_json::json!({"candidate_min_score": 0.05, "features": ["log_voters", "area"],
                                      "weights": [2.0, 1.0], "bias": -1.0});
-        let e = calibrated_anchors(cal).unwrap_err().to_string();
+        let e = calibrated_anchors(cal.clone()).unwrap_err().to_string();
         assert!(e.contains("score_calibration.features[1]"), "{e}");
+        let mut v = test_anchors_json();
+        v["score_calibration_approx"] = cal;
+        let e = Anchors::parse(&v.to_string(), Path::new("a.json"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("score_calibration_approx.features[1]"), "{e}");
     }
 
     #[test]

@@ -6,7 +6,8 @@ pipeline with each. Same post-processing as the Rust side: top-N by score (ties:
 first, id = k*Fh*Fw + i*Fw + j), keep score >= threshold, normalize (w = long side, θ in [0, π)),
 greedy NMS (only kept boxes suppress) with the exact polygon IoU (shapely) or the paper's IoU*, then
 box voting (each kept box := score-weighted mean of the candidates overlapping it by > nms_iou), then,
-where anchors.json has a `score_calibration`, each kept box's score := sigmoid(bias + weights · features)
+where anchors.json has a calibration for the IoU in use (`score_calibration_approx` for IoU* where present, else
+`score_calibration`), each kept box's score := sigmoid(bias + weights · features)
 of its raw score, its sides and its voters (count and score sum), candidates taken from the block's
 `candidate_min_score` and the threshold applied to the new score, best first (ties: lower anchor id).
 """
@@ -113,7 +114,7 @@ def decode(preds, anchors: dict, threshold=0.5, top_n=64, nms_iou=0.4, iou="exac
     ids after the coarse ones] -> list of (box [cx, cy, w, h, theta], score, anchor id), best first."""
     if (preds_fine is None) != ("fine" not in anchors):
         raise ValueError("ref_decode: preds_fine must be given exactly when anchors.json has a fine level")
-    cal = anchors.get("score_calibration")
+    cal = (anchors.get("score_calibration_approx") if iou == "approx" else None) or anchors.get("score_calibration")
     floor = threshold if cal is None else cal["candidate_min_score"]
     levels = [_level(preds, anchors, anchors, 0)]
     if preds_fine is not None:

@@ -83,8 +83,9 @@ def training_decode():
 
 
 def calibrated_stand_in() -> Path:
-    """The fine stand-in with a made-up score calibration (every feature, weights chosen to reorder the
-    boxes), written to a temporary directory once per run."""
+    """The fine stand-in with made-up score calibrations (every feature, weights chosen to reorder the
+    boxes; the IoU* block differs from the exact one, so using the wrong one shows), written to a temporary
+    directory once per run."""
     global _CALIBRATED
     if _CALIBRATED is None:
         d = Path(tempfile.mkdtemp(prefix="aerograsp-calibrated-"))
@@ -94,6 +95,8 @@ def calibrated_stand_in() -> Path:
             candidate_min_score=0.3, bias=-1.5, fitted_on="made up for the cross-check",
             features=["logit", "log_long_px", "log_short_px", "log_long_px_sq", "log_voters", "log_voter_score_sum"],
             weights=[0.8, 1.2, -0.7, -0.1, 1.5, -0.4])
+        anchors["score_calibration_approx"] = dict(
+            anchors["score_calibration"], bias=-0.5, weights=[0.5, 1.0, -0.2, -0.1, 0.7, 0.6])
         (d / "anchors.json").write_text(json.dumps(anchors))
         _CALIBRATED = d / "stub_detector.onnx"
     return _CALIBRATED
@@ -171,7 +174,7 @@ def test_rust_pipeline_matches_onnxruntime_and_reference(binary, tmp_path, name,
         paths.append(p)
     report = run_detect(binary, model, paths, threshold, iou, voting)
     sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
-    train = training_decode() if iou == "exact" else None
+    train = training_decode()
     total = 0
     for p, rgb, res in zip(paths, arrays, report["images"]):
         assert res["error"] is None and not res["resized"]
@@ -181,13 +184,14 @@ def test_rust_pipeline_matches_onnxruntime_and_reference(binary, tmp_path, name,
         assert_same(res["detections"], [(b, s) for b, s, _ in ref], f"{name}/{p.name} vs ref_decode")
         assert [d["anchor"] for d in res["detections"]] == [a for _, _, a in ref]
         if train is not None:
-            boxes, scores = train.detect(outs if fine is not None else outs[0], anchors, min_score=threshold, top_n=64, nms_iou=0.4, vote=voting)
+            boxes, scores = train.detect(outs if fine is not None else outs[0], anchors, min_score=threshold, top_n=64,
+                                         nms_iou=0.4, vote=voting, iou=iou)
             assert_same(res["detections"], list(zip(boxes.tolist(), scores.tolist())),
                         f"{name}/{p.name} vs training decode.py")
         total += len(res["detections"])
     assert total > 0, f"{name}: no boxes on these scenes, so nothing was compared"
     if "score_calibration" in anchors:
-        raw = {k: v for k, v in anchors.items() if k != "score_calibration"}
+        raw = {k: v for k, v in anchors.items() if k not in ("score_calibration", "score_calibration_approx")}
         rescored = [[round(d["score"], 6) for d in r["detections"]] for r in report["images"]]
         plain = []
         for rgb in arrays:
@@ -196,6 +200,16 @@ def test_rust_pipeline_matches_onnxruntime_and_reference(binary, tmp_path, name,
                                     preds_fine=outs[1] if len(outs) > 1 else None)
             plain.append([round(s, 6) for _, s, _ in ref])
         assert rescored != plain, f"{name}: the calibration changed no score, so it was not compared"
+        if iou == "approx" and "score_calibration_approx" in anchors:
+            # the IoU* block was the one applied: the exact block alone gives other scores
+            exact_only = {k: v for k, v in anchors.items() if k != "score_calibration_approx"}
+            other = []
+            for rgb in arrays:
+                outs = sess.run(None, {sess.get_inputs()[0].name: ref_decode.preprocess(rgb, exact_only)})
+                ref = ref_decode.decode(outs[0], exact_only, threshold=threshold, iou=iou, voting=voting,
+                                        preds_fine=outs[1] if len(outs) > 1 else None)
+                other.append([round(s, 6) for _, s, _ in ref])
+            assert rescored != other, f"{name}: the IoU* calibration gave the exact one's scores"
     if "fine" in anchors:
         n_coarse = 81 * anchors["grid"][0] * anchors["grid"][1]
         assert any(d["anchor"] >= n_coarse for r in report["images"] for d in r["detections"]), \

@@ -3,9 +3,11 @@
 The Rust cross-check imports this with the test venv (numpy, onnxruntime, shapely; no torch), so
 nothing here may import torch. Post-processing (ours; the contract fixes only the decode):
 keep the TOP_N highest scores (SqueezeDet's TOP_N_DETECTION = 64), drop scores below `min_score`,
-then greedy NMS (a box suppressed by a kept box only) with exact rotated polygon IoU > `nms_iou`,
-then box voting (`vote_boxes`, as Rust `vision::vote`), then the score calibration where anchors.json
-has one (calibrate.py, as Rust `vision::calibrate`).
+then greedy NMS (a box suppressed by a kept box only) with exact rotated polygon IoU > `nms_iou` (or the
+paper's IoU* with iou="approx"), then box voting (`vote_boxes`, as Rust `vision::vote`), then the score
+calibration where anchors.json has one for that IoU (calibrate.py, as Rust `vision::calibrate`):
+`score_calibration` for the exact IoU, `score_calibration_approx` for IoU* where the file has it (else the
+exact one, whose voters were counted with the other IoU).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import math
 import numpy as np
 
 from . import calibrate
-from .geometry import canonical, rotated_iou
+from .geometry import IOU, canonical
 
 TOP_N = 64
 NMS_IOU = 0.4
@@ -93,28 +95,33 @@ def _decode_level(preds, anchors: dict, level):
     return boxes, score.reshape(-1)
 
 
-def nms(boxes, scores, nms_iou: float = NMS_IOU):
-    """Greedy NMS by exact rotated IoU; returns kept indices, best first."""
+CALIBRATION_KEY = {"exact": "score_calibration", "approx": "score_calibration_approx"}
+
+
+def nms(boxes, scores, nms_iou: float = NMS_IOU, iou: str = "exact"):
+    """Greedy NMS by rotated IoU (`iou`: "exact" or the paper's "approx"); returns kept indices, best first."""
+    f = IOU[iou]
     order = np.argsort(-scores, kind="stable")
     keep: list[int] = []
     for i in order:
-        if all(rotated_iou(boxes[i], boxes[j]) <= nms_iou for j in keep):
+        if all(f(boxes[i], boxes[j]) <= nms_iou for j in keep):
             keep.append(int(i))
     return np.array(keep, dtype=np.int64)
 
 
-def vote_and_support(boxes, scores, keep, vote_iou: float):
+def vote_and_support(boxes, scores, keep, vote_iou: float, iou: str = "exact"):
     """Box voting and the voters' support in one pass: each kept box -> the score-weighted mean of the
     boxes overlapping it by > vote_iou (itself included), and the count and summed score of those voters
     (the score calibration's evidence, calibrate.py). Centre arithmetic, sides geometric, theta the
     doubled-angle circular mean (1 and 179 deg average to 0, not 90); voters at right angles to each other
     leave the kept box's theta. Returns (voted boxes (M,5), counts (M,), score sums (M,)).
     """
+    f = IOU[iou]
     cb = np.stack(canonical(*np.asarray(boxes, dtype=np.float64).T), axis=1)
     out = np.empty((len(keep), 5))
     counts, sums = np.zeros(len(keep), dtype=np.int64), np.zeros(len(keep))
     for n, k in enumerate(keep):
-        m = np.array([rotated_iou(cb[k], c) > vote_iou for c in cb])
+        m = np.array([f(cb[k], c) > vote_iou for c in cb])
         wt = scores[m]
         sw = wt.sum()
         counts[n], sums[n] = int(m.sum()), float(sw)
@@ -129,36 +136,44 @@ def vote_and_support(boxes, scores, keep, vote_iou: float):
     return out, counts, sums
 
 
-def vote_boxes(boxes, scores, keep, vote_iou: float):
+def vote_boxes(boxes, scores, keep, vote_iou: float, iou: str = "exact"):
     """Box voting alone (vote_and_support's boxes)."""
-    return vote_and_support(boxes, scores, keep, vote_iou)[0]
+    return vote_and_support(boxes, scores, keep, vote_iou, iou)[0]
 
 
-def kept_boxes(preds, anchors: dict, floor: float, top_n: int = TOP_N, nms_iou: float = NMS_IOU, vote: bool = True):
+def kept_boxes(preds, anchors: dict, floor: float, top_n: int = TOP_N, nms_iou: float = NMS_IOU, vote: bool = True,
+               iou: str = "exact"):
     """Decode, top-N, raw-score floor, NMS, then box voting unless vote=False; the raw scores and the voters'
     support come along. Returns (boxes (M,5), raw scores (M,), voter counts (M,), voter score sums (M,))."""
     boxes, scores = decode_all(preds, anchors)
     top = np.argsort(-scores, kind="stable")[:top_n]
     top = top[scores[top] >= floor]
     b, s = boxes[top], scores[top]
-    keep = nms(b, s, nms_iou)
+    keep = nms(b, s, nms_iou, iou)
     if len(keep) == 0:
         return np.zeros((0, 5)), np.zeros((0,)), np.zeros((0,), dtype=np.int64), np.zeros((0,))
-    voted, counts, sums = vote_and_support(b, s, keep, nms_iou)
+    voted, counts, sums = vote_and_support(b, s, keep, nms_iou, iou)
     return (voted if vote else b[keep]), s[keep], counts, sums
 
 
+def calibration_for(anchors: dict, iou: str = "exact"):
+    """The score calibration block that post-processing with `iou` uses, or None: the one fitted with that
+    IoU's voters, else (IoU* on a file fitted with the exact IoU only) the exact one."""
+    return anchors.get(CALIBRATION_KEY[iou]) or anchors.get("score_calibration")
+
+
 def detect(preds, anchors: dict, min_score: float = MIN_SCORE, top_n: int = TOP_N, nms_iou: float = NMS_IOU,
-           vote: bool = True):
-    """Full post-processing: decode, top-N, score threshold, NMS, box voting (unless vote=False), and the
-    score calibration where anchors.json has one (calibrate.py: candidates from its candidate_min_score,
-    `min_score` then applies to the calibrated score, best first). Returns (boxes (M,5), scores (M,))."""
-    cal = anchors.get("score_calibration")
+           vote: bool = True, iou: str = "exact"):
+    """Full post-processing: decode, top-N, score threshold, NMS with `iou`, box voting (unless vote=False), and
+    the score calibration where anchors.json has one (`calibration_for`; candidates from its
+    candidate_min_score, `min_score` then applies to the calibrated score, best first).
+    Returns (boxes (M,5), scores (M,))."""
+    cal = calibration_for(anchors, iou)
     if cal is None:
-        out, raw, _, _ = kept_boxes(preds, anchors, min_score, top_n, nms_iou, vote)
+        out, raw, _, _ = kept_boxes(preds, anchors, min_score, top_n, nms_iou, vote, iou)
         return out, raw
     calibrate.check(cal)
-    out, raw, counts, sums = kept_boxes(preds, anchors, cal["candidate_min_score"], top_n, nms_iou, vote)
+    out, raw, counts, sums = kept_boxes(preds, anchors, cal["candidate_min_score"], top_n, nms_iou, vote, iou)
     new = np.array([calibrate.calibrated(cal, *row) for row in zip(out, raw, counts, sums)])
     order = np.argsort(-new, kind="stable")
     order = order[new[order] >= min_score]
@@ -166,8 +181,8 @@ def detect(preds, anchors: dict, min_score: float = MIN_SCORE, top_n: int = TOP_
 
 
 def without_calibration(anchors: dict) -> dict:
-    """The same table with the score calibration left out: raw network scores (what calibrate.py fits on)."""
-    return {k: v for k, v in anchors.items() if k != "score_calibration"}
+    """The same table with both score calibrations left out: raw network scores (what calibrate.py fits on)."""
+    return {k: v for k, v in anchors.items() if k not in CALIBRATION_KEY.values()}
 
 
 def load_anchors(path) -> dict:

@@ -1,4 +1,4 @@
-"""Oriented-box geometry in numpy: corners, angle wrapping, exact polygon IoU.
+"""Oriented-box geometry in numpy: corners, angle wrapping, exact polygon IoU and the paper's IoU*.
 
 Boxes are (cx, cy, w, h, theta) in pixels of the 424x240 image, long side `w`, theta the angle of
 the long side from image +x towards +y (y down), in [0, pi). Kept free of torch so the reference
@@ -103,6 +103,25 @@ def rotated_iou(b1, b2) -> float:
     if union <= 0:
         return 0.0
     return float(min(max(inter / union, 0.0), 1.0))
+
+
+def approx_iou(b1, b2) -> float:
+    """The paper's IoU* = IoU_hbb * (1 - dtheta/pi), read as Rust `vision::iou` reads it: IoU_hbb of the two
+    canonical boxes taken as unrotated (cx, cy, w, h) rectangles, dtheta folded into [0, pi/2] (so 1 and
+    179 deg are 2 deg apart). Zero-size or non-finite boxes give 0."""
+    a = np.stack(canonical(*np.array(b1, dtype=np.float64).reshape(5)))
+    b = np.stack(canonical(*np.array(b2, dtype=np.float64).reshape(5)))
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))) or a[2] * a[3] <= 0 or b[2] * b[3] <= 0:
+        return 0.0
+    ix = max(0.0, min(a[0] + a[2] / 2, b[0] + b[2] / 2) - max(a[0] - a[2] / 2, b[0] - b[2] / 2))
+    iy = max(0.0, min(a[1] + a[3] / 2, b[1] + b[3] / 2) - max(a[1] - a[3] / 2, b[1] - b[3] / 2))
+    inter = ix * iy
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    hbb = 0.0 if union <= 0 else min(max(inter / union, 0.0), 1.0)
+    return float(hbb * (1 - float(angle_error(a[4], b[4])) / PI))
+
+
+IOU = {"exact": rotated_iou, "approx": approx_iou}
 
 
 def angle_error(t1, t2):

@@ -87,3 +87,17 @@ def test_detect_rescores_reorders_and_thresholds_the_calibrated_score():
 def test_detect_refuses_a_bad_block():
     with pytest.raises(ValueError, match="features"):
         D.detect(quiet()[None], dict(ANCH, score_calibration=block(features=[])), min_score=0.5)
+
+
+def test_each_iou_applies_its_own_block_and_approx_falls_back_to_exact():
+    p = quiet()
+    p[5, 3, 2] = 3.0  # a lone box, raw 0.95
+    exact, approx = block(features=["logit"], weights=[1.0], bias=0.0), block(features=["logit"], weights=[1.0], bias=-1.0)
+    both = dict(ANCH, score_calibration=exact, score_calibration_approx=approx)
+    _, s_exact = D.detect(p[None], both, min_score=0.0)
+    _, s_approx = D.detect(p[None], both, min_score=0.0, iou="approx")
+    assert s_exact[0] == pytest.approx(1 / (1 + math.exp(-3)), abs=1e-6)
+    assert s_approx[0] == pytest.approx(1 / (1 + math.exp(-2)), abs=1e-6)
+    _, s_fallback = D.detect(p[None], dict(ANCH, score_calibration=exact), min_score=0.0, iou="approx")
+    assert s_fallback[0] == pytest.approx(s_exact[0])
+    assert "score_calibration_approx" not in D.without_calibration(both)

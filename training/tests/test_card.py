@@ -163,6 +163,9 @@ def test_calibration_note_reads_calibrate_py_output(tmp_path):
     assert "logit, log_voters" in note and "training/data/val, 500 images" in note
     assert "0.634 -> 0.675, 0.616 -> 0.656" in note
     assert write_card.calibration_note(None) == ""
+    approx = write_card.approx_calibration_note(str(p))
+    assert "score_calibration_approx" in approx and "0.634 -> 0.675, 0.616 -> 0.656" in approx
+    assert write_card.approx_calibration_note(None) == ""
 
 
 def test_the_calibration_limit_is_a_list_item():

@@ -108,3 +108,18 @@ def test_vote_leaves_boxes_without_overlapping_voters_alone():
     boxes = np.array([[100.0, 50.0, 40.0, 10.0, 0.3], [300.0, 50.0, 40.0, 10.0, 1.0]])
     v = D.vote_boxes(boxes, np.array([0.9, 0.8]), [0, 1], 0.4)
     np.testing.assert_allclose(v, boxes, atol=1e-12)
+
+
+def test_approx_iou_folds_the_angle_like_the_rust_iou_star():
+    from aerograsp_train.geometry import approx_iou
+
+    a = [100.0, 50.0, 40.0, 10.0, math.radians(1)]
+    assert approx_iou(a, a) == pytest.approx(1.0)
+    # 1 deg vs 179 deg: 2 deg apart, not 178
+    assert approx_iou(a, [100.0, 50.0, 40.0, 10.0, math.radians(179)]) == pytest.approx(1 - 2 / 180)
+    # at right angles the factor is 1/2; w/h given swapped is the same box
+    assert approx_iou(a, [100.0, 50.0, 10.0, 40.0, math.radians(91)]) == pytest.approx(1.0)
+    assert approx_iou(a, [100.0, 50.0, 40.0, 10.0, math.radians(91)]) == pytest.approx(0.5)
+    assert approx_iou(a, [200.0, 50.0, 40.0, 10.0, 0.0]) == 0.0
+    assert approx_iou(a, [100.0, 50.0, 0.0, 10.0, 0.0]) == 0.0
+    assert approx_iou(a, [float("nan"), 50.0, 40.0, 10.0, 0.0]) == 0.0
