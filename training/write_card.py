@@ -371,7 +371,10 @@ def main(argv=None) -> int:
     ck = torch.load(args.ckpt, map_location="cpu", weights_only=False)
     ev = json.load(open(args.eval))
     ex = json.load(open(args.export_json)) if args.export_json else {}
-    shards = sorted(glob.glob(os.path.join(HERE, "data", "train", "shard_*", "labels.json")))
+    # "at the time of this export": shards rendered later (a card rewritten afterwards) are not counted
+    exported_at = os.path.getmtime(args.export_json or args.ckpt)
+    shards = sorted(f for f in glob.glob(os.path.join(HERE, "data", "train", "shard_*", "labels.json"))
+                    if os.path.getmtime(f) <= exported_at)
     n_train = sum(len(json.load(open(f))["images"]) for f in shards if "shard_sitl_" not in f)
     sitl = [f for f in shards if "shard_sitl_" in f]
     n_sitl = sum(len(json.load(open(f))["images"]) for f in sitl)
