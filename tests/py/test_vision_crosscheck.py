@@ -191,25 +191,23 @@ def test_rust_pipeline_matches_onnxruntime_and_reference(binary, tmp_path, name,
         total += len(res["detections"])
     assert total > 0, f"{name}: no boxes on these scenes, so nothing was compared"
     if "score_calibration" in anchors:
-        raw = {k: v for k, v in anchors.items() if k not in ("score_calibration", "score_calibration_approx")}
+        def ref_scores(table: dict) -> list[list[float]]:
+            """ref_decode's scores of every scene with another anchors table (other calibration blocks)."""
+            out = []
+            for rgb in arrays:
+                outs = sess.run(None, {sess.get_inputs()[0].name: ref_decode.preprocess(rgb, table)})
+                ref = ref_decode.decode(outs[0], table, threshold=threshold, iou=iou, voting=voting,
+                                        preds_fine=outs[1] if len(outs) > 1 else None)
+                out.append([round(s, 6) for _, s, _ in ref])
+            return out
+
         rescored = [[round(d["score"], 6) for d in r["detections"]] for r in report["images"]]
-        plain = []
-        for rgb in arrays:
-            outs = sess.run(None, {sess.get_inputs()[0].name: ref_decode.preprocess(rgb, raw)})
-            ref = ref_decode.decode(outs[0], raw, threshold=threshold, iou=iou, voting=voting,
-                                    preds_fine=outs[1] if len(outs) > 1 else None)
-            plain.append([round(s, 6) for _, s, _ in ref])
-        assert rescored != plain, f"{name}: the calibration changed no score, so it was not compared"
+        raw = {k: v for k, v in anchors.items() if k not in ("score_calibration", "score_calibration_approx")}
+        assert rescored != ref_scores(raw), f"{name}: the calibration changed no score, so it was not compared"
         if iou == "approx" and "score_calibration_approx" in anchors:
             # the IoU* block was the one applied: the exact block alone gives other scores
             exact_only = {k: v for k, v in anchors.items() if k != "score_calibration_approx"}
-            other = []
-            for rgb in arrays:
-                outs = sess.run(None, {sess.get_inputs()[0].name: ref_decode.preprocess(rgb, exact_only)})
-                ref = ref_decode.decode(outs[0], exact_only, threshold=threshold, iou=iou, voting=voting,
-                                        preds_fine=outs[1] if len(outs) > 1 else None)
-                other.append([round(s, 6) for _, s, _ in ref])
-            assert rescored != other, f"{name}: the IoU* calibration gave the exact one's scores"
+            assert rescored != ref_scores(exact_only), f"{name}: the IoU* calibration gave the exact one's scores"
     if "fine" in anchors:
         n_coarse = 81 * anchors["grid"][0] * anchors["grid"][1]
         assert any(d["anchor"] >= n_coarse for r in report["images"] for d in r["detections"]), \
