@@ -18,8 +18,8 @@
 //! best `top_n` logits (sigmoid is monotonic) are then thresholded exactly, decoded and handed to NMS, and NMS's
 //! survivors to box voting (`vote.rs`), then to the score calibration where anchors.json has one
 //! for the IoU in use (`score_calibration` for the exact IoU, `score_calibration_approx` for IoU*:
-//! the voter features depend on which IoU counts the voters; `calibrate.rs`; its candidates start at its own raw-score floor, 0.05, so the select then runs
-//! over more anchors: decode+NMS 0.17 → 0.50 ms, docs/detector-performance.md). Boxes are normalized (w = long side, θ in [0, π)) and not
+//! the voter features depend on which IoU counts the voters; `calibrate.rs`). Its candidates
+//! start at its own raw-score floor, 0.05, so the select then runs over more anchors: decode+NMS 0.17 → 0.50 ms, docs/detector-performance.md). Boxes are normalized (w = long side, θ in [0, π)) and not
 //! clipped to the image: clipping an oriented box changes its shape, and a bottle cut by the border
 //! still has its true centre outside.
 
@@ -334,21 +334,28 @@ fn by_score_then_id(a: &(f32, usize), b: &(f32, usize)) -> Ordering {
         .then(a.1.cmp(&b.1))
 }
 
-/// Why these settings do not fit this model's score calibration, where they do not: a file with
-/// only the exact-IoU fit, used with IoU*, whose voters are other ones, so the scores drift off
-/// the fit (`training/calibrate.py --iou approx` writes the block that fits).
+/// Why these settings do not fit this model's score calibration, where they do not: a file whose
+/// only fit is for the other IoU. Used with IoU*, the exact-IoU fit sees other voters, so its
+/// scores drift off the fit; used with the exact IoU, an IoU*-only file is not applied at all.
 pub fn calibration_caveat(anchors: &Anchors, cfg: &DecodeConfig) -> Option<String> {
-    (cfg.iou == IouKind::Approx
-        && anchors.calibration.is_some()
-        && anchors.calibration_approx.is_none())
-    .then(|| {
-        format!(
-            "iou = approx, but {} has no score_calibration_approx, and its score_calibration \
+    let path = anchors.path.display();
+    match (
+        cfg.iou,
+        anchors.calibration.is_some(),
+        anchors.calibration_approx.is_some(),
+    ) {
+        (IouKind::Approx, true, false) => Some(format!(
+            "iou = approx, but {path} has no score_calibration_approx, and its score_calibration \
              was fitted on exact-IoU voters: its scores are off the fit (use iou = exact, or \
-             fit one with training/calibrate.py --iou approx)",
-            anchors.path.display()
-        )
-    })
+             fit one with training/calibrate.py --iou approx)"
+        )),
+        (IouKind::Exact, false, true) => Some(format!(
+            "iou = exact, but {path} has only score_calibration_approx (fitted on IoU* voters): \
+             the scores and the threshold are the raw ones (fit score_calibration with \
+             training/calibrate.py)"
+        )),
+        _ => None,
+    }
 }
 
 impl Decoder {
@@ -686,6 +693,15 @@ mod tests {
         v["score_calibration_approx"] = cal;
         let both = Anchors::parse(&v.to_string(), Path::new("both.json")).unwrap();
         assert_eq!(calibration_caveat(&both, &approx), None);
+        // An IoU*-only file is not applied with the exact IoU, and says so.
+        v.as_object_mut().unwrap().remove("score_calibration");
+        let approx_only = Anchors::parse(&v.to_string(), Path::new("ao.json")).unwrap();
+        let caveat = calibration_caveat(&approx_only, &DecodeConfig::default()).expect("a caveat");
+        assert!(
+            caveat.contains("ao.json") && caveat.contains("raw"),
+            "{caveat}"
+        );
+        assert_eq!(calibration_caveat(&approx_only, &approx), None);
     }
 
     #[test]
