@@ -156,10 +156,16 @@ def kept_boxes(preds, anchors: dict, floor: float, top_n: int = TOP_N, nms_iou: 
     return (voted if vote else b[keep]), s[keep], counts, sums
 
 
+def calibration_key(anchors: dict, iou: str = "exact"):
+    """The anchors.json key of the score calibration that post-processing with `iou` uses, or None: the block
+    fitted with that IoU's voters, else (IoU* on a file fitted with the exact IoU only) the exact one."""
+    return next((k for k in (CALIBRATION_KEY[iou], "score_calibration") if k in anchors), None)
+
+
 def calibration_for(anchors: dict, iou: str = "exact"):
-    """The score calibration block that post-processing with `iou` uses, or None: the one fitted with that
-    IoU's voters, else (IoU* on a file fitted with the exact IoU only) the exact one."""
-    return anchors.get(CALIBRATION_KEY[iou]) or anchors.get("score_calibration")
+    """That block itself (calibration_key), or None."""
+    key = calibration_key(anchors, iou)
+    return None if key is None else anchors[key]
 
 
 def detect(preds, anchors: dict, min_score: float = MIN_SCORE, top_n: int = TOP_N, nms_iou: float = NMS_IOU,
@@ -168,11 +174,11 @@ def detect(preds, anchors: dict, min_score: float = MIN_SCORE, top_n: int = TOP_
     the score calibration where anchors.json has one (`calibration_for`; candidates from its
     candidate_min_score, `min_score` then applies to the calibrated score, best first).
     Returns (boxes (M,5), scores (M,))."""
-    cal = calibration_for(anchors, iou)
-    if cal is None:
+    key = calibration_key(anchors, iou)
+    if key is None:
         out, raw, _, _ = kept_boxes(preds, anchors, min_score, top_n, nms_iou, vote, iou)
         return out, raw
-    calibrate.check(cal)
+    cal = calibrate.check(anchors[key], key)
     out, raw, counts, sums = kept_boxes(preds, anchors, cal["candidate_min_score"], top_n, nms_iou, vote, iou)
     new = np.array([calibrate.calibrated(cal, *row) for row in zip(out, raw, counts, sums)])
     order = np.argsort(-new, kind="stable")

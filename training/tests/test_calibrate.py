@@ -101,3 +101,8 @@ def test_each_iou_applies_its_own_block_and_approx_falls_back_to_exact():
     _, s_fallback = D.detect(p[None], dict(ANCH, score_calibration=exact), min_score=0.0, iou="approx")
     assert s_fallback[0] == pytest.approx(s_exact[0])
     assert "score_calibration_approx" not in D.without_calibration(both)
+
+
+def test_a_bad_approx_block_is_named_by_its_own_key():
+    with pytest.raises(ValueError, match="score_calibration_approx.features"):
+        D.detect(quiet()[None], dict(ANCH, score_calibration_approx=block(features=[])), min_score=0.5, iou="approx")
