@@ -74,7 +74,12 @@ def main(argv=None) -> int:
                          "a checkpoint without them they start from the outputs on calibration training images")
     ap.add_argument("--calib-images", type=int, default=200, help="training images the low-rank factors start from")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
-                    help="bf16 autocast (fp32 master weights) where the CPU has AVX-512 BF16; auto picks it then")
+                    help="bf16 autocast (fp32 master weights) where the CPU has AVX-512 BF16 or on a GPU; auto picks it then")
+    ap.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
+                    help="where the model trains; auto: cuda where torch sees a GPU, else cpu (checkpoints load on either)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="processes making batches ahead (a GPU outruns one); above 1 the index is fixed at start, "
+                         "so shards rendered later join only at the next resume")
     args = ap.parse_args(argv)
 
     import numpy as np
@@ -88,6 +93,14 @@ def main(argv=None) -> int:
     from aerograsp_train.model import FINE_LEVEL_HEADS, RotationSqueezeDet, grow, param_groups
 
     torch.set_num_threads(args.threads)
+    if args.workers < 1:
+        print(f"train: --workers {args.workers}: want at least 1", file=sys.stderr)
+        return 2
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          "cpu" if args.device == "auto" else args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        print("train: --device cuda, but torch sees no GPU", file=sys.stderr)
+        return 2
     run_dir = os.path.join(HERE, "runs", args.run)
     os.makedirs(run_dir, exist_ok=True)
     last = os.path.join(run_dir, "last.pt")
@@ -104,8 +117,9 @@ def main(argv=None) -> int:
         print(f"train: --low-rank {args.low_rank!r}: " + ("factorizing needs a trained checkpoint" if ck is None else
               f"{last} is already factorized as {ck_ranks}"), file=sys.stderr)
         return 2
-    model = RotationSqueezeDet(head=head, ranks=ck_ranks).to(memory_format=torch.channels_last)
-    bf16 = args.precision == "bf16" or (args.precision == "auto" and bf16_supported(torch))
+    # moved before the optimizer exists, so its state (loaded below) lands on the parameters' device
+    model = RotationSqueezeDet(head=head, ranks=ck_ranks).to(device, memory_format=torch.channels_last)
+    bf16 = args.precision == "bf16" or (args.precision == "auto" and (device.type == "cuda" or bf16_supported(torch)))
     opt = torch.optim.SGD(param_groups(model, args.branch_lr_mult), lr=args.lr, momentum=0.9, weight_decay=1e-4)
     step = 0
     if ck is not None:
@@ -134,8 +148,8 @@ def main(argv=None) -> int:
         return 1
     if ranks != ck_ranks:
         calib = spread(index.items, args.calib_images)
-        dropped = factorize(model, ranks, (torch.from_numpy(load_image(it["path"]))[None] for it in calib))
-        model.to(memory_format=torch.channels_last)
+        dropped = factorize(model, ranks, (torch.from_numpy(load_image(it["path"]))[None].to(device) for it in calib))
+        model.to(device, memory_format=torch.channels_last)
         # the untouched parameters keep their momentum; the new factors start without
         new_opt = torch.optim.SGD(param_groups(model, args.branch_lr_mult), lr=args.lr, momentum=0.9, weight_decay=1e-4)
         for g in new_opt.param_groups:
@@ -151,7 +165,7 @@ def main(argv=None) -> int:
     log = open(os.path.join(run_dir, "log.txt"), "a")
     log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {'resume' if resumed else 'start'} at step {step}, "
               f"{len(index.items)} images, {sum(int(it['difficult'].sum()) for it in index.items)} hidden boxes ignored, "
-              f"{'bf16' if bf16 else 'fp32'}, args {vars(args)}\n")
+              f"{'bf16' if bf16 else 'fp32'} on {device}, args {vars(args)}\n")
     log.write(factor_note)
     log.flush()
     import signal
@@ -172,22 +186,28 @@ def main(argv=None) -> int:
     # each batch still depends only on (seed, step), so a resumed run draws what it would have.
     from concurrent.futures import ThreadPoolExecutor
 
-    prefetch = ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch")
-    pending = prefetch.submit(maker.make, step)
+    ahead = MadeAhead(maker, args.workers, step) if args.workers > 1 else None
+    if ahead is None:
+        prefetch = ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch")
+        pending = prefetch.submit(maker.make, step)
     while step < args.steps:
         t0 = time.time()
-        batch = pending.result()
-        t_data = time.time() - t0
-        if step % 50 == 0 and index.refresh():
-            log.write(f"# step {step}: index now {len(index.items)} images\n")
-        pending = prefetch.submit(maker.make, step + 1)
+        if ahead is not None:
+            batch = ahead.take(step)
+            t_data = time.time() - t0
+        else:
+            batch = pending.result()
+            t_data = time.time() - t0
+            if step % 50 == 0 and index.refresh():
+                log.write(f"# step {step}: index now {len(index.items)} images\n")
+            pending = prefetch.submit(maker.make, step + 1)
         lr = lr_at(step, args.lr, args.warmup)
         for g in opt.param_groups:
             g["lr"] = lr * g.get("lr_mult", 1.0)
         # channels_last + bf16 autocast: 0.67 -> 0.23 s for forward+backward of a crop batch on this
         # 2-core AVX-512 BF16 machine (oneDNN); weights, BN statistics and the loss stay fp32.
-        image = torch.from_numpy(batch["image"]).contiguous(memory_format=torch.channels_last)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        image = torch.from_numpy(batch["image"]).to(device).contiguous(memory_format=torch.channels_last)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             preds = model(image)
         preds = tuple(p.float().contiguous() for p in preds) if isinstance(preds, tuple) else preds.float().contiguous()
         loss, parts = squeezedet_loss(preds, batch, hard_neg=args.hard_neg, conf_target=args.conf_target)
@@ -223,7 +243,39 @@ def main(argv=None) -> int:
             break
     bar.close()
     log.close()
+    if ahead is not None:
+        ahead.close()
     return 0
+
+
+_WORKER_MAKER = None
+
+
+def _make_in_worker(step: int):
+    return _WORKER_MAKER.make(step)
+
+
+class MadeAhead:
+    """Batches made `workers` steps ahead in forked processes, each with its own copy of the BatchMaker.
+    A batch still depends only on (seed, step) and the index, so the run draws what one thread would have."""
+
+    def __init__(self, maker, workers: int, step: int):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        global _WORKER_MAKER
+        _WORKER_MAKER = maker  # inherited by fork, never pickled
+        self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"))
+        self.depth = workers
+        self.pending = {s: self.pool.submit(_make_in_worker, s) for s in range(step, step + workers)}
+
+    def take(self, step: int):
+        batch = self.pending.pop(step).result()
+        self.pending[step + self.depth] = self.pool.submit(_make_in_worker, step + self.depth)
+        return batch
+
+    def close(self):
+        self.pool.shutdown(wait=False, cancel_futures=True)
 
 
 if __name__ == "__main__":

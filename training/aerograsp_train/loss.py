@@ -104,10 +104,14 @@ def squeezedet_loss(preds, batch: dict, hard_neg: float = 0.0, conf_target: str 
     pos_np = batch["pos"].reshape(B, -1)
     if pos_np.shape[1] != N:
         raise ValueError(f"loss: the batch has {pos_np.shape[1]} anchors an image, the head {N}")
-    pos = torch.from_numpy(pos_np.astype(np.float32))
+    # the batch is numpy (data.BatchMaker); its tensors go where the predictions are (train.py --device)
+    def on_device(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(a).to(p.device)
+
+    pos = on_device(pos_np.astype(np.float32))
     n_obj = float(max(pos_np.sum(), 1))
-    tgt = torch.from_numpy(batch["target"].reshape(B, N, 5))
-    tmask = torch.from_numpy(batch["theta_mask"].reshape(B, N))
+    tgt = on_device(batch["target"].reshape(B, N, 5))
+    tmask = on_device(batch["theta_mask"].reshape(B, N))
     d = delta - tgt
     dth = d[..., 4] - math.pi * torch.floor(d[..., 4] / math.pi + 0.5)
     bbox = 5.0 * (pos * ((d[..., :4] ** 2).sum(-1) + tmask * dth ** 2)).sum() / n_obj
@@ -116,22 +120,22 @@ def squeezedet_loss(preds, batch: dict, hard_neg: float = 0.0, conf_target: str 
     iou_t = np.zeros(pos_np.shape, dtype=np.float32)
     idx = np.nonzero(pos_np)
     if len(idx[0]):
-        dl = delta.detach().numpy()[idx].astype(np.float64)
+        dl = delta.detach().cpu().numpy()[idx].astype(np.float64)
         an = batch["anchors"].reshape(N, 5)[idx[1]]
         pred = decode_train(dl, an)
         gt = np.stack([batch["gt"][bi][1][batch["gt"][bi][0].reshape(-1)[n]] for bi, n in zip(*idx)])
         iou_t[idx] = pair_iou(pred, gt)
-    iou_t = torch.from_numpy(iou_t)
+    iou_t = on_device(iou_t)
     conf_t = iou_t if conf_target == "iou" else torch.ones_like(iou_t)
     conf_pos = 75.0 * (pos * (conf - conf_t) ** 2).sum() / n_obj
     # anchors on a mostly hidden bottle (data.Matcher's `ignore`) are no one's negatives
-    ignore = torch.from_numpy(batch["ignore"].reshape(B, N).astype(np.float32)) if "ignore" in batch else torch.zeros_like(pos)
+    ignore = on_device(batch["ignore"].reshape(B, N).astype(np.float32)) if "ignore" in batch else torch.zeros_like(pos)
     conf_neg = 100.0 * ((1 - pos) * (1 - ignore) * conf ** 2).sum() / (pos.numel() - n_obj)
     total = bbox + conf_pos + conf_neg
     parts = {}
     if hard_neg > 0:
         excluded = [batch[k].reshape(B, N) for k in ("near", "ignore") if k in batch]
-        hard = hard_neg * hard_negative_term(conf, pos, torch.from_numpy(np.logical_or.reduce(excluded)) if excluded else None)
+        hard = hard_neg * hard_negative_term(conf, pos, on_device(np.logical_or.reduce(excluded)) if excluded else None)
         total = total + hard
         parts["conf_hard"] = hard.item()
     return total, dict(bbox=bbox.item(), conf_pos=conf_pos.item(), conf_neg=conf_neg.item(), **parts,
