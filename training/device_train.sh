@@ -52,7 +52,7 @@ python3 train.py --run "$RUN" --device "$DEVICE" --workers "$WORKERS" --threads 
   --hard-neg "$HARD_NEG" --min-pos "$MIN_POS" --ckpt-every 500 > "/tmp/train_$RUN.out" 2>&1 &
 pid=$!
 sleep "$SECONDS_TRAIN"
-kill -TERM "$pid"
+kill -TERM "$pid" 2>/dev/null || echo "device_train: training had already stopped"
 wait "$pid" || true
 cp "runs/$RUN/log.txt" "$OUT/log_new.txt"
 tail -c 3000 "/tmp/train_$RUN.out"
