@@ -96,8 +96,8 @@ def main(argv=None) -> int:
     if args.workers < 1:
         print(f"train: --workers {args.workers}: want at least 1", file=sys.stderr)
         return 2
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          "cpu" if args.device == "auto" else args.device)
+    auto = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(auto if args.device == "auto" else args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         print("train: --device cuda, but torch sees no GPU", file=sys.stderr)
         return 2
@@ -184,6 +184,7 @@ def main(argv=None) -> int:
     # The next batch is made on a worker thread while this one trains (PNG decoding and numpy release
     # the GIL): s_data is now the wait for it. One worker, so `maker` is never used concurrently, and
     # each batch still depends only on (seed, step), so a resumed run draws what it would have.
+    # With --workers N > 1, MadeAhead's N processes each hold their own copy instead.
     from concurrent.futures import ThreadPoolExecutor
 
     ahead = MadeAhead(maker, args.workers, step) if args.workers > 1 else None
@@ -223,6 +224,8 @@ def main(argv=None) -> int:
         if not np.isfinite(lv):
             log.write(f"# step {step}: non-finite loss, stopping without saving\n")
             log.close()
+            if ahead is not None:
+                ahead.close()
             return 2
         ema = lv if ema is None else 0.95 * ema + 0.05 * lv
         dt = time.time() - t_last
