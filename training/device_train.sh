@@ -46,7 +46,10 @@ while [ $i -lt "$N" ]; do
 done
 wait
 echo "device_train: rendered $(ls -d data/train/shard_0* | wc -l) shards in $(( $(date +%s) - t0 )) s"
-first_step=$(python3 -c "import torch; print(torch.load('runs/$RUN/last.pt', map_location='cpu', weights_only=False)['step'])")
+step_of_last() {
+  python3 -c "import torch; print(torch.load('runs/$RUN/last.pt', map_location='cpu', weights_only=False)['step'])"
+}
+first_step=$(step_of_last)
 WORKERS=${WORKERS:-$(( N > 3 ? N - 2 : 1 ))}
 python3 train.py --run "$RUN" --device "$DEVICE" --workers "$WORKERS" --threads 2 --steps 100000000 --lr "$LR" \
   --hard-neg "$HARD_NEG" --min-pos "$MIN_POS" --ckpt-every 500 > "/tmp/train_$RUN.out" 2>&1 &
@@ -57,7 +60,7 @@ wait "$pid" || true
 cp "runs/$RUN/log.txt" "$OUT/log_new.txt"
 tail -c 3000 "/tmp/train_$RUN.out"
 cp "runs/$RUN/last.pt" "$OUT/last.pt"
-last_step=$(python3 -c "import torch; print(torch.load('runs/$RUN/last.pt', map_location='cpu', weights_only=False)['step'])")
+last_step=$(step_of_last)
 # the average of the 500-step checkpoints of this session's second half (SWA), BN measured again here
 from=$(( (first_step + (last_step - first_step) / 2 + 499) / 500 * 500 ))
 to=$(( last_step / 500 * 500 ))

@@ -228,14 +228,18 @@ CALIBRATION_LIMIT = """- The score calibration was fitted on validation images o
 """
 
 
+def _calibration_report(path: str) -> tuple[dict, str]:
+    """calibrate.py's printed json: its block, and its held-out checks as "raw -> calibrated, ..."."""
+    with open(path) as f:
+        c = json.load(f)
+    return c["block"], ", ".join(f"{h['raw']} -> {h['calibrated']}" for h in c["held_out"])
+
+
 def calibration_note(path: str | None) -> str:
     """The post-processing sentence's tail for a model whose anchors.json has a score calibration."""
     if not path:
         return ""
-    with open(path) as f:
-        c = json.load(f)
-    b, ho = c["block"], c["held_out"]
-    checks = ", ".join(f"{h['raw']} -> {h['calibrated']}" for h in ho)
+    b, checks = _calibration_report(path)
     return (f", then the score calibration in anchors.json (training/aerograsp_train/calibrate.py): each kept box's "
             f"score := a logistic fit of {', '.join(b['features'])}, on {b['fitted_on']}; candidates from raw score "
             f"{b['candidate_min_score']}, and the score thresholds here and in the daemon apply to the calibrated score. "
@@ -246,9 +250,7 @@ def approx_calibration_note(path: str | None) -> str:
     """The tail for anchors.json's second fit, `score_calibration_approx` (calibrate.py --iou approx)."""
     if not path:
         return ""
-    with open(path) as f:
-        c = json.load(f)
-    checks = ", ".join(f"{h['raw']} -> {h['calibrated']}" for h in c["held_out"])
+    _, checks = _calibration_report(path)
     return (f"; for config `iou = \"approx\"` a second fit, `score_calibration_approx`, the same way with NMS and "
             f"voting at the paper's IoU* (held out, AP@0.5 with IoU* post-processing: {checks})")
 
