@@ -349,8 +349,16 @@ impl Detector {
         let t0 = Instant::now();
         let input = self.input.clone().into_tvalue();
         let state = &mut self.state;
-        let outputs = multithread_tract_scope(self.executor.clone(), || state.run(tvec![input]))
-            .map_err(|e| VisionError::Model {
+        // The whole graph runs on one of the pool's workers. Run from this thread instead, each
+        // parallel op is a cross-thread hand-off that parks this thread and wakes it again:
+        // ~390 context switches a frame at 2 threads, and no faster than 1 thread on this VM.
+        let executor = self.executor.clone();
+        let run = move || multithread_tract_scope(executor, || state.run(tvec![input]));
+        let outputs = match &self.executor {
+            Executor::MultiThread(pool) => pool.install(run),
+            _ => run(),
+        }
+        .map_err(|e| VisionError::Model {
                 path: self.model_path.clone(),
                 message: format!("inference failed: {e:#}"),
             })?;
