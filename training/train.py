@@ -62,6 +62,8 @@ def main(argv=None) -> int:
                          "0 turns clipping off")
     ap.add_argument("--min-pos", type=int, default=1,
                     help="positives per GT at least: tops a small bottle up with its next best anchors (data.Matcher)")
+    ap.add_argument("--theta-weight", type=float, default=1.0,
+                    help="multiplies the angle term of the box loss (1 = SqueezeDet's; aerograsp_train/loss.py)")
     ap.add_argument("--conf-target", choices=["iou", "one"], default="iou",
                     help="what a positive anchor's confidence is trained toward: its box's IoU (SqueezeDet) or 1")
     ap.add_argument("--head", choices=["linear", "fine", "p8", "p8td", "p8td64"], default=None,
@@ -211,7 +213,8 @@ def main(argv=None) -> int:
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             preds = model(image)
         preds = tuple(p.float().contiguous() for p in preds) if isinstance(preds, tuple) else preds.float().contiguous()
-        loss, parts = squeezedet_loss(preds, batch, hard_neg=args.hard_neg, conf_target=args.conf_target)
+        loss, parts = squeezedet_loss(preds, batch, hard_neg=args.hard_neg, conf_target=args.conf_target,
+                                      theta_weight=args.theta_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if args.clip_norm > 0:

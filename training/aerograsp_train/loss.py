@@ -8,6 +8,9 @@
   gradient, as in SqueezeDet where it is assigned to a variable. conf_target="one" (ours, an option)
   trains positives toward 1 instead: with the IoU target a small bottle, whose boxes rarely reach a
   high IoU, learns to score ~0.6 and ranks below look-alike distractors.
+- theta_weight (ours, an option, default 1 = SqueezeDet's) multiplies the angle term inside bbox: at 1 a
+  20 deg error on a stubby 12 px bottle costs what a 4 px shift does, and the tail of the angle errors
+  is such bottles.
 - no class term (one class).
 - optional (ours), hard negatives: hard_neg * sum over the 3*n_pos(i) (at least 8) highest-scoring
   background anchors of each image i of sigmoid^2 / sum_i of that count. Background: neither positive
@@ -94,9 +97,11 @@ def flatten_preds(preds) -> torch.Tensor:
     return torch.cat(outs, 1) if len(outs) > 1 else outs[0]
 
 
-def squeezedet_loss(preds, batch: dict, hard_neg: float = 0.0, conf_target: str = "iou"):
+def squeezedet_loss(preds, batch: dict, hard_neg: float = 0.0, conf_target: str = "iou", theta_weight: float = 1.0):
     if conf_target not in CONF_TARGETS:
         raise ValueError(f"conf_target must be one of {CONF_TARGETS}, not {conf_target!r}")
+    if not (math.isfinite(theta_weight) and theta_weight >= 0):
+        raise ValueError(f"theta_weight must be finite and >= 0, not {theta_weight!r}")
     p = flatten_preds(preds)
     B, N = p.shape[:2]
     delta = p[..., :5]
@@ -114,7 +119,7 @@ def squeezedet_loss(preds, batch: dict, hard_neg: float = 0.0, conf_target: str 
     tmask = on_device(batch["theta_mask"].reshape(B, N))
     d = delta - tgt
     dth = d[..., 4] - math.pi * torch.floor(d[..., 4] / math.pi + 0.5)
-    bbox = 5.0 * (pos * ((d[..., :4] ** 2).sum(-1) + tmask * dth ** 2)).sum() / n_obj
+    bbox = 5.0 * (pos * ((d[..., :4] ** 2).sum(-1) + theta_weight * tmask * dth ** 2)).sum() / n_obj
 
     # IoU targets for the positives, from the current predictions (no gradient)
     iou_t = np.zeros(pos_np.shape, dtype=np.float32)

@@ -87,6 +87,35 @@ def test_conf_target_one_changes_only_the_positive_term():
     assert by_one["conf_pos"] == pytest.approx(75.0 * 0.25, rel=1e-5)
 
 
+def test_theta_weight_scales_only_the_angle_term():
+    from aerograsp_train import anchors as A
+    from aerograsp_train.loss import K, squeezedet_loss
+
+    fh, fw = 2, 3
+    anchors = A.train_anchors([[20.0, 8.0]] * 9, fh, fw).reshape(K, fh, fw, 5)
+    pos = np.zeros((1, K, fh, fw), dtype=bool)
+    pos[0, 3, 1, 1] = True
+    batch = dict(pos=pos, target=np.zeros((1, K, fh, fw, 5), dtype=np.float32),
+                 theta_mask=np.ones((1, K, fh, fw), dtype=np.float32), anchors=anchors,
+                 gt=[(np.zeros(K * fh * fw, dtype=np.int64), anchors[3, 1, 1][None].astype(np.float64))])
+    preds = torch.zeros(1, K, 6, fh, fw)
+    preds[0, 3, 0, 1, 1] = 0.2  # v_x off by 0.2
+    preds[0, 3, 4, 1, 1] = 0.3  # v_theta off by 0.3 rad
+    preds = preds.reshape(1, K * 6, fh, fw)
+    _, one = squeezedet_loss(preds, batch)
+    _, three = squeezedet_loss(preds, batch, theta_weight=3.0)
+    assert one["bbox"] == pytest.approx(5.0 * (0.2 ** 2 + 0.3 ** 2), rel=1e-5)
+    assert three["bbox"] == pytest.approx(5.0 * (0.2 ** 2 + 3.0 * 0.3 ** 2), rel=1e-5)
+    assert one["conf_pos"] == three["conf_pos"] and one["conf_neg"] == three["conf_neg"]
+    # an angle-free box has no angle term at any weight
+    _, masked = squeezedet_loss(preds, dict(batch, theta_mask=np.zeros((1, K, fh, fw), dtype=np.float32)),
+                                theta_weight=3.0)
+    assert masked["bbox"] == pytest.approx(5.0 * 0.2 ** 2, rel=1e-5)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="theta_weight"):
+            squeezedet_loss(preds, batch, theta_weight=bad)
+
+
 def test_ignored_anchors_are_in_no_confidence_term():
     from aerograsp_train import anchors as A
     from aerograsp_train.loss import K, squeezedet_loss
