@@ -20,6 +20,7 @@ SECONDS_TRAIN=${SECONDS_TRAIN:-360}
 LR=${LR:-0.004}
 HARD_NEG=${HARD_NEG:-20}
 MIN_POS=${MIN_POS:-5}
+THETA_W=${THETA_W:-1}
 DEVICE=${DEVICE:-cuda}
 OUT=${OUT:-/tmp/device_out}
 mkdir -p "$OUT"
@@ -52,7 +53,7 @@ step_of_last() {
 first_step=$(step_of_last)
 WORKERS=${WORKERS:-$(( N > 3 ? N - 2 : 1 ))}
 python3 train.py --run "$RUN" --device "$DEVICE" --workers "$WORKERS" --threads 2 --steps 100000000 --lr "$LR" \
-  --hard-neg "$HARD_NEG" --min-pos "$MIN_POS" --ckpt-every 500 > "/tmp/train_$RUN.out" 2>&1 &
+  --hard-neg "$HARD_NEG" --min-pos "$MIN_POS" --theta-weight "$THETA_W" --ckpt-every 500 > "/tmp/train_$RUN.out" 2>&1 &
 pid=$!
 sleep "$SECONDS_TRAIN"
 kill -TERM "$pid" 2>/dev/null || echo "device_train: training had already stopped"
