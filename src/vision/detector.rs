@@ -359,9 +359,9 @@ impl Detector {
             _ => run(),
         }
         .map_err(|e| VisionError::Model {
-                path: self.model_path.clone(),
-                message: format!("inference failed: {e:#}"),
-            })?;
+            path: self.model_path.clone(),
+            message: format!("inference failed: {e:#}"),
+        })?;
         timings.inference = t0.elapsed();
         let t1 = Instant::now();
         let preds = output_slice(&outputs, 0)?;
