@@ -64,19 +64,31 @@ def test_unknown_head_and_target_are_refused():
         squeezedet_loss(torch.zeros(1, 486, 1, 1), {}, conf_target="max")
 
 
-def test_conf_target_one_changes_only_the_positive_term():
+def _one_positive_batch(gt=None):
+    """A 2x3 grid of 81 anchors (all 20x8 px) with one positive, anchor 3 at cell (1, 1), zero targets and
+    angles defined; its GT is that anchor's box unless `gt` is given. Returns (anchors, batch)."""
     from aerograsp_train import anchors as A
-    from aerograsp_train.loss import K, pair_iou, squeezedet_loss
+    from aerograsp_train.loss import K
 
     fh, fw = 2, 3
     anchors = A.train_anchors([[20.0, 8.0]] * 9, fh, fw).reshape(K, fh, fw, 5)
     pos = np.zeros((1, K, fh, fw), dtype=bool)
     pos[0, 3, 1, 1] = True
-    gt = anchors[3, 1, 1].astype(np.float64).copy()
-    gt[0] += 4.0  # the prediction (the anchor itself: zero deltas) overlaps the GT only partly
+    gt = anchors[3, 1, 1].astype(np.float64) if gt is None else gt
     batch = dict(pos=pos, target=np.zeros((1, K, fh, fw, 5), dtype=np.float32),
                  theta_mask=np.ones((1, K, fh, fw), dtype=np.float32), anchors=anchors,
                  gt=[(np.zeros(K * fh * fw, dtype=np.int64), gt[None])])
+    return anchors, batch
+
+
+def test_conf_target_one_changes_only_the_positive_term():
+    from aerograsp_train.loss import K, pair_iou, squeezedet_loss
+
+    anchors, _ = _one_positive_batch()
+    gt = anchors[3, 1, 1].astype(np.float64).copy()
+    gt[0] += 4.0  # the prediction (the anchor itself: zero deltas) overlaps the GT only partly
+    _, batch = _one_positive_batch(gt)
+    fh, fw = anchors.shape[1:3]
     preds = torch.zeros(1, K * 6, fh, fw)  # every confidence is sigmoid(0) = 0.5
     _, by_iou = squeezedet_loss(preds, batch, conf_target="iou")
     _, by_one = squeezedet_loss(preds, batch, conf_target="one")
@@ -88,16 +100,10 @@ def test_conf_target_one_changes_only_the_positive_term():
 
 
 def test_theta_weight_scales_only_the_angle_term():
-    from aerograsp_train import anchors as A
     from aerograsp_train.loss import K, squeezedet_loss
 
-    fh, fw = 2, 3
-    anchors = A.train_anchors([[20.0, 8.0]] * 9, fh, fw).reshape(K, fh, fw, 5)
-    pos = np.zeros((1, K, fh, fw), dtype=bool)
-    pos[0, 3, 1, 1] = True
-    batch = dict(pos=pos, target=np.zeros((1, K, fh, fw, 5), dtype=np.float32),
-                 theta_mask=np.ones((1, K, fh, fw), dtype=np.float32), anchors=anchors,
-                 gt=[(np.zeros(K * fh * fw, dtype=np.int64), anchors[3, 1, 1][None].astype(np.float64))])
+    anchors, batch = _one_positive_batch()
+    fh, fw = anchors.shape[1:3]
     preds = torch.zeros(1, K, 6, fh, fw)
     preds[0, 3, 0, 1, 1] = 0.2  # v_x off by 0.2
     preds[0, 3, 4, 1, 1] = 0.3  # v_theta off by 0.3 rad
@@ -117,18 +123,13 @@ def test_theta_weight_scales_only_the_angle_term():
 
 
 def test_ignored_anchors_are_in_no_confidence_term():
-    from aerograsp_train import anchors as A
     from aerograsp_train.loss import K, squeezedet_loss
 
-    fh, fw = 2, 3
-    anchors = A.train_anchors([[20.0, 8.0]] * 9, fh, fw).reshape(K, fh, fw, 5)
-    pos = np.zeros((1, K, fh, fw), dtype=bool)
-    pos[0, 3, 1, 1] = True
-    ignore = np.zeros_like(pos)
+    anchors, batch = _one_positive_batch()
+    fh, fw = anchors.shape[1:3]
+    ignore = np.zeros_like(batch["pos"])
     ignore[0, 7, 0, 2] = True  # on a mostly hidden bottle, and scoring high
-    batch = dict(pos=pos, target=np.zeros((1, K, fh, fw, 5), dtype=np.float32),
-                 theta_mask=np.ones((1, K, fh, fw), dtype=np.float32), anchors=anchors,
-                 near=np.zeros_like(pos), gt=[(np.zeros(K * fh * fw, dtype=np.int64), anchors[3, 1, 1][None])])
+    batch["near"] = np.zeros_like(batch["pos"])
     preds = torch.zeros(1, K, 6, fh, fw)
     preds[0, 7, 5, 0, 2] = 4.0
     preds = preds.reshape(1, K * 6, fh, fw)
