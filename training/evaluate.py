@@ -182,6 +182,69 @@ def breakdown(gt_records, fp_scores_per_image, threshold: float) -> dict:
                 fp_per_image=round(sum(fps) / max(len(fps), 1), 3), images_with_fp=sum(1 for n in fps if n))
 
 
+def weighted_voc_ap(scores, tps, weights, n_gt: float) -> float:
+    """voc_ap with each detection counted `weights` times: equal to voc_ap over the repeated detections (copies
+    share a score, so they are adjacent in the stable order, and the all-point envelope skips their inner
+    points), without building them. `scores` must already be sorted best first."""
+    import numpy as np
+
+    if n_gt <= 0 or len(scores) == 0:
+        return 0.0
+    tp = np.asarray(tps, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    keep = w > 0
+    tp, w = tp[keep], w[keep]
+    if len(w) == 0:
+        return 0.0
+    ctp, cfp = np.cumsum(w * tp), np.cumsum(w * (1 - tp))
+    prec, rec = ctp / np.maximum(ctp + cfp, 1e-9), ctp / n_gt
+    mrec = np.concatenate([[0.0], rec, [1.0]])
+    mpre = np.maximum.accumulate(np.concatenate([[0.0], prec, [0.0]])[::-1])[::-1]
+    i = np.nonzero(mrec[1:] != mrec[:-1])[0]
+    return float(np.sum((mrec[i + 1] - mrec[i]) * mpre[i + 1]))
+
+
+def bootstrap(det_image, det_scores, det_tps, gts_per_image, theta_image, theta_deg, resamples: int = 1000,
+              seed: int = 0, level: float = 0.95) -> dict:
+    """How far AP@0.5 and the theta median / p95 could move on another draw of as many images: the images are
+    resampled with replacement (a detection and a theta error go with their image), and the percentile
+    interval and standard error of each figure over `resamples` draws are returned.
+    det_image / theta_image hold each detection's / error's image index into gts_per_image."""
+    import numpy as np
+
+    n_img = len(gts_per_image)
+    if n_img == 0 or resamples <= 0:
+        return {}
+    order = np.argsort(-np.asarray(det_scores, dtype=np.float64), kind="stable")
+    d_img = np.asarray(det_image, dtype=np.int64)[order]
+    d_tp = np.asarray(det_tps, dtype=np.float64)[order]
+    d_sc = np.asarray(det_scores, dtype=np.float64)[order]
+    gts = np.asarray(gts_per_image, dtype=np.float64)
+    t_img = np.asarray(theta_image, dtype=np.int64)
+    t_err = np.asarray(theta_deg, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    ap, med, p95 = [], [], []
+    for _ in range(resamples):
+        counts = np.bincount(rng.integers(0, n_img, n_img), minlength=n_img)
+        ap.append(weighted_voc_ap(d_sc, d_tp, counts[d_img], float(counts @ gts)))
+        if len(t_err):
+            e = np.repeat(t_err, counts[t_img])
+            if len(e):
+                med.append(np.median(e))
+                p95.append(np.percentile(e, 95))
+    lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
+
+    def summary(v):
+        if not v:
+            return None
+        v = np.asarray(v)
+        return dict(lo=round(float(np.percentile(v, lo)), 4), hi=round(float(np.percentile(v, hi)), 4),
+                    se=round(float(np.std(v, ddof=1)), 4) if len(v) > 1 else None)
+
+    return dict(resamples=resamples, level=level, seed=seed, unit="image", ap50_all_point=summary(ap),
+                theta_err_deg_median=summary(med), theta_err_deg_p95=summary(p95))
+
+
 def theta_by(errors_deg, values, edges) -> dict:
     """theta error median / p95 / n grouped by a GT attribute into [edges[i], edges[i+1]) buckets."""
     import numpy as np
@@ -273,10 +336,15 @@ def main(argv=None) -> int:
     ap.add_argument("--operating-score", type=float, default=0.4,
                     help="the daemon's score_threshold: misses and false positives are counted there")
     ap.add_argument("--bench", action="store_true", help="also time onnxruntime at 1 and 2 threads")
+    ap.add_argument("--bootstrap", type=int, default=1000, metavar="N",
+                    help="resample the images N times for intervals on AP@0.5 and theta (0: none)")
     ap.add_argument("--out", help="write the JSON result here too")
     ap.add_argument("--detector", metavar="BIN", help="score the Rust binary's detections (BIN detect --json), not onnxruntime's")
     ap.add_argument("--detector-iou", choices=["exact", "approx"], default="exact", help="the binary's NMS overlap (--iou)")
     args = ap.parse_args(argv)
+    if args.bootstrap < 0:
+        print(f"evaluate: --bootstrap {args.bootstrap}: the number of resamples cannot be negative", file=sys.stderr)
+        return 2
     if args.detector and (args.nms_iou is not None or args.no_vote):
         print("evaluate: --nms-iou and --no-vote apply to the Python decode, not to --detector", file=sys.stderr)
         return 2
@@ -304,6 +372,7 @@ def main(argv=None) -> int:
     res_incl_hidden = ([], [])  # AP@0.5 the way it was counted before labels recorded visibility
     n_gt = n_gt_all = 0
     th_err, th_aspect, th_size, th_score = [], [], [], []
+    th_image, det_image, gts_per_image = [], [], []  # for the bootstrap: which image each record came from
     n_valid_gt = 0
     gt_records, fp_scores = [], []
     fp_kind_counts = dict.fromkeys(FP_KINDS, 0)
@@ -318,6 +387,7 @@ def main(argv=None) -> int:
             boxes, scores = D.detect(preds, anchors, min_score=args.min_score, nms_iou=nms_iou, vote=not args.no_vote)
         gts, hard = it["boxes"], it["difficult"]
         n_gt += int((~hard).sum())
+        gts_per_image.append(int((~hard).sum()))
         n_gt_all += len(gts)
         n_valid_gt += int((it["valid"] & ~hard).sum())
         iou = np.array([[rotated_iou(b, g) for g in gts] for b in boxes]).reshape(len(boxes), len(gts))
@@ -333,6 +403,8 @@ def main(argv=None) -> int:
                     continue
                 sc.append(float(scores[di]))
                 tp.append(bj >= 0)
+                if thr == 0.5:
+                    det_image.append(len(gts_per_image) - 1)
                 if bj < 0:
                     fp_here.append(float(scores[di]))
                     continue
@@ -344,6 +416,7 @@ def main(argv=None) -> int:
                         th_aspect.append(float(gts[bj][2] / max(gts[bj][3], 1e-9)))
                         th_size.append(float(max(gts[bj][2], gts[bj][3])))
                         th_score.append(float(scores[di]))
+                        th_image.append(len(gts_per_image) - 1)
             if thr == 0.5:
                 fp_scores.append(fp_here)
                 for k, v in fp_kinds(iou, matched, scores, args.operating_score).items():
@@ -377,6 +450,7 @@ def main(argv=None) -> int:
         theta_by_score=theta_by_score(th_err, th_score, args.operating_score),
         best_f1_at_iou50=best_f1(*res[0.5], n_gt),
         ap50_by_size={k: dict(ap=round(voc_ap(sc, tp, n[0]), 4), gts=n[0]) for k, (sc, tp, n) in by_size.items()},
+        bootstrap=bootstrap(det_image, *res[0.5], gts_per_image, th_image, th_err, resamples=args.bootstrap),
     )
     if args.bench:
         x = np.zeros((1, 3, 240, 424), dtype=np.float32)

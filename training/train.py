@@ -223,7 +223,7 @@ def main(argv=None) -> int:
                     torch.nn.utils.clip_grad_norm_([p], args.clip_norm)
         opt.step()
         step += 1
-        lv = float(loss)
+        lv = float(loss.detach())  # float() of a grad-tracking tensor warns on every resume
         if not np.isfinite(lv):
             log.write(f"# step {step}: non-finite loss, stopping without saving\n")
             log.close()

@@ -73,9 +73,9 @@ TEMPLATE = """# Rotation-SqueezeDet (aerograsp) — model card
 ## Results (test split, `training/evaluate.py`)
 | metric | value |
 |---|---|
-| AP@0.5, exact polygon IoU, VOC all-point | {ap50} |
+| AP@0.5, exact polygon IoU, VOC all-point | {ap50}{ap50_interval} |
 | AP@0.25, same | {ap25} |
-{incl_hidden_row}| theta error median / p95 (TPs at IoU 0.5, angle defined) | {th_med} / {th_p95} deg (n = {th_n}) |
+{incl_hidden_row}| theta error median / p95 (TPs at IoU 0.5, angle defined) | {th_med} / {th_p95} deg (n = {th_n}){theta_interval} |
 {size_rows}
 | onnxruntime latency 1 / 2 threads, median (p99) | {lat1} / {lat2} ms |
 
@@ -148,6 +148,16 @@ def size_rows(by_size: dict | None) -> str:
     names = {"long_side_lt_40px": "< 40 px", "long_side_40_80px": "40-80 px", "long_side_ge_80px": ">= 80 px"}
     return "\n".join(f"| AP@0.5, bottles with a long side {names.get(k, k)} ({v['gts']} GTs; others ignored as COCO does) "
                      f"| {v['ap']} |" for k, v in (by_size or {}).items())
+
+
+def intervals(boot: dict | None, *keys: str) -> str:
+    """' (95 % interval lo-hi over N resamples of the test images)', one range per key joined by ' / ', from
+    evaluate.py's bootstrap over images; '' for an evaluation without one."""
+    vs = [(boot or {}).get(k) for k in keys]
+    if not all(vs):
+        return ""
+    ranges = " / ".join(f"{v['lo']:g}-{v['hi']:g}" for v in vs)
+    return f" ({round(100 * boot['level'])} % interval {ranges} over {boot['resamples']} resamples of the test images)"
 
 
 def _theta_line(by: str, groups: dict | None) -> str:
@@ -457,7 +467,8 @@ def main(argv=None) -> int:
         sizes=", ".join(f"{w:g}x{h:g}" for w, h in ck["sizes_px"]), ema=round(ck.get("ema_loss") or 0, 3),
         n_train=n_train, n_shards=len(shards), sitl_line=sitl_line, growth_line=growth_line(events, n_train_then + n_sitl), sitl_eval=sitl_eval, latency=latency, ck_images=ck.get("images"), n_masked=n_masked,
         n_all_boxes=n_all_boxes, hidden_line=hidden, incl_hidden_row=incl_hidden_row,
-        n_test=ev["test_images"], ap50=ev["ap50_all_point"],
+        n_test=ev["test_images"], ap50=ev["ap50_all_point"], ap50_interval=intervals(ev.get("bootstrap"), "ap50_all_point"),
+        theta_interval=intervals(ev.get("bootstrap"), "theta_err_deg_median", "theta_err_deg_p95"),
         ap25=ev["ap25_all_point"], th_med=ev["theta_err_deg_median"], th_p95=ev["theta_err_deg_p95"],
         th_n=ev["theta_err_n"], size_rows=size_rows(ev.get("ap50_by_size")), lr_segments=lr_segments, hard_segments="; ".join(hard) or "0", clip_segments="; ".join(clip) or "1",
         precision_segments="; ".join(prec) or "fp32", failures=failure_table(ev.get("breakdown"), ev.get("theta_by_aspect"), ev.get("best_f1_at_iou50"), ev.get("theta_by_size_px"), ev.get("theta_by_score")), threads=threads, notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),
