@@ -46,13 +46,8 @@ def voc_ap(scores, tps, n_gt: int) -> float:
 
     if n_gt == 0 or len(scores) == 0:
         return 0.0
-    _, prec, rec = pr_curve(scores, tps, n_gt)
-    mrec = np.concatenate([[0.0], rec, [1.0]])
-    mpre = np.concatenate([[0.0], prec, [0.0]])
-    for i in range(len(mpre) - 2, -1, -1):
-        mpre[i] = max(mpre[i], mpre[i + 1])
-    i = np.nonzero(mrec[1:] != mrec[:-1])[0]
-    return float(np.sum((mrec[i + 1] - mrec[i]) * mpre[i + 1]))
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    return weighted_voc_ap(np.asarray(tps)[order], np.ones(len(order)), n_gt)
 
 
 def best_f1(scores, tps, n_gt: int) -> dict:
@@ -182,20 +177,16 @@ def breakdown(gt_records, fp_scores_per_image, threshold: float) -> dict:
                 fp_per_image=round(sum(fps) / max(len(fps), 1), 3), images_with_fp=sum(1 for n in fps if n))
 
 
-def weighted_voc_ap(scores, tps, weights, n_gt: float) -> float:
-    """voc_ap with each detection counted `weights` times: equal to voc_ap over the repeated detections (copies
-    share a score, so they are adjacent in the stable order, and the all-point envelope skips their inner
-    points), without building them. `scores` must already be sorted best first."""
+def weighted_voc_ap(tps_by_score, weights, n_gt: float) -> float:
+    """VOC all-point AP of detections already sorted best first (stable), each counted `weights` times: equal to
+    the AP of the repeated detections (copies share a score, so they sit together in the stable order, and the
+    precision envelope skips their inner points), without building them. voc_ap is the case of weights 1."""
     import numpy as np
 
-    if n_gt <= 0 or len(scores) == 0:
+    if n_gt <= 0 or len(tps_by_score) == 0:
         return 0.0
-    tp = np.asarray(tps, dtype=np.float64)
+    tp = np.asarray(tps_by_score, dtype=np.float64)
     w = np.asarray(weights, dtype=np.float64)
-    keep = w > 0
-    tp, w = tp[keep], w[keep]
-    if len(w) == 0:
-        return 0.0
     ctp, cfp = np.cumsum(w * tp), np.cumsum(w * (1 - tp))
     prec, rec = ctp / np.maximum(ctp + cfp, 1e-9), ctp / n_gt
     mrec = np.concatenate([[0.0], rec, [1.0]])
@@ -218,7 +209,6 @@ def bootstrap(det_image, det_scores, det_tps, gts_per_image, theta_image, theta_
     order = np.argsort(-np.asarray(det_scores, dtype=np.float64), kind="stable")
     d_img = np.asarray(det_image, dtype=np.int64)[order]
     d_tp = np.asarray(det_tps, dtype=np.float64)[order]
-    d_sc = np.asarray(det_scores, dtype=np.float64)[order]
     gts = np.asarray(gts_per_image, dtype=np.float64)
     t_img = np.asarray(theta_image, dtype=np.int64)
     t_err = np.asarray(theta_deg, dtype=np.float64)
@@ -226,7 +216,7 @@ def bootstrap(det_image, det_scores, det_tps, gts_per_image, theta_image, theta_
     ap, med, p95 = [], [], []
     for _ in range(resamples):
         counts = np.bincount(rng.integers(0, n_img, n_img), minlength=n_img)
-        ap.append(weighted_voc_ap(d_sc, d_tp, counts[d_img], float(counts @ gts)))
+        ap.append(weighted_voc_ap(d_tp, counts[d_img], float(counts @ gts)))
         if len(t_err):
             e = np.repeat(t_err, counts[t_img])
             if len(e):

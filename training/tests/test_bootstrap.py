@@ -21,7 +21,7 @@ def test_weighted_ap_equals_the_ap_of_the_repeated_detections():
         n_gt = int(tps.sum() + rng.integers(0, 5)) or 1
         rep_s, rep_t = np.repeat(scores, w), np.repeat(tps, w)
         order = np.argsort(-scores, kind="stable")
-        got = E.weighted_voc_ap(scores[order], tps[order], w[order], n_gt * 2)
+        got = E.weighted_voc_ap(tps[order], w[order], n_gt * 2)
         want = E.voc_ap(rep_s, rep_t, n_gt * 2)
         assert abs(got - want) < 1e-12, (scores, tps, w, n_gt)
 
