@@ -150,13 +150,13 @@ def size_rows(by_size: dict | None) -> str:
                      f"| {v['ap']} |" for k, v in (by_size or {}).items())
 
 
-def intervals(boot: dict | None, *keys: str) -> str:
-    """' (95 % interval lo-hi over N resamples of the test images)', one range per key joined by ' / ', from
-    evaluate.py's bootstrap over images; '' for an evaluation without one."""
+def intervals(boot: dict | None, *keys: str, digits: int = 3) -> str:
+    """' (95 % interval lo-hi over N resamples of the test images)', one range per key joined by ' / ', rounded to
+    `digits`, from evaluate.py's bootstrap over images; '' for an evaluation without one."""
     vs = [(boot or {}).get(k) for k in keys]
     if not all(vs):
         return ""
-    ranges = " / ".join(f"{v['lo']:g}-{v['hi']:g}" for v in vs)
+    ranges = " / ".join(f"{v['lo']:.{digits}f}-{v['hi']:.{digits}f}" for v in vs)
     return f" ({round(100 * boot['level'])} % interval {ranges} over {boot['resamples']} resamples of the test images)"
 
 
@@ -468,7 +468,7 @@ def main(argv=None) -> int:
         n_train=n_train, n_shards=len(shards), sitl_line=sitl_line, growth_line=growth_line(events, n_train_then + n_sitl), sitl_eval=sitl_eval, latency=latency, ck_images=ck.get("images"), n_masked=n_masked,
         n_all_boxes=n_all_boxes, hidden_line=hidden, incl_hidden_row=incl_hidden_row,
         n_test=ev["test_images"], ap50=ev["ap50_all_point"], ap50_interval=intervals(ev.get("bootstrap"), "ap50_all_point"),
-        theta_interval=intervals(ev.get("bootstrap"), "theta_err_deg_median", "theta_err_deg_p95"),
+        theta_interval=intervals(ev.get("bootstrap"), "theta_err_deg_median", "theta_err_deg_p95", digits=1),
         ap25=ev["ap25_all_point"], th_med=ev["theta_err_deg_median"], th_p95=ev["theta_err_deg_p95"],
         th_n=ev["theta_err_n"], size_rows=size_rows(ev.get("ap50_by_size")), lr_segments=lr_segments, hard_segments="; ".join(hard) or "0", clip_segments="; ".join(clip) or "1",
         precision_segments="; ".join(prec) or "fp32", failures=failure_table(ev.get("breakdown"), ev.get("theta_by_aspect"), ev.get("best_f1_at_iou50"), ev.get("theta_by_size_px"), ev.get("theta_by_score")), threads=threads, notes=(args.notes + "\n") if args.notes else "", lat1=lat("ort_1thread_ms"), lat2=lat("ort_2thread_ms"),

@@ -199,9 +199,9 @@ def test_an_averaged_checkpoint_says_what_it_averaged():
 def test_bootstrap_intervals_go_beside_the_figures_and_old_evaluations_get_none():
     boot = {"resamples": 1000, "level": 0.95, "ap50_all_point": {"lo": 0.651, "hi": 0.7123, "se": 0.016},
             "theta_err_deg_median": {"lo": 2.3, "hi": 2.8, "se": 0.1}, "theta_err_deg_p95": {"lo": 15.9, "hi": 21.0, "se": 1.3}}
-    assert write_card.intervals(boot, "ap50_all_point") == " (95 % interval 0.651-0.7123 over 1000 resamples of the test images)"
-    assert write_card.intervals(boot, "theta_err_deg_median", "theta_err_deg_p95") == (
-        " (95 % interval 2.3-2.8 / 15.9-21 over 1000 resamples of the test images)")
+    assert write_card.intervals(boot, "ap50_all_point") == " (95 % interval 0.651-0.712 over 1000 resamples of the test images)"
+    assert write_card.intervals(boot, "theta_err_deg_median", "theta_err_deg_p95", digits=1) == (
+        " (95 % interval 2.3-2.8 / 15.9-21.0 over 1000 resamples of the test images)")
     assert write_card.intervals(None, "ap50_all_point") == ""
     assert write_card.intervals({"resamples": 0}, "ap50_all_point") == ""
     assert write_card.intervals(dict(boot, theta_err_deg_p95=None), "theta_err_deg_median", "theta_err_deg_p95") == ""
