@@ -360,14 +360,14 @@ def main(argv=None) -> int:
             return 1
     res = {0.5: ([], []), 0.25: ([], [])}
     res_incl_hidden = ([], [])  # AP@0.5 the way it was counted before labels recorded visibility
-    n_gt = n_gt_all = 0
+    n_gt_all = 0
     th_err, th_aspect, th_size, th_score = [], [], [], []
     th_image, det_image, gts_per_image = [], [], []  # for the bootstrap: which image each record came from
     n_valid_gt = 0
     gt_records, fp_scores = [], []
     fp_kind_counts = dict.fromkeys(FP_KINDS, 0)
     by_size = {k: ([], [], [0]) for k in SIZE_RANGES}
-    for it in items:
+    for i_img, it in enumerate(items):
         if rust is not None:
             boxes, scores = rust[it["path"]]
         else:
@@ -376,7 +376,6 @@ def main(argv=None) -> int:
             preds = outs if len(outs) > 1 else outs[0]
             boxes, scores = D.detect(preds, anchors, min_score=args.min_score, nms_iou=nms_iou, vote=not args.no_vote)
         gts, hard = it["boxes"], it["difficult"]
-        n_gt += int((~hard).sum())
         gts_per_image.append(int((~hard).sum()))
         n_gt_all += len(gts)
         n_valid_gt += int((it["valid"] & ~hard).sum())
@@ -394,7 +393,7 @@ def main(argv=None) -> int:
                 sc.append(float(scores[di]))
                 tp.append(bj >= 0)
                 if thr == 0.5:
-                    det_image.append(len(gts_per_image) - 1)
+                    det_image.append(i_img)
                 if bj < 0:
                     fp_here.append(float(scores[di]))
                     continue
@@ -406,7 +405,7 @@ def main(argv=None) -> int:
                         th_aspect.append(float(gts[bj][2] / max(gts[bj][3], 1e-9)))
                         th_size.append(float(max(gts[bj][2], gts[bj][3])))
                         th_score.append(float(scores[di]))
-                        th_image.append(len(gts_per_image) - 1)
+                        th_image.append(i_img)
             if thr == 0.5:
                 fp_scores.append(fp_here)
                 for k, v in fp_kinds(iou, matched, scores, args.operating_score).items():
@@ -421,6 +420,7 @@ def main(argv=None) -> int:
         bottles = it.get("bottles") or [None] * len(gts)
         for gj in np.nonzero(~hard)[0]:
             gt_records.append((gt_attributes(gts[gj], bottles[gj], it.get("camera")), hit_op[gj]))
+    n_gt = sum(gts_per_image)
     out = dict(
         onnx=os.path.relpath(args.onnx, ROOT), test_images=len(items), test_boxes=n_gt,
         difficult_boxes=n_gt_all - n_gt, visible_min=VISIBLE_MIN,
