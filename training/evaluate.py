@@ -217,11 +217,10 @@ def bootstrap(det_image, det_scores, det_tps, gts_per_image, theta_image, theta_
     for _ in range(resamples):
         counts = np.bincount(rng.integers(0, n_img, n_img), minlength=n_img)
         ap.append(weighted_voc_ap(d_tp, counts[d_img], float(counts @ gts)))
-        if len(t_err):
-            e = np.repeat(t_err, counts[t_img])
-            if len(e):
-                med.append(np.median(e))
-                p95.append(np.percentile(e, 95))
+        e = np.repeat(t_err, counts[t_img])  # empty when no drawn image has an angle error
+        if len(e):
+            med.append(np.median(e))
+            p95.append(np.percentile(e, 95))
     lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
 
     def summary(v):
