@@ -11,7 +11,8 @@ contract's reference decode + NMS (aerograsp_train.decode), and reports:
 - AP@0.5 by the GT's long side (< 40, 40-80, >= 80 px) with COCO's ignore rule for the others;
 - where it fails: recall at IoU 0.5 by bottle look, shape, tilt, box length and camera height, and
   false positives per image at the operating threshold (`breakdown`);
-- optionally (--bench) onnxruntime latency, median and p99, at 1 and 2 threads.
+- optionally (--bench) onnxruntime latency, median and p99, at 1 and 2 threads;
+- optionally (--records R.npz) the per-image records, for a paired comparison of two models (compare.py).
 
 With `--detector target/release/aerograsp` the detections come from the Rust binary instead
 (`aerograsp detect --json`: tract, its decoder, NMS with `--detector-iou exact` or the paper's `approx`
@@ -195,6 +196,40 @@ def weighted_voc_ap(tps_by_score, weights, n_gt: float) -> float:
     return float(np.sum((mrec[i + 1] - mrec[i]) * mpre[i + 1]))
 
 
+def _prepare(det_image, det_scores, det_tps, gts_per_image, theta_image, theta_deg) -> dict:
+    """One evaluation's records as the arrays a resample weighs: detections best first (stable), each with its
+    image index into gts_per_image, and each theta error with its image index."""
+    import numpy as np
+
+    order = np.argsort(-np.asarray(det_scores, dtype=np.float64), kind="stable")
+    return dict(d_img=np.asarray(det_image, dtype=np.int64)[order], d_tp=np.asarray(det_tps, dtype=np.float64)[order],
+                gts=np.asarray(gts_per_image, dtype=np.float64), t_img=np.asarray(theta_image, dtype=np.int64),
+                t_err=np.asarray(theta_deg, dtype=np.float64))
+
+
+def _figures(p: dict, counts):
+    """AP@0.5 and the theta median / p95 of one draw: image k counted counts[k] times (None: no angle error drawn)."""
+    import numpy as np
+
+    ap = weighted_voc_ap(p["d_tp"], counts[p["d_img"]], float(counts @ p["gts"]))
+    e = np.repeat(p["t_err"], counts[p["t_img"]])  # empty when no drawn image has an angle error
+    if not len(e):
+        return ap, None, None
+    return ap, float(np.median(e)), float(np.percentile(e, 95))
+
+
+def interval(v, level: float = 0.95):
+    """Percentile interval and standard error of a figure over the draws (None: no draws)."""
+    import numpy as np
+
+    if not v:
+        return None
+    v = np.asarray(v)
+    lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
+    return dict(lo=round(float(np.percentile(v, lo)), 4), hi=round(float(np.percentile(v, hi)), 4),
+                se=round(float(np.std(v, ddof=1)), 4) if len(v) > 1 else None)
+
+
 def bootstrap(det_image, det_scores, det_tps, gts_per_image, theta_image, theta_deg, resamples: int = 1000,
               seed: int = 0, level: float = 0.95) -> dict:
     """How far AP@0.5 and the theta median / p95 could move on another draw of as many images: the images are
@@ -206,32 +241,32 @@ def bootstrap(det_image, det_scores, det_tps, gts_per_image, theta_image, theta_
     n_img = len(gts_per_image)
     if n_img == 0 or resamples <= 0:
         return {}
-    order = np.argsort(-np.asarray(det_scores, dtype=np.float64), kind="stable")
-    d_img = np.asarray(det_image, dtype=np.int64)[order]
-    d_tp = np.asarray(det_tps, dtype=np.float64)[order]
-    gts = np.asarray(gts_per_image, dtype=np.float64)
-    t_img = np.asarray(theta_image, dtype=np.int64)
-    t_err = np.asarray(theta_deg, dtype=np.float64)
+    p = _prepare(det_image, det_scores, det_tps, gts_per_image, theta_image, theta_deg)
     rng = np.random.default_rng(seed)
     ap, med, p95 = [], [], []
     for _ in range(resamples):
-        counts = np.bincount(rng.integers(0, n_img, n_img), minlength=n_img)
-        ap.append(weighted_voc_ap(d_tp, counts[d_img], float(counts @ gts)))
-        e = np.repeat(t_err, counts[t_img])  # empty when no drawn image has an angle error
-        if len(e):
-            med.append(np.median(e))
-            p95.append(np.percentile(e, 95))
-    lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
+        a, m, q = _figures(p, np.bincount(rng.integers(0, n_img, n_img), minlength=n_img))
+        ap.append(a)
+        if m is not None:
+            med.append(m)
+            p95.append(q)
+    return dict(resamples=resamples, level=level, seed=seed, unit="image", ap50_all_point=interval(ap, level),
+                theta_err_deg_median=interval(med, level), theta_err_deg_p95=interval(p95, level))
 
-    def summary(v):
-        if not v:
-            return None
-        v = np.asarray(v)
-        return dict(lo=round(float(np.percentile(v, lo)), 4), hi=round(float(np.percentile(v, hi)), 4),
-                    se=round(float(np.std(v, ddof=1)), 4) if len(v) > 1 else None)
 
-    return dict(resamples=resamples, level=level, seed=seed, unit="image", ap50_all_point=summary(ap),
-                theta_err_deg_median=summary(med), theta_err_deg_p95=summary(p95))
+RECORD_KEYS = ("images", "det_image", "det_score", "det_tp", "gts_per_image", "theta_image", "theta_deg")
+
+
+def save_records(path, images, det_image, det_scores, det_tps, gts_per_image, theta_image, theta_deg):
+    """What a paired comparison of two models needs from one evaluation (compare.py): the images by their path
+    under the split, and the bootstrap's records."""
+    import numpy as np
+
+    np.savez_compressed(path, images=np.asarray(images, dtype=str), det_image=np.asarray(det_image, dtype=np.int64),
+                        det_score=np.asarray(det_scores, dtype=np.float64), det_tp=np.asarray(det_tps, dtype=bool),
+                        gts_per_image=np.asarray(gts_per_image, dtype=np.int64),
+                        theta_image=np.asarray(theta_image, dtype=np.int64),
+                        theta_deg=np.asarray(theta_deg, dtype=np.float64))
 
 
 def theta_by(errors_deg, values, edges) -> dict:
@@ -328,6 +363,8 @@ def main(argv=None) -> int:
     ap.add_argument("--bootstrap", type=int, default=1000, metavar="N",
                     help="resample the images N times for intervals on AP@0.5 and theta (0: none)")
     ap.add_argument("--out", help="write the JSON result here too")
+    ap.add_argument("--records", metavar="R.npz",
+                    help="save the per-image records (detections, GT counts, theta errors) for compare.py")
     ap.add_argument("--detector", metavar="BIN", help="score the Rust binary's detections (BIN detect --json), not onnxruntime's")
     ap.add_argument("--detector-iou", choices=["exact", "approx"], default="exact", help="the binary's NMS overlap (--iou)")
     args = ap.parse_args(argv)
@@ -456,6 +493,9 @@ def main(argv=None) -> int:
                 ts.append((time.perf_counter() - t0) * 1000)
             out[f"ort_{t}thread_ms"] = dict(median=round(float(np.median(ts)), 2), p99=round(float(np.percentile(ts, 99)), 2))
     print(json.dumps(out))
+    if args.records:
+        save_records(args.records, [os.path.relpath(it["path"], args.data) for it in items], det_image, *res[0.5],
+                     gts_per_image, th_image, th_err)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(out, f, indent=1)
