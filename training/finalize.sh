@@ -17,7 +17,9 @@ cat training/runs/$RUN/eval/export.json
 nice -n 10 $PY training/calibrate.py > training/runs/$RUN/eval/calibration.json
 # and the one for config iou = "approx" (NMS and voting with IoU* count other voters)
 nice -n 10 $PY training/calibrate.py --iou approx > training/runs/$RUN/eval/calibration_approx.json
-nice -n 10 $PY training/evaluate.py --max-images "$N" --bench --out training/runs/$RUN/eval/eval.json
+# records.npz: the per-image records, for compare.py against the previous model's on the same test images
+nice -n 10 $PY training/evaluate.py --max-images "$N" --bench --out training/runs/$RUN/eval/eval.json \
+  --records training/runs/$RUN/eval/records.npz
 # the deployed path's latency (tract, with onnxruntime in the same run) and the SITL-frame check, when the
 # release binary exists; pause training first for figures worth quoting
 BIN=target/release/aerograsp
