@@ -371,6 +371,14 @@ def main(argv=None) -> int:
     if args.bootstrap < 0:
         print(f"evaluate: --bootstrap {args.bootstrap}: the number of resamples cannot be negative", file=sys.stderr)
         return 2
+    if args.records and not args.records.endswith(".npz"):  # numpy would add the suffix behind the user's back
+        print(f"evaluate: --records {args.records}: the file name must end in .npz", file=sys.stderr)
+        return 2
+    for flag, path in (("--records", args.records), ("--out", args.out)):
+        if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+            print(f"evaluate: {flag} {path}: no such directory (checked before evaluating, so no run is lost)",
+                  file=sys.stderr)
+            return 2
     if args.detector and (args.nms_iou is not None or args.no_vote):
         print("evaluate: --nms-iou and --no-vote apply to the Python decode, not to --detector", file=sys.stderr)
         return 2

@@ -145,3 +145,12 @@ def test_evaluate_saves_the_records_of_what_it_scored(tmp_path, capsys):
     assert out["b"]["ap50_all_point"] == outs[1][1]["ap50_all_point"]
     if doc["theta_err_n"]:
         assert abs(out["a"]["theta_err_deg_p95"] - doc["theta_err_deg_p95"]) < 0.006
+
+
+def test_evaluate_refuses_a_records_path_it_could_not_write_before_evaluating(tmp_path, capsys):
+    assert E.main(["--records", str(tmp_path / "r.json")]) == 2
+    assert "must end in .npz" in capsys.readouterr().err
+    assert E.main(["--records", str(tmp_path / "no" / "r.npz")]) == 2
+    assert "no such directory" in capsys.readouterr().err
+    assert E.main(["--out", str(tmp_path / "no" / "e.json")]) == 2
+    assert "--out" in capsys.readouterr().err
