@@ -14,7 +14,6 @@ share of draws in which B's AP is higher.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -124,6 +123,9 @@ def main(argv=None) -> int:
     if args.resamples < 1:
         print(f"compare: --resamples {args.resamples}: need at least one draw", file=sys.stderr)
         return 2
+    if args.out and not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
+        print(f"compare: --out {args.out}: no such directory", file=sys.stderr)
+        return 2
     try:
         a, b = load_records(args.a), load_records(args.b)
         same_images(a, b, args.a, args.b)
@@ -135,10 +137,7 @@ def main(argv=None) -> int:
         return 1
     out = paired_bootstrap(a, b, resamples=args.resamples, seed=args.seed)
     out["a"], out["b"] = dict(records=args.a, **out["a"]), dict(records=args.b, **out["b"])
-    print(json.dumps(out))
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(out, f, indent=1)
+    E.emit(out, args.out)
     return 0
 
 

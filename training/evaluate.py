@@ -340,6 +340,14 @@ def run_detector(binary: str, paths: list[str], onnx: str, anchors: str, min_sco
     return out
 
 
+def emit(doc: dict, out_path: str | None) -> None:
+    """The result as one JSON line on stdout, and indented into out_path when given."""
+    print(json.dumps(doc))
+    if out_path:
+        with open(out_path, "w") as f:
+            json.dump(doc, f, indent=1)
+
+
 def main(argv=None) -> int:
     import numpy as np
     import onnxruntime as ort
@@ -500,13 +508,10 @@ def main(argv=None) -> int:
                 s.run(None, {"image": x})
                 ts.append((time.perf_counter() - t0) * 1000)
             out[f"ort_{t}thread_ms"] = dict(median=round(float(np.median(ts)), 2), p99=round(float(np.percentile(ts, 99)), 2))
-    print(json.dumps(out))
     if args.records:
         save_records(args.records, [os.path.relpath(it["path"], args.data) for it in items], det_image, *res[0.5],
                      gts_per_image, th_image, th_err)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(out, f, indent=1)
+    emit(out, args.out)
     return 0
 
 

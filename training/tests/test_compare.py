@@ -85,6 +85,8 @@ def test_records_round_trip_and_the_cli(tmp_path, capsys):
     printed = json.loads(capsys.readouterr().out)
     assert printed == json.load(open(tmp_path / "c.json"))
     assert printed["a"]["records"] == pa and printed["images"] == 60 and printed["resamples"] == 50
+    assert C.main([pa, pb, "--out", str(tmp_path / "no" / "c.json")]) == 2
+    assert "no such directory" in capsys.readouterr().err
 
 
 def test_bad_records_are_named(tmp_path, capsys):
