@@ -32,14 +32,12 @@ def load_records(path: str) -> dict:
 
     try:
         with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in E.RECORD_KEYS if k not in z.files]
-            if missing:
-                raise RecordsError(f"{path}: not an evaluate.py --records file (no {', '.join(missing)})")
-            r = {k: z[k] for k in E.RECORD_KEYS}
+            r = {k: z[k] for k in E.RECORD_KEYS if k in z.files}
     except (OSError, EOFError, ValueError) as e:
-        if isinstance(e, RecordsError):
-            raise
         raise RecordsError(f"{path}: cannot read records ({e})") from e
+    missing = [k for k in E.RECORD_KEYS if k not in r]
+    if missing:
+        raise RecordsError(f"{path}: not an evaluate.py --records file (no {', '.join(missing)})")
     n_img = len(r["images"])
     if len(r["gts_per_image"]) != n_img:
         raise RecordsError(f"{path}: gts_per_image has {len(r['gts_per_image'])} entries for {n_img} images")
@@ -85,7 +83,7 @@ def paired_bootstrap(a: dict, b: dict, resamples: int = 2000, seed: int = 0, lev
     (ap_a, med_a, p95_a), (ap_b, med_b, p95_b) = _point(pa, n_img), _point(pb, n_img)
     rng = np.random.default_rng(seed)
     d_ap, d_med, d_p95 = [], [], []
-    for _ in range(max(resamples, 0)):
+    for _ in range(resamples):
         counts = np.bincount(rng.integers(0, n_img, n_img), minlength=n_img)
         fa, fb = E._figures(pa, counts), E._figures(pb, counts)
         d_ap.append(fb[0] - fa[0])
