@@ -26,12 +26,12 @@ def test_weighted_ap_equals_the_ap_of_the_repeated_detections():
         assert abs(got - want) < 1e-12, (scores, tps, w, n_gt)
 
 
-def _split(n_img, rng):
-    """A made-up evaluation: one GT per image, found with probability 0.7 (TP scores higher than FPs),
+def _split(n_img, rng, p_find=0.7):
+    """A made-up evaluation: one GT per image, found with probability p_find (TP scores higher than FPs),
     a false positive in every third image, and a theta error per TP."""
     det_image, scores, tps, theta_image, theta = [], [], [], [], []
     for i in range(n_img):
-        if rng.random() < 0.7:
+        if rng.random() < p_find:
             det_image.append(i); scores.append(0.5 + 0.5 * rng.random()); tps.append(True)
             theta_image.append(i); theta.append(abs(rng.normal(0, 5)))
         if i % 3 == 0:

@@ -12,23 +12,19 @@ HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
 import compare as C  # noqa: E402
 import evaluate as E  # noqa: E402
+from test_bootstrap import _split  # noqa: E402
 
 
 def _model(n_img, rng, p_find=0.7):
-    """A made-up evaluation record set: one GT per image, found with probability p_find, a false positive in
-    every third image, a theta error per TP."""
-    det_image, scores, tps, theta_image, theta = [], [], [], [], []
-    for i in range(n_img):
-        if rng.random() < p_find:
-            det_image.append(i); scores.append(0.5 + 0.5 * rng.random()); tps.append(True)
-            theta_image.append(i); theta.append(abs(rng.normal(0, 5)))
-        if i % 3 == 0:
-            det_image.append(i); scores.append(0.8 * rng.random()); tps.append(False)
+    """test_bootstrap's made-up evaluation as a records set, with image names."""
+    det_image, scores, tps, gts, theta_image, theta = _split(n_img, rng, p_find)
     return dict(images=np.array([f"shard_00000/img_{i:04d}.jpg" for i in range(n_img)]),
                 det_image=np.array(det_image), det_score=np.array(scores), det_tp=np.array(tps),
-                gts_per_image=np.ones(n_img, dtype=np.int64), theta_image=np.array(theta_image),
+                gts_per_image=np.array(gts, dtype=np.int64), theta_image=np.array(theta_image),
                 theta_deg=np.array(theta))
 
 
