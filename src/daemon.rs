@@ -621,8 +621,9 @@ fn telemetry_summary(t: &Telemetry) -> Value {
 }
 
 /// `ev_delay`: reports the VIO delay estimate; with `apply`, writes it to EKF2_EV_DELAY, only
-/// while disarmed and no mission runs (PX4 reads it at boot; a write in flight does nothing
-/// useful and a reboot in flight is not an option).
+/// while disarmed and no mission runs (EKF2 applies it to the next vision sample, as long as it
+/// is within EKF2_DELAY_MAX; changing the fusion time of the VIO in flight is not done behind
+/// the pilot's back).
 async fn ev_delay(
     link: &Link,
     vio: Option<VioStatus>,
@@ -664,8 +665,10 @@ async fn ev_delay(
         lag_ms,
         "daemon: EKF2_EV_DELAY written from the delay estimate"
     );
-    // PX4 reads EKF2_EV_DELAY at boot only.
-    Ok(fields(
-        json!({"estimate": estimate, "applied": true, "echoed": echoed, "reboot_required": true}),
-    ))
+    Ok(fields(json!({
+        "estimate": estimate,
+        "applied": true,
+        "echoed": echoed,
+        "reboot_required": crate::link::params::reboot_required("EKF2_EV_DELAY"),
+    })))
 }

@@ -506,7 +506,10 @@ async fn params_bytewise_and_ekf2_preflight() {
     assert_eq!(applied.len(), 4);
     assert!(applied
         .iter()
-        .any(|a| a.name == "EKF2_EV_DELAY" && a.reboot_required));
+        .any(|a| a.name == "EKF2_HGT_REF" && a.reboot_required));
+    assert!(applied
+        .iter()
+        .any(|a| a.name == "EKF2_EV_DELAY" && !a.reboot_required));
     assert!(
         link::params::ekf2_preflight(&r.link, &cfg)
             .await

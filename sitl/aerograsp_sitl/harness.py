@@ -61,13 +61,19 @@ def _terminate(proc: subprocess.Popen, sig=signal.SIGTERM, grace_s: float = 5.0)
 
 # ---------------------------------------------------------------------------------------------
 class SimProcess:
-    """`python -m aerograsp_sitl.sim` with its endpoints read from the ready line."""
+    """`python -m aerograsp_sitl.sim` with its endpoints read from the ready line.
+
+    With ``autopilot="px4"`` (the scenario's default) the simulator starts real PX4 SITL (instance
+    N chosen free, PX4's working directory and ULog under ``log_dir/px4``); PX4 then sends to the
+    daemon's port 14540+N and ``mavlink_remote_port`` is ignored: read ``remote_port`` and ``sysid``
+    from the ready line instead."""
 
     def __init__(self, log_dir, scenario: str | None = None, mavlink_remote_port: int | None = None,
                  vio_port: int | None = None, camera: bool = False, truth_log: bool = True,
-                 ready_timeout_s: float = 20.0, extra_args: list | None = None):
+                 ready_timeout_s: float = 90.0, extra_args: list | None = None, autopilot: str | None = None):
         self.log_dir = Path(log_dir)
         self.scenario = scenario
+        self.autopilot = autopilot
         self.mavlink_remote_port = mavlink_remote_port or free_udp_port()
         self.vio_port = vio_port or free_udp_port()
         self.camera = camera
@@ -85,7 +91,9 @@ class SimProcess:
         if self.scenario:
             cmd.append(str(Path(self.scenario).resolve()))
         cmd += ["--mavlink-listen", "127.0.0.1:0", "--mavlink-remote", f"127.0.0.1:{self.mavlink_remote_port}",
-                "--vio", f"127.0.0.1:{self.vio_port}"]
+                "--vio", f"127.0.0.1:{self.vio_port}", "--log-dir", str(self.log_dir)]
+        if self.autopilot:
+            cmd += ["--autopilot", self.autopilot]
         cmd += ["--camera-port", "0"] if self.camera else ["--no-camera"]
         if self.truth_log_path:
             cmd += ["--truth-log", str(self.truth_log_path)]
@@ -115,7 +123,9 @@ class SimProcess:
         threading.Thread(target=read_ready, daemon=True).start()
         if not done.wait(self.ready_timeout_s) or ready.get("event") != "ready":
             self.__exit__(None, None, None)
-            raise HarnessError(f"sim: no ready line within {self.ready_timeout_s} s "
+            why = ready.get("reason") if ready.get("event") == "failed" else None
+            raise HarnessError(f"sim: {why}" if why else
+                               f"sim: no ready line within {self.ready_timeout_s} s "
                                f"(got {ready!r}; see {self.log_dir / 'sim.stderr.log'})")
         self.ready = ready
         return self
@@ -123,6 +133,27 @@ class SimProcess:
     @property
     def listen(self) -> tuple[str, int]:
         host, port = self.ready["mavlink"]["listen"].rsplit(":", 1)
+        return host, int(port)
+
+    @property
+    def remote_port(self) -> int:
+        """The UDP port the autopilot sends its offboard stream to (the daemon binds it)."""
+        return int(self.ready["mavlink"]["remote"].rsplit(":", 1)[1])
+
+    @property
+    def sysid(self) -> int:
+        return int(self.ready.get("sysid", 1))
+
+    @property
+    def real_px4(self) -> bool:
+        return self.ready is not None and self.ready.get("autopilot") == "px4"
+
+    @property
+    def gcs(self) -> tuple[str, int] | None:
+        g = self.ready.get("gcs") if self.ready else None
+        if not g:
+            return None
+        host, port = g.rsplit(":", 1)
         return host, int(port)
 
     def alive(self) -> bool:
@@ -358,7 +389,8 @@ class MavPeer:
     """A pymavlink UDP peer of the autopilot (the companion computer's side of the link)."""
 
     def __init__(self, autopilot: tuple[str, int], bind_port: int = 0, sysid: int = 1, compid: int = 191,
-                 answer_timesync: bool = True, heartbeat: bool = True):
+                 answer_timesync: bool = True, heartbeat: bool = True,
+                 mav_type: int = mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
         self.autopilot = autopilot
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -367,6 +399,7 @@ class MavPeer:
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         self.answer_timesync = answer_timesync
+        self.mav_type = mav_type
         self.lock = threading.Lock()
         self.msgs: list[tuple[float, object, bytes]] = []  # (arrival monotonic, msg, first byte)
         self.raw_first_bytes: list[int] = []
@@ -420,7 +453,7 @@ class MavPeer:
             if now >= next_hb:
                 next_hb = now + 1.0
                 try:
-                    self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                    self.send(self.mav.heartbeat_encode(self.mav_type,
                                                         mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE))
                 except OSError:
                     return
@@ -478,6 +511,40 @@ class MavPeer:
         for t in self._threads:
             t.join(timeout=1.0)
         self.sock.close()
+
+
+class GcsMonitor:
+    """A ground station on real PX4's GCS link (UDP 18570+N): what PX4 says it does, for the judge.
+
+    It records PX4's HEARTBEAT (mode, armed), LOCAL_POSITION_NED (EKF2's estimate; its
+    ``time_boot_ms`` is PX4's clock, which in lockstep *is* the simulation's) and STATUSTEXT."""
+
+    def __init__(self, gcs: tuple[str, int], sysid: int = 1):
+        self.sysid = sysid
+        self.peer = MavPeer(gcs, sysid=255, compid=190, answer_timesync=False,
+                            mav_type=mavlink.MAV_TYPE_GCS)
+
+    def heartbeats(self) -> list[dict]:
+        """[{wall, main, sub, armed}] of PX4's own heartbeats."""
+        with self.peer.lock:
+            rows = [(t, m) for (t, m, _) in self.peer.msgs if m.get_type() == "HEARTBEAT"
+                    and m.get_srcSystem() == self.sysid and m.get_srcComponent() == 1]
+        off = time.time() - time.monotonic()
+        return [{"wall": t + off, "main": (m.custom_mode >> 16) & 0xFF, "sub": (m.custom_mode >> 24) & 0xFF,
+                 "armed": bool(m.base_mode & 128)} for t, m in rows]
+
+    def local_positions(self) -> list[dict]:
+        """[{t (PX4 = sim seconds), p [x, y, z]}] of EKF2's local position."""
+        out = []
+        for m in self.peer.since(0.0, "LOCAL_POSITION_NED"):
+            out.append({"t": m.time_boot_ms / 1000.0, "p": [m.x, m.y, m.z], "v": [m.vx, m.vy, m.vz]})
+        return out
+
+    def statustexts(self) -> list[str]:
+        return [m.text for m in self.peer.since(0.0, "STATUSTEXT")]
+
+    def close(self) -> None:
+        self.peer.close()
 
 
 def _q_converter():

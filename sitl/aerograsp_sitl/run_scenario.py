@@ -58,11 +58,16 @@ def wall_to_sim(truth: list[dict], wall: float) -> float | None:
     return round(truth[i]["t"] + (wall - truth[i]["wall"]), 3)
 
 
-def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_ms) -> dict:
+def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_ms, gcs: dict | None = None) -> dict:
+    """Judge a flight by ground truth. ``gcs`` (real PX4 only): {"heartbeats": [...], "local_positions":
+    [...]} from harness.GcsMonitor, for PX4's modes and EKF2's estimate against the truth."""
     j = scenario.judge
-    out = {"outcome": "failed", "reason": "", "judged": True, "scenario": scenario.name, "phases": {},
+    out = {"outcome": "failed", "reason": "", "judged": True, "scenario": scenario.name,
+           "autopilot": "px4" if gcs is not None else "standin", "phases": {},
            "hover_std_cm": None, "max_tilt_deg": None, "crashed": None, "ev_delay_est_ms": ev_delay_ms,
-           "realtime_factor": stats.get("realtime_factor") if stats else None, "mission_rc": mission_rc}
+           "realtime_factor": stats.get("realtime_factor") if stats else None, "mission_rc": mission_rc,
+           "hover_alt_err_cm": None, "hover_pos_err_cm": None, "hover_s": None, "ekf_err_cm": None,
+           "ulog": stats.get("ulog") if stats else None}
     for ev in events:
         if ev.get("event") == "phase" and ev.get("phase") not in out["phases"]:
             out["phases"][ev["phase"]] = wall_to_sim(truth, ev["_wall"])
@@ -85,6 +90,16 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
             sd = win.std(axis=0) * 100
             out["hover_std_cm"] = {"x": round(float(sd[0]), 2), "y": round(float(sd[1]), 2),
                                    "z": round(float(sd[2]), 2)}
+            # correctness, not only spread: the hover is where it was asked, as high as asked
+            start = np.array(truth[0]["p"])
+            mean = win.mean(axis=0)
+            out["hover_alt_err_cm"] = round(float((-(mean[2] - start[2]) - scenario.mission["takeoff_alt_m"]) * 100), 2)
+            out["hover_pos_err_cm"] = round(float(np.linalg.norm(mean[:2] - start[:2]) * 100), 2)
+        land_t = ph.get("land")
+        if land_t is not None and land_t > ph["hover"]:
+            out["hover_s"] = round(land_t - ph["hover"], 2)
+        if gcs is not None and "p_vio_ned" in truth[0]:
+            out["ekf_err_cm"] = ekf_error_cm(truth, gcs.get("local_positions", []), t0, t1)
     last = truth[-1]
     landed_disarmed = last["on_ground"] and not last["armed"]
     rtf = out["realtime_factor"]
@@ -100,18 +115,28 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
         problems.append(f"max tilt {out['max_tilt_deg']}° over {j['max_tilt_deg']}°")
     if not landed_disarmed:
         problems.append("did not end landed and disarmed")
+    if stats and stats.get("end_reason"):
+        problems.append(f"simulator: {stats['end_reason']}")
     if killed_at_wall is not None:
-        fs = failsafe_summary(truth, wall_to_sim(truth, killed_at_wall))
+        t_kill = wall_to_sim(truth, killed_at_wall)
+        if gcs is not None:
+            fs = px4_failsafe_summary(truth, t_kill, gcs.get("heartbeats", []))
+        else:
+            fs = failsafe_summary(truth, t_kill)
         out["failsafe"] = fs
-        if not fs["held"]:
+        if gcs is None and not fs["held"]:
             problems.append("no hold after the daemon died")
         if not fs["landed_by_autopilot"]:
-            problems.append("the autopilot did not land after the hold")
+            problems.append("the autopilot did not land after the daemon died")
+        if fs["max_descent_mps"] > j.get("max_failsafe_descent_mps", 1.5):
+            problems.append(f"descended at {fs['max_descent_mps']} m/s after the daemon died")
     else:
         end = [e for e in events if e.get("event") == "mission_end"]
         if mission_rc != 0:
             problems.append(f"mission exited with {mission_rc}")
-        if end and end[-1].get("outcome") != "success":
+        if not end:
+            problems.append("no mission_end event")
+        elif end[-1].get("outcome") != "success":
             problems.append(f"mission ended {end[-1].get('outcome')}: {end[-1].get('reason', '')}")
         if scenario.mission["kind"] == "hover":
             sd = out["hover_std_cm"]
@@ -122,12 +147,73 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
                 bad = [f"{k} {v} cm" for k, v in sd.items() if v > lim]
                 if bad:
                     problems.append(f"hover σ over {lim} cm: {', '.join(bad)}")
+                if abs(out["hover_alt_err_cm"]) > j["max_alt_err_cm"]:
+                    problems.append(f"hover height off by {out['hover_alt_err_cm']} cm (limit {j['max_alt_err_cm']})")
+                if out["hover_pos_err_cm"] > j["max_pos_err_cm"]:
+                    problems.append(f"hover {out['hover_pos_err_cm']} cm from the take-off point "
+                                    f"(limit {j['max_pos_err_cm']})")
+            if out["hover_s"] is None:
+                problems.append("no hover duration (no 'land' phase after 'hover')")
+            elif out["hover_s"] < scenario.mission["hover_s"] - 0.5:
+                problems.append(f"hovered {out['hover_s']} s of {scenario.mission['hover_s']} s")
+            if gcs is not None:
+                e = out["ekf_err_cm"]
+                if e is None:
+                    problems.append("no EKF2 estimate over the hover (GCS link silent?)")
+                elif e["median"] > j["max_ekf_err_cm"]:
+                    problems.append(f"EKF2 position {e['median']} cm from the truth (median; limit {j['max_ekf_err_cm']})")
     if problems:
         out["reason"] = "; ".join(problems)
     else:
         out["outcome"] = "success"
         out["reason"] = "all checks passed"
     return out
+
+
+def ekf_error_cm(truth, local_positions, t0: float, t1: float) -> dict | None:
+    """EKF2's LOCAL_POSITION_NED against the truth in the VIO's frame (PX4's local frame), over
+    [t0, t1]; both clocks are the simulation's (lockstep)."""
+    est = [r for r in local_positions if t0 <= r["t"] <= t1]
+    if len(est) < 5:
+        return None
+    tt = np.array([r["t"] for r in truth])
+    pv = np.array([r["p_vio_ned"] for r in truth])
+    errs = []
+    for r in est:
+        truth_p = np.array([np.interp(r["t"], tt, pv[:, k]) for k in range(3)])
+        errs.append(float(np.linalg.norm(np.array(r["p"]) - truth_p)))
+    e = np.array(errs) * 100
+    return {"median": round(float(np.median(e)), 2), "p95": round(float(np.percentile(e, 95)), 2), "n": len(e)}
+
+
+def px4_failsafe_summary(truth, t_kill, heartbeats) -> dict:
+    """What real PX4 did after the daemon died, from its heartbeats (GCS link) and the truth."""
+    after_hb = [h for h in heartbeats if truth and t_kill is not None
+                and wall_to_sim(truth, h["wall"]) is not None and wall_to_sim(truth, h["wall"]) >= t_kill]
+    modes = []
+    for h in after_hb:
+        name = PX4_MODE_NAMES.get((h["main"], h["sub"]), f"{h['main']}/{h['sub']}")
+        if not modes or modes[-1][1] != name:
+            modes.append((round(wall_to_sim(truth, h["wall"]) - t_kill, 2), name))
+    after = [r for r in truth if t_kill is not None and r["t"] >= t_kill]
+    land_at = next((t for t, name in modes if name in ("land", "descend")), None)
+    min_z = max((-r["p"][2] for r in after), default=0.0)
+    vz_max = max((r["v"][2] for r in after), default=0.0)
+    touchdown = next((r["t"] - t_kill for r in after if r["on_ground"]), None)
+    return {
+        "killed_at_s": t_kill,
+        "modes": modes,
+        "land_after_s": land_at,
+        "touchdown_after_s": round(touchdown, 2) if touchdown is not None else None,
+        "landed_by_autopilot": bool(after) and after[-1]["on_ground"] and not after[-1]["armed"],
+        "max_descent_mps": round(vz_max, 2),
+        "max_height_after_m": round(min_z, 2),
+    }
+
+
+PX4_MODE_NAMES = {(1, 0): "manual", (2, 0): "altctl", (3, 0): "posctl", (6, 0): "offboard", (7, 0): "stabilized",
+                  (4, 2): "takeoff", (4, 3): "hold", (4, 4): "mission", (4, 5): "rtl", (4, 6): "land",
+                  (4, 1): "ready", (4, 9): "precland", (10, 0): "termination"}
 
 
 def failsafe_summary(truth, t_kill) -> dict:
@@ -148,30 +234,44 @@ def failsafe_summary(truth, t_kill) -> dict:
 
 
 def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = None,
-        daemon_bin: str | None = None, via_mavproxy: bool = False) -> dict:
-    """Fly and judge one scenario; with via_mavproxy, MAVProxy routes between autopilot and daemon."""
+        daemon_bin: str | None = None, via_mavproxy: bool = False, sim_autopilot: str | None = None) -> dict:
+    """Fly and judge one scenario; with via_mavproxy, MAVProxy routes between autopilot and daemon.
+
+    ``autopilot`` names an external autopilot (udp:HOST:PORT, not judged); otherwise the simulator
+    flies ``sim_autopilot`` (default: the scenario's, real PX4)."""
     scenario = load_scenario(scenario_path)
     logs = Path(log_dir or tempfile.mkdtemp(prefix=f"aerograsp-{scenario.name}-"))
     logs.mkdir(parents=True, exist_ok=True)
-    link_port = harness.free_udp_port()
     vio_port = harness.free_udp_port()
     overrides = {"mission": {"takeoff_alt_m": scenario.mission["takeoff_alt_m"],
                              "hover_s": scenario.mission["hover_s"]}}
+    sim_ctx = None
+    link_port = harness.free_udp_port()
     if autopilot:
         parse_udp_address(autopilot)
         link_port = 14540  # a real PX4 SITL sends its offboard stream to 14540
     binary = Path(daemon_bin) if daemon_bin else None
     sim_remote_port = harness.free_udp_port() if via_mavproxy else link_port
-    sim_ctx = harness.SimProcess(logs, scenario_path, mavlink_remote_port=sim_remote_port, vio_port=vio_port,
-                                 camera=scenario.mission["kind"] == "grasp") if not autopilot else None
-    router = harness.MavproxyProcess(logs, sim_remote_port, link_port) if via_mavproxy and sim_ctx else None
+    if not autopilot:
+        sim_ctx = harness.SimProcess(logs, scenario_path, mavlink_remote_port=sim_remote_port, vio_port=vio_port,
+                                     camera=scenario.mission["kind"] == "grasp", autopilot=sim_autopilot)
     killed = {}
     events: list[dict] = []
     rc = None
     ev_delay = None
+    gcs = None
+    router = None
     if sim_ctx:
         sim_ctx.__enter__()
+        if sim_ctx.real_px4:
+            # PX4 sends to 14540+N; its system id is N+1, and the daemon is a component of it
+            sim_remote_port = sim_ctx.remote_port
+            if not via_mavproxy:
+                link_port = sim_remote_port
+            overrides["link"] = {"sysid": sim_ctx.sysid, "autopilot_sysid": sim_ctx.sysid}
+            gcs = harness.GcsMonitor(sim_ctx.gcs, sim_ctx.sysid)
     try:
+        router = harness.MavproxyProcess(logs, sim_remote_port, link_port) if via_mavproxy and sim_ctx else None
         if router:
             router.__enter__()
         with harness.DaemonProcess(logs, link_port, vio_port, binary=binary, overrides=overrides) as daemon:
@@ -204,7 +304,7 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
                     ev_delay = None
             # let the vehicle come to rest: landed and disarmed (by the daemon, or PX4's failsafe)
             deadline = time.monotonic() + END_WAIT_S
-            while sim_ctx and time.monotonic() < deadline:
+            while sim_ctx and time.monotonic() < deadline and sim_ctx.alive():
                 truth = sim_ctx.truth()
                 if truth and truth[-1]["on_ground"] and not truth[-1]["armed"]:
                     break
@@ -212,6 +312,8 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
     finally:
         if router:
             router.__exit__(None, None, None)
+        if gcs:
+            gcs.close()
         if sim_ctx:
             sim_ctx.__exit__(None, None, None)
     if not sim_ctx:
@@ -222,7 +324,11 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
                 "scenario": scenario.name, "phases": {}, "hover_std_cm": None, "max_tilt_deg": None,
                 "crashed": None, "ev_delay_est_ms": ev_delay, "realtime_factor": None, "mission_rc": rc,
                 "log_dir": str(logs)}
-    out = judge(scenario, sim_ctx.truth(), events, rc, sim_ctx.stats or {}, killed.get("wall"), ev_delay)
+    gcs_data = None
+    if gcs is not None:
+        gcs_data = {"heartbeats": gcs.heartbeats(), "local_positions": gcs.local_positions()}
+        (logs / "px4_statustext.log").write_text("\n".join(gcs.statustexts()) + "\n")
+    out = judge(scenario, sim_ctx.truth(), events, rc, sim_ctx.stats or {}, killed.get("wall"), ev_delay, gcs_data)
     out["log_dir"] = str(logs)
     return out
 
@@ -231,13 +337,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="run-scenario", description="fly a scenario against the daemon and judge it")
     ap.add_argument("scenario", help="scenario TOML (see sitl/scenarios/)")
     ap.add_argument("--json", action="store_true", help="print the result as one compact JSON line")
-    ap.add_argument("--autopilot", help="use this autopilot (udp:HOST:PORT, a real PX4 SITL) instead of the stand-in")
+    ap.add_argument("--autopilot", help="fly against this external autopilot (udp:HOST:PORT) instead of the "
+                    "simulator's (not judged: no ground truth)")
+    ap.add_argument("--standin", action="store_true", help="fly the Python PX4 stand-in instead of real PX4 SITL")
     ap.add_argument("--log-dir", help="keep logs here (default: a new temp dir)")
     ap.add_argument("--daemon", help="daemon binary (default: target/release/aerograsp or $AEROGRASP_BIN)")
     ap.add_argument("--via-mavproxy", action="store_true", help="route the autopilot link through MAVProxy")
     args = ap.parse_args(argv)
     try:
-        result = run(args.scenario, args.autopilot, args.log_dir, args.daemon, args.via_mavproxy)
+        result = run(args.scenario, args.autopilot, args.log_dir, args.daemon, args.via_mavproxy,
+                     "standin" if args.standin else None)
     except (ScenarioError, ValueError) as e:
         print(f"run-scenario: {e}", file=sys.stderr)
         return 2

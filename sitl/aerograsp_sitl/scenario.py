@@ -4,20 +4,25 @@ kind and a seed, validated up front with errors that name the file and the key.
 Layout (every table optional except `mission`; unknown keys are errors):
 
     name = "hover"            seed = 1            description = "..."
+    autopilot = "px4" (real PX4 SITL firmware, the default) | "standin" (the Python look-alike)
     [mission]  kind = "hover" | "grasp", takeoff_alt_m, hover_s, timeout_s
     [vehicle]  passed to World as is (the vehicle author's keys)
     [controller]  PX4 controller parameters by name (MPC_XY_P = ...)
-    [params]   PX4 parameters at boot, like an airframe file (EKF2_EV_CTRL = 1, ...)
+    [params]   PX4 parameters at boot on top of the airframe (sitl/px4/airframes/; real PX4 gets them
+               as PX4_PARAM_<NAME> and any PX4 name is taken; the stand-in knows its own list)
     [target]   p_ned_m = [x, y, z], yaw_deg
-    [vio]      rate_hz, latency_ms, noise_m, drift_mps, reset_prob
+    [vio]      rate_hz, latency_ms, jitter_ms, noise_m, drift_mps, reset_prob, outlier_prob,
+               frame_origin_ned_m = [x, y, z], frame_yaw_deg (the VIO frame against the world)
     [camera]   rate_hz
     [faults]   vio_dropouts = [[start_s, duration_s], ...], kill_daemon_after_hover_s
-    [judge]    max_hover_std_cm, max_tilt_deg, min_realtime_factor
+    [judge]    max_hover_std_cm, max_tilt_deg, min_realtime_factor, max_alt_err_cm,
+               max_pos_err_cm, max_ekf_err_cm
 """
 
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +30,8 @@ from pathlib import Path
 from .px4.params import DEFINITIONS
 
 MISSION_KINDS = ("hover", "grasp")
+AUTOPILOTS = ("px4", "standin")
+PX4_PARAM_NAME = re.compile(r"^[A-Z][A-Z0-9_]{0,15}$")
 PARAM_NAMES = {d.name for d in DEFINITIONS}
 
 # table → key → (type, default); None default = optional without value
@@ -33,19 +40,22 @@ _SCHEMA = {
                 "timeout_s": (float, 120.0)},
     "target": {"p_ned_m": (list, [2.0, 0.0, 0.0]), "yaw_deg": (float, 0.0)},
     "vio": {"rate_hz": (float, 10.0), "latency_ms": (float, 140.0), "noise_m": (float, 0.01),
-            "drift_mps": (float, 0.002), "reset_prob": (float, 0.0)},
+            "drift_mps": (float, 0.002), "reset_prob": (float, 0.0), "jitter_ms": (float, 0.0),
+            "outlier_prob": (float, 0.0), "frame_origin_ned_m": (list, [0.0, 0.0, 0.0]),
+            "frame_yaw_deg": (float, 0.0)},
     "camera": {"rate_hz": (float, 15.0)},
     "faults": {"vio_dropouts": (list, []), "kill_daemon_after_hover_s": (float, None)},
     "judge": {"max_hover_std_cm": (float, 5.0), "max_tilt_deg": (float, 35.0),
-              "min_realtime_factor": (float, 1.0)},
+              "min_realtime_factor": (float, 1.0), "max_alt_err_cm": (float, 5.0),
+              "max_pos_err_cm": (float, 10.0), "max_ekf_err_cm": (float, 5.0)},
 }
-_TOP = {"name": str, "seed": int, "description": str}
+_TOP = {"name": str, "seed": int, "description": str, "autopilot": str}
 _FREE_TABLES = ("vehicle", "controller", "params")
 
 # PX4 parameters the stand-in boots with unless the scenario says otherwise: the aerial
 # manipulator's airframe file (VIO + range finder height, offboard loss → land).
 AIRFRAME_PARAMS = {
-    "EKF2_EV_CTRL": 1, "EKF2_HGT_REF": 2, "EKF2_EV_DELAY": 140.0, "COM_OBL_RC_ACT": 4,
+    "EKF2_EV_CTRL": 15, "EKF2_HGT_REF": 3, "EKF2_EV_DELAY": 140.0, "COM_OBL_RC_ACT": 4,
     "COM_RC_IN_MODE": 4, "MAV_TYPE": 13,
 }
 
@@ -61,6 +71,7 @@ class Scenario:
     seed: int
     description: str
     mission: dict
+    autopilot: str = "px4"
     vehicle: dict = field(default_factory=dict)
     controller: dict = field(default_factory=dict)
     params: dict = field(default_factory=dict)
@@ -137,8 +148,18 @@ def parse_scenario(data: dict, path: str = "<scenario>") -> Scenario:
         raise ScenarioError(f"{path}: key 'vio.rate_hz' must be > 0, got {v['rate_hz']}")
     if v["latency_ms"] < 0 or v["noise_m"] < 0 or v["drift_mps"] < 0:
         raise ScenarioError(f"{path}: keys 'vio.latency_ms', 'vio.noise_m', 'vio.drift_mps' must be >= 0")
-    if not 0 <= v["reset_prob"] <= 1:
-        raise ScenarioError(f"{path}: key 'vio.reset_prob' must be in [0, 1], got {v['reset_prob']}")
+    for key in ("reset_prob", "outlier_prob"):
+        if not 0 <= v[key] <= 1:
+            raise ScenarioError(f"{path}: key 'vio.{key}' must be in [0, 1], got {v[key]}")
+    if v["jitter_ms"] < 0:
+        raise ScenarioError(f"{path}: key 'vio.jitter_ms' must be >= 0, got {v['jitter_ms']}")
+    org = v["frame_origin_ned_m"]
+    if len(org) != 3 or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in org):
+        raise ScenarioError(f"{path}: key 'vio.frame_origin_ned_m' must be 3 numbers, got {org!r}")
+    v["frame_origin_ned_m"] = [float(x) for x in org]
+    autopilot = top.get("autopilot", "px4")
+    if autopilot not in AUTOPILOTS:
+        raise ScenarioError(f"{path}: key 'autopilot' must be one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
     drops = []
     for i, d in enumerate(tables["faults"]["vio_dropouts"]):
         if (not isinstance(d, list) or len(d) != 2
@@ -152,15 +173,21 @@ def parse_scenario(data: dict, path: str = "<scenario>") -> Scenario:
         if not isinstance(raw, dict):
             raise ScenarioError(f"{path}: '{table}' must be a table")
         free[table] = dict(raw)
-    params = dict(AIRFRAME_PARAMS)
+    # the stand-in boots with its airframe dict; real PX4 with sitl/px4/airframes/ (only overrides here)
+    params = dict(AIRFRAME_PARAMS) if autopilot == "standin" else {}
     for key, value in free["params"].items():
-        if key not in PARAM_NAMES:
-            raise ScenarioError(f"{path}: unknown PX4 parameter 'params.{key}'")
-        params[key] = _check(path, f"params.{key}", value, float)
+        if autopilot == "standin" and key not in PARAM_NAMES:
+            raise ScenarioError(f"{path}: unknown PX4 parameter 'params.{key}' (the stand-in knows "
+                                f"{len(PARAM_NAMES)}; see aerograsp_sitl/px4/params.py)")
+        if autopilot == "px4" and not PX4_PARAM_NAME.match(key):
+            raise ScenarioError(f"{path}: 'params.{key}' is not a PX4 parameter name (A-Z, 0-9, _, at most 16)")
+        num = _check(path, f"params.{key}", value, float)
+        # an integer stays an integer: PX4 types its INT32 parameters
+        params[key] = value if isinstance(value, int) else num
     for key, value in free["controller"].items():
         _check(path, f"controller.{key}", value, float)
     return Scenario(path=path, name=top.get("name", Path(path).stem), seed=top.get("seed", 0),
-                    description=top.get("description", ""), mission=m, vehicle=free["vehicle"],
+                    description=top.get("description", ""), mission=m, autopilot=autopilot, vehicle=free["vehicle"],
                     controller=free["controller"], params=params, target=tables["target"], vio=v,
                     camera=tables["camera"], faults=tables["faults"], judge=tables["judge"])
 

@@ -4,9 +4,13 @@ Why: the daemon's delay estimation and PX4's EKF tuning (EKF2_EV_DELAY 140 ms, r
 are only tested if the simulated sensors are late, noisy and drifting the way the real ones are.
 
 * ``VioStandIn``: captures the truth at 10 Hz, adds ~1 cm white position noise, a slow random-walk
-  drift and (optionally) resets, and delivers each sample ``latency_s`` (0.14 s, the paper's
-  measurement) after its capture. Output is ENU/FLU, the paper's and ROS's convention, converted by
-  world.py's one conversion. Deterministic for a seed.
+  drift, (optionally) outliers and resets, and delivers each sample ``latency_s`` (0.14 s, the
+  paper's measurement) plus a uniform jitter after its capture, in capture order. Its output is in
+  *its own* frame, as a real VIO's is: VINS-mono's odometry frame starts wherever it was initialised,
+  gravity-aligned but with an arbitrary heading, so the frame has an origin (``frame_origin_ned_m``,
+  world NED) and a heading offset (``frame_yaw_deg``, the VIO frame's x axis from world east,
+  counter-clockwise seen from above) against the world. Output is ENU/FLU in that frame, the paper's
+  and ROS's convention, converted by world.py's one conversion. Deterministic for a seed.
 * ``RangeFinder``: TFmini-like: 100 Hz, 0.1–12 m, ~1.5 cm noise, 30 ms total latency (the paper).
 
 Both are sans-IO: time is passed in; nothing here reads a clock.
@@ -40,7 +44,9 @@ class VioStandIn:
 
     def __init__(self, rate_hz: float = 10.0, latency_s: float = 0.14, noise_m: float = 0.01,
                  drift_mps: float = 0.002, reset_prob: float = 0.0, seed: int = 0,
-                 noise_rad: float = 0.003, noise_mps: float = 0.02, reset_jump_m: float = 0.8):
+                 noise_rad: float = 0.003, noise_mps: float = 0.02, reset_jump_m: float = 0.8,
+                 frame_origin_ned_m=(0.0, 0.0, 0.0), frame_yaw_deg: float = 0.0, jitter_ms: float = 0.0,
+                 outlier_prob: float = 0.0, outlier_m: float = 0.5):
         if not rate_hz > 0.0:
             raise ValueError(f"vio: rate_hz must be > 0, got {rate_hz}")
         if not latency_s >= 0.0:
@@ -61,6 +67,25 @@ class VioStandIn:
         self._drift_enu = np.zeros(3)
         self._offset_enu = np.zeros(3)  # the frame jump of past resets
         self.reset_counter = 0
+        if not jitter_ms >= 0.0:
+            raise ValueError(f"vio: jitter_ms must be >= 0, got {jitter_ms}")
+        if not 0.0 <= outlier_prob <= 1.0:
+            raise ValueError(f"vio: outlier_prob must be in [0, 1], got {outlier_prob}")
+        self.jitter_s = jitter_ms / 1000.0
+        self.outlier_prob = outlier_prob
+        self.outlier_m = outlier_m
+        self.frame_origin_enu = ned_to_enu(np.asarray(frame_origin_ned_m, float))
+        yaw = math.radians(frame_yaw_deg)
+        c, s_ = math.cos(yaw), math.sin(yaw)
+        # world ENU → VIO ENU: rotate by -yaw about up
+        self.r_world_to_vio = np.array([[c, s_, 0.0], [-s_, c, 0.0], [0.0, 0.0, 1.0]])
+        self.q_world_to_vio = np.array([math.cos(yaw / 2), 0.0, 0.0, -math.sin(yaw / 2)])
+        self._last_delivery_s = -math.inf
+        self.outliers = 0
+
+    def world_to_vio_enu(self, p_world_enu) -> np.ndarray:
+        """A world ENU position in the VIO's frame (without the drift and resets)."""
+        return self.r_world_to_vio @ (np.asarray(p_world_enu, float) - self.frame_origin_enu)
 
     def update(self, t_s: float, truth: Truth) -> list[VioSample]:
         """Capture if a capture is due at ``t_s``, and return the samples now delivered."""
@@ -84,17 +109,26 @@ class VioStandIn:
             direction[2] *= 0.2
             direction /= max(np.linalg.norm(direction), 1e-9)
             self._offset_enu = self._offset_enu + self.reset_jump_m * direction
-        p_enu = (ned_to_enu(truth.p_ned) + self._drift_enu + self._offset_enu
+        p_enu = (self.world_to_vio_enu(ned_to_enu(truth.p_ned)) + self._drift_enu + self._offset_enu
                  + self.noise_m * rng.standard_normal(3))
-        v_enu = ned_to_enu(truth.v_ned) + self.noise_mps * rng.standard_normal(3)
+        if self.outlier_prob > 0.0 and rng.random() < self.outlier_prob:
+            self.outliers += 1
+            p_enu = p_enu + self.outlier_m * rng.standard_normal(3)
+        v_enu = self.r_world_to_vio @ ned_to_enu(truth.v_ned) + self.noise_mps * rng.standard_normal(3)
         dq = np.concatenate(([1.0], 0.5 * self.noise_rad * rng.standard_normal(3)))
-        q = quat_mul(q_frd_ned_to_flu_enu(truth.q_body_to_ned), dq)
+        q = quat_mul(quat_mul(self.q_world_to_vio, q_frd_ned_to_flu_enu(truth.q_body_to_ned)), dq)
         q = q / np.linalg.norm(q)
         if q[0] < 0.0:
             q = -q
         sample = VioSample(stamp_s=stamp_s, p_enu=p_enu, q_flu_to_enu=q, v_enu=v_enu,
                            reset_counter=self.reset_counter)
-        self._pending.append((stamp_s + self.latency_s, sample))
+        delivery = stamp_s + self.latency_s
+        if self.jitter_s > 0.0:
+            delivery += self.jitter_s * float(rng.random())
+        # a VIO publishes in capture order: jitter delays a sample, it never reorders them
+        delivery = max(delivery, self._last_delivery_s)
+        self._last_delivery_s = delivery
+        self._pending.append((delivery, sample))
 
 
 class RangeFinder:

@@ -20,22 +20,31 @@ import math
 import os
 import select
 import signal
-import socket
 import sys
 import time
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from .px4.autopilot import Autopilot
 from .px4.link import UdpLink, parse_udp_address
 from .scenario import Scenario, ScenarioError, load_scenario, default_scenario
+from .vio_out import VioOut
 
 CONTROL_DECIMATION = 2  # 500 Hz physics → 250 Hz controller / IMU / commander
 BARO_PERIOD_S = 0.02
 TRUTH_LOG_PERIOD_S = 0.02
 MAX_CATCHUP_STEPS = 100  # more than this behind (0.2 s) and the loop gives the time up
-VIO_COMPID = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+
+
+def vio_stand_in(scenario: Scenario):
+    """The scenario's VIO stand-in (its frame, delay, jitter, noise, drift, outliers, resets)."""
+    from .sensors import VioStandIn
+
+    v = scenario.vio
+    return VioStandIn(rate_hz=v["rate_hz"], latency_s=v["latency_ms"] / 1000.0, noise_m=v["noise_m"],
+                      drift_mps=v["drift_mps"], reset_prob=v["reset_prob"], seed=scenario.seed,
+                      frame_origin_ned_m=v["frame_origin_ned_m"], frame_yaw_deg=v["frame_yaw_deg"],
+                      jitter_ms=v["jitter_ms"], outlier_prob=v["outlier_prob"])
 
 
 class Sim:
@@ -44,7 +53,6 @@ class Sim:
                  camera_port: int | None = 5600, truth_log: str | None = None):
         from .world import World  # the vehicle author's MuJoCo world
         from .controller import ControlState, MulticopterController, TrajectorySetpoint
-        from .sensors import VioStandIn
 
         self.scenario = scenario
         self._ControlState, self._TrajectorySetpoint = ControlState, TrajectorySetpoint
@@ -53,13 +61,9 @@ class Sim:
         self.ap = Autopilot(scenario.params)
         self.link = UdpLink(mavlink_listen, mavlink_remote, proto_ver=int(self.ap.params.get("MAV_PROTO_VER")))
         v = scenario.vio
-        self.vio = VioStandIn(rate_hz=v["rate_hz"], latency_s=v["latency_ms"] / 1000.0, noise_m=v["noise_m"],
-                              drift_mps=v["drift_mps"], reset_prob=v["reset_prob"], seed=scenario.seed)
-        self.vio_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.vio_sock.bind(("127.0.0.1", 0))
+        self.vio = vio_stand_in(scenario)
         self.vio_remote = vio_remote
-        self.vio_mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=VIO_COMPID)
-        self.vio_sent = 0
+        self.vio_out = VioOut(vio_remote, v["noise_m"], scenario.vio_blocked)
         self.camera = None
         self.camera_port = None
         if camera_port is not None:
@@ -132,25 +136,7 @@ class Sim:
         self.step_index += 1
 
     def _vio(self, t: float, truth) -> None:
-        for s in self.vio.update(t, truth):
-            if self.scenario.vio_blocked(s.stamp_s):
-                continue
-            q = s.q_flu_to_enu
-            nan21 = [math.nan] * 21
-            var = self.scenario.vio["noise_m"] ** 2
-            pose_cov = [0.0] * 21
-            pose_cov[0] = pose_cov[6] = pose_cov[11] = var
-            pose_cov[15] = pose_cov[18] = pose_cov[20] = 0.003 ** 2
-            msg = self.vio_mav.odometry_encode(
-                int(s.stamp_s * 1e6), mavlink.MAV_FRAME_LOCAL_ENU, mavlink.MAV_FRAME_LOCAL_ENU,
-                float(s.p_enu[0]), float(s.p_enu[1]), float(s.p_enu[2]), [float(x) for x in q],
-                float(s.v_enu[0]), float(s.v_enu[1]), float(s.v_enu[2]), math.nan, math.nan, math.nan,
-                pose_cov, nan21, s.reset_counter & 0xFF, mavlink.MAV_ESTIMATOR_TYPE_VIO, 100)
-            try:
-                self.vio_sock.sendto(msg.pack(self.vio_mav), self.vio_remote)
-                self.vio_sent += 1
-            except OSError:
-                pass
+        self.vio_out.send(self.vio.update(t, truth))
 
     def _judge(self, truth) -> None:
         tilt = math.degrees(float(truth.tilt_rad))
@@ -231,7 +217,7 @@ class Sim:
             "sim_time_s": round(sim, 3), "wall_time_s": round(wall, 3),
             "realtime_factor": round(sim / wall, 3) if wall > 0 else None,
             "max_lag_ms": round(self.max_lag_s * 1000, 1), "lost_time_s": round(self.lost_time_s, 3),
-            "vio_sent": self.vio_sent, "ev_received": self.ap.ev_received, "ev_fused": self.ap.ev_fused,
+            "vio_sent": self.vio_out.sent, "ev_received": self.ap.ev_received, "ev_fused": self.ap.ev_fused,
             "max_tilt_deg": round(self.max_tilt_deg, 2), "crashed": self.crashed,
             "partner": f"{self.link.partner[0]}:{self.link.partner[1]}" if self.link.partner else None,
         }
@@ -240,17 +226,24 @@ class Sim:
         if self.camera is not None and hasattr(self.camera, "close"):
             self.camera.close()
         self.link.close()
-        self.vio_sock.close()
+        self.vio_out.close()
         if self.truth_log:
             self.truth_log.close()
         self.world.close()
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="run-sim", description="PX4 SITL stand-in on MuJoCo (see sitl/README.md)")
+    ap = argparse.ArgumentParser(prog="run-sim", description="the MuJoCo world with real PX4 SITL in the loop, "
+                                 "or the PX4 stand-in (see sitl/README.md)")
     ap.add_argument("scenario", nargs="?", help="scenario TOML (default: built-in hover)")
-    ap.add_argument("--mavlink-listen", default="127.0.0.1:14580", help="UDP address PX4 listens on")
-    ap.add_argument("--mavlink-remote", default="127.0.0.1:14540", help="UDP address PX4 sends to first")
+    ap.add_argument("--autopilot", choices=("px4", "standin"),
+                    help="real PX4 SITL firmware or the Python stand-in (default: the scenario's, px4)")
+    ap.add_argument("--log-dir", help="PX4's working directory and logs go here (px4 only; default: a new "
+                    "folder under /tmp)")
+    ap.add_argument("--px4-instance", type=int, help="PX4 instance N (ports 4560+N, 14580+N, ...; default: "
+                    "the lowest free one)")
+    ap.add_argument("--mavlink-listen", default="127.0.0.1:14580", help="UDP address PX4 listens on (stand-in)")
+    ap.add_argument("--mavlink-remote", default="127.0.0.1:14540", help="UDP address PX4 sends to first (stand-in)")
     ap.add_argument("--vio", default="127.0.0.1:14600", help="UDP address the VIO ODOMETRY goes to")
     ap.add_argument("--camera-port", type=int, default=5600, help="TCP port of the RGB-D frame server")
     ap.add_argument("--no-camera", action="store_true", help="do not start the frame server")
@@ -265,8 +258,24 @@ def main(argv=None) -> int:
     except (ScenarioError, ValueError, OSError) as e:
         print(f"run-sim: {e}", file=sys.stderr)
         return 2
+    autopilot = args.autopilot or scenario.autopilot
+    camera = None if args.no_camera else args.camera_port
     try:
-        sim = Sim(scenario, listen, remote, vio, None if args.no_camera else args.camera_port, args.truth_log)
+        if autopilot == "px4":
+            import tempfile
+
+            from .hil import HilError
+            from .hil_sim import Px4Sim
+            from .px4_sitl import Px4Error
+
+            log_dir = args.log_dir or tempfile.mkdtemp(prefix="aerograsp-px4-")
+            try:
+                sim = Px4Sim(scenario, log_dir, vio, camera, args.truth_log, args.px4_instance)
+            except (Px4Error, HilError) as e:
+                print(f"run-sim: {e}", file=sys.stderr)
+                return 2
+        else:
+            sim = Sim(scenario, listen, remote, vio, camera, args.truth_log)
     except OSError as e:
         print(f"run-sim: cannot open an endpoint: {e}", file=sys.stderr)
         return 2
@@ -276,19 +285,41 @@ def main(argv=None) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
+    if autopilot == "px4":
+        try:
+            sim.start_px4()
+        except (Px4Error, HilError) as e:
+            sim.close()
+            print(json.dumps({"event": "failed", "reason": str(e)}), flush=True)
+            print(f"run-sim: {e}", file=sys.stderr)
+            return 2
     ep = sim.endpoints()
     print(json.dumps({"event": "ready", "pid": os.getpid(), **ep}), flush=True)
-    print(f"run-sim: scenario {scenario.name} (seed {scenario.seed})\n"
-          f"  MAVLink (PX4 offboard port): listening on udp {ep['mavlink']['listen']}, "
-          f"sending to {ep['mavlink']['remote']} until a partner speaks\n"
-          f"  VIO ODOMETRY (ENU/FLU) to:   udp {ep['vio']}\n"
-          f"  camera frames (AGF1):        tcp {ep['camera'] or 'off'}\n"
-          f"  ptys:                        {ep['ptys'] or 'none'}\n"
-          f"  Ctrl-C stops.", file=sys.stderr, flush=True)
+    if autopilot == "px4":
+        print(f"run-sim: scenario {scenario.name} (seed {scenario.seed}), real PX4 SITL instance {ep['px4_instance']}\n"
+              f"  PX4 offboard link:           udp {ep['mavlink']['listen']} -> {ep['mavlink']['remote']} "
+              f"(the daemon's link.address udpin:0.0.0.0:{ep['mavlink']['remote'].rsplit(':', 1)[1]}, "
+              f"sysid {ep['sysid']})\n"
+              f"  PX4 GCS link:                udp {ep['gcs']} (mavproxy.py --master udpout:{ep['gcs']}, "
+              f"or QGroundControl on 14550)\n"
+              f"  VIO ODOMETRY (ENU/FLU) to:   udp {ep['vio']}\n"
+              f"  camera frames (AGF1):        tcp {ep['camera'] or 'off'}\n"
+              f"  PX4 log, ULog:               {ep['px4_log']}, {ep['px4_work_dir']}/log/\n"
+              f"  Ctrl-C stops.", file=sys.stderr, flush=True)
+    else:
+        print(f"run-sim: scenario {scenario.name} (seed {scenario.seed}), PX4 stand-in\n"
+              f"  MAVLink (PX4 offboard port): listening on udp {ep['mavlink']['listen']}, "
+              f"sending to {ep['mavlink']['remote']} until a partner speaks\n"
+              f"  VIO ODOMETRY (ENU/FLU) to:   udp {ep['vio']}\n"
+              f"  camera frames (AGF1):        tcp {ep['camera'] or 'off'}\n"
+              f"  ptys:                        {ep['ptys'] or 'none'}\n"
+              f"  Ctrl-C stops.", file=sys.stderr, flush=True)
     try:
         stats = sim.run(args.duration)
     finally:
         sim.close()
+    if autopilot == "px4":
+        stats["ulog"] = stats.get("ulog") or (str(sim.px4.ulog()) if sim.px4.ulog() else None)
     print(json.dumps({"event": "stopped", **stats}), flush=True)
     return 0
 

@@ -130,7 +130,7 @@ pub struct Applied {
     pub name: String,
     pub from: Option<ParamValue>,
     pub to: ParamValue,
-    /// PX4 only uses it after a reboot (EKF2_HGT_REF, EKF2_EV_DELAY).
+    /// PX4 only uses it after a reboot (EKF2_HGT_REF).
     pub reboot_required: bool,
 }
 
@@ -156,8 +156,13 @@ pub fn ekf2_expected(cfg: &Ekf2Config) -> Vec<(&'static str, ParamValue)> {
 }
 
 /// Parameters PX4 reads only at boot.
+///
+/// Not EKF2_EV_DELAY, although PX4's metadata marks it `reboot_required`: EKF2 subtracts the
+/// live value from every vision sample (`estimator_interface.cpp`, `setExtVisionData`), and only
+/// the observation horizon, EKF2_DELAY_MAX, is sized at boot (the airframe sets it to 250 ms, so
+/// any VIO delay up to that takes effect at once). Measured against PX4 b67c65bfe6 SITL.
 pub fn reboot_required(name: &str) -> bool {
-    matches!(name, "EKF2_HGT_REF" | "EKF2_EV_DELAY")
+    matches!(name, "EKF2_HGT_REF")
 }
 
 /// Compares what the autopilot reported with the config. A type mismatch (e.g. EKF2_EV_CTRL

@@ -176,8 +176,12 @@ impl HoverMission {
                         "local position became invalid before arming".into(),
                     );
                 } else if snap.streaming_for_s >= self.params.prestream_s {
-                    self.enter(Phase::Arming, now_s);
-                    self.send(CommandKind::Arm, Action::Arm);
+                    // PX4 (v1.14+) takes a mode change whenever disarmed, and arming is checked
+                    // against the mode it will fly: without RC it refuses to arm in POSCTL
+                    // ("Resolve system health failures first") but arms in OFFBOARD with a live
+                    // stream. So: OFFBOARD first, then arm.
+                    self.enter(Phase::Offboard, now_s);
+                    self.send(CommandKind::SetMode, Action::SetMode(Px4Mode::Offboard));
                 } else if elapsed_s > self.params.phase_timeout_s {
                     self.finish(
                         Outcome::Failed,
@@ -188,22 +192,25 @@ impl HoverMission {
                     );
                 }
             }
-            Phase::Arming => {
-                if self.accepted && snap.armed {
-                    self.enter(Phase::Offboard, now_s);
-                    self.send(CommandKind::SetMode, Action::SetMode(Px4Mode::Offboard));
-                } else if elapsed_s > self.params.phase_timeout_s {
-                    self.fail_or_land(now_s, "arming: not armed".into());
-                }
-            }
             Phase::Offboard => {
-                if !snap.armed {
-                    self.finish(Outcome::Failed, "offboard: the vehicle disarmed".into());
-                } else if self.accepted && snap.mode == Some(Px4Mode::Offboard) {
-                    self.enter(Phase::Takeoff, now_s);
-                    self.takeoff(now_s, snap);
+                if self.accepted && snap.mode == Some(Px4Mode::Offboard) {
+                    self.enter(Phase::Arming, now_s);
+                    self.send(CommandKind::Arm, Action::Arm);
                 } else if elapsed_s > self.params.phase_timeout_s {
                     self.fail_or_land(now_s, "offboard: PX4 did not report OFFBOARD".into());
+                }
+            }
+            Phase::Arming => {
+                if self.accepted && snap.armed {
+                    if snap.mode == Some(Px4Mode::Offboard) {
+                        self.enter(Phase::Takeoff, now_s);
+                        self.takeoff(now_s, snap);
+                    } else {
+                        // armed, but PX4 left OFFBOARD on its own (a failsafe): do not fight it
+                        self.fail_or_land(now_s, "arming: armed, but PX4 left OFFBOARD".into());
+                    }
+                } else if elapsed_s > self.params.phase_timeout_s {
+                    self.fail_or_land(now_s, "arming: not armed".into());
                 }
             }
             Phase::Takeoff | Phase::Hover => {
@@ -497,6 +504,15 @@ mod tests {
                             CommandKind::Arm,
                             Err("TEMPORARILY_REJECTED".into()),
                         ),
+                        // real PX4 without RC: arming is checked against the current mode,
+                        // and POSCTL needs manual control
+                        Action::Arm if self.snap.mode != Some(Px4Mode::Offboard) => m
+                            .handle_result(
+                                self.t_s,
+                                CommandKind::Arm,
+                                Err("TEMPORARILY_REJECTED (Resolve system health failures first)"
+                                    .into()),
+                            ),
                         Action::Arm => {
                             self.snap.armed = true;
                             m.handle_result(self.t_s, CommandKind::Arm, Ok(()));
@@ -580,7 +596,7 @@ mod tests {
         use Phase::*;
         assert_eq!(
             sim.phases(),
-            vec![Preflight, Prestream, Arming, Offboard, Takeoff, Hover, Land, Landed]
+            vec![Preflight, Prestream, Offboard, Arming, Takeoff, Hover, Land, Landed]
         );
         // Arm only after the stream ran for prestream_s.
         let arm_at = sim.log.iter().position(|a| *a == Action::Arm).unwrap();
@@ -590,6 +606,13 @@ mod tests {
             .position(|a| matches!(a, Action::StartStream(_)))
             .unwrap();
         assert!(stream_at < arm_at);
+        // OFFBOARD before ARM: real PX4 without RC refuses to arm in POSCTL.
+        let offboard_at = sim
+            .log
+            .iter()
+            .position(|a| *a == Action::SetMode(Px4Mode::Offboard))
+            .unwrap();
+        assert!(offboard_at < arm_at, "{:?}", sim.log);
         // The ramp never asks for more than max_vel_up, and ends 1.5 m above home (NED: −z).
         assert!(
             sim.max_climb_mps() <= 0.5 + 1e-9,

@@ -210,7 +210,7 @@ fn finish(
 }
 
 /// The EKF2 preflight of `link::params` in the mission's terms. Parameters PX4 reads only at
-/// boot (EKF2_HGT_REF, EKF2_EV_DELAY) do nothing until a reboot, so writing one fails the
+/// boot (EKF2_HGT_REF) do nothing until a reboot, so writing one fails the
 /// preflight with that instruction rather than flying on the old value.
 async fn ekf2_preflight(link: &Link, cfg: &crate::config::Ekf2Config) -> Result<(), String> {
     let applied = crate::link::params::ekf2_preflight(link, cfg)

@@ -1,0 +1,209 @@
+"""The simulator with real PX4 in the loop: MuJoCo is PX4's simulator through simulator_mavlink.
+
+One loop, one thread, in lockstep with PX4 and paced to the wall clock (the daemon and the VIO live
+on it): two physics steps (500 Hz), then one IMU step — HIL_SENSOR at 250 Hz (accel, gyro; mag at
+100 Hz, baro at 50 Hz; ``hil.py``), DISTANCE_SENSOR when the rangefinder has a new reading — and
+PX4's HIL_ACTUATOR_CONTROLS drive the six motors (PX4's hexa-X order, world.py). PX4's clock is the
+simulation's (HIL_SENSOR ``time_usec``), so its ULog timestamps are simulated seconds, the same
+clock as the truth log. The VIO stand-in (its own frame, delay with jitter, noise, drift, outliers,
+resets) goes to the daemon's VIO port, never to PX4: the daemon's conversions are what real EKF2
+fuses. The camera FrameServer renders on its own thread.
+
+If the loop cannot keep up, the simulation slows down with it (lockstep cannot skip time); the
+real-time factor says so, and the judge refuses to judge a run below its minimum.
+
+PX4 itself is a child process (``px4_sitl.Px4Process``): instance N with free ports, a fresh
+working directory under the log directory, the ULog kept there. PX4 dying ends the run with the
+reason (its exit status and the last lines of its log).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import select
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .hil import HilError, HilSensors, HilServer, motor_commands
+from .px4_sitl import Px4Error, Px4Process, pick_instance, ports
+from .scenario import Scenario
+from .sim import TRUTH_LOG_PERIOD_S, vio_stand_in
+from .vio_out import VioOut
+
+PHYSICS_PER_IMU = 2  # 500 Hz physics → 250 Hz IMU / lockstep step
+PX4_CONNECT_TIMEOUT_S = 60.0
+ACTUATOR_WAIT_S = 1.0  # wall time PX4 may take for one lockstep answer before we call it stalled
+STALL_LIMIT_S = 10.0  # this long without any answer: PX4 is hung, the run ends
+
+
+class Px4Sim:
+    def __init__(self, scenario: Scenario, work_dir, vio_remote=("127.0.0.1", 14600),
+                 camera_port: int | None = 5600, truth_log: str | None = None, instance: int | None = None):
+        from .world import World
+
+        self.scenario = scenario
+        self.work_dir = Path(work_dir)
+        self.lock = pick_instance(instance)
+        self.instance = self.lock.instance
+        self.ports = ports(self.instance)
+        self.world = World(scenario.vehicle, scenario.seed)
+        self.sensors = HilSensors(scenario.seed)
+        self.vio = vio_stand_in(scenario)
+        self.vio_remote = vio_remote
+        self.vio_out = VioOut(vio_remote, scenario.vio["noise_m"], scenario.vio_blocked, sysid=self.instance + 1)
+        self.hil = HilServer(self.ports["simulator_tcp"])
+        self.px4 = Px4Process(self.instance, self.work_dir / "px4", scenario.params)
+        self.camera = None
+        self.camera_port = None
+        if camera_port is not None:
+            from .camera import FrameServer
+            self.camera = FrameServer(self.world, port=camera_port, rate_hz=scenario.camera_rate_hz)
+            self.camera_port = getattr(self.camera, "port", camera_port)
+        self.truth_log = open(truth_log, "w") if truth_log else None
+        self.motor_cmd = np.zeros(6)
+        self.armed = False
+        self.stop = False
+        self.end_reason: str | None = None
+        self.wall_start = None
+        self.max_tilt_deg = 0.0
+        self.crashed = False
+        self.next_log_s = 0.0
+        self.stalls = 0
+        self.max_answer_wait_ms = 0.0
+
+    def endpoints(self) -> dict:
+        p = self.ports
+        return {
+            "autopilot": "px4",
+            "px4_instance": self.instance,
+            "sysid": self.instance + 1,
+            "mavlink": {"listen": f"127.0.0.1:{p['offboard_local_udp']}",
+                        "remote": f"127.0.0.1:{p['offboard_remote_udp']}"},
+            "gcs": f"127.0.0.1:{p['gcs_udp']}",
+            "simulator_tcp": f"127.0.0.1:{p['simulator_tcp']}",
+            "vio": f"{self.vio_remote[0]}:{self.vio_remote[1]}",
+            "camera": f"127.0.0.1:{self.camera_port}" if self.camera_port is not None else None,
+            "px4_log": str(self.px4.log_path),
+            "px4_work_dir": str(self.px4.work_dir),
+            "vio_frame": {"origin_ned_m": list(self.scenario.vio["frame_origin_ned_m"]),
+                          "yaw_deg": self.scenario.vio["frame_yaw_deg"]},
+            "ptys": {},
+        }
+
+    def start_px4(self) -> None:
+        """Start PX4 and wait for its simulator_mavlink to connect (HilError/Px4Error on failure)."""
+        self.px4.start()
+        try:
+            self.hil.accept(PX4_CONNECT_TIMEOUT_S, alive=self.px4.alive)
+        except HilError as e:
+            raise HilError(f"{e}; PX4 log {self.px4.log_path}:\n{self.px4.log_tail()}") from None
+
+    # ---- one lockstep step ----------------------------------------------------------------------
+    def _step(self) -> None:
+        w = self.world
+        for _ in range(PHYSICS_PER_IMU):
+            w.step(self.motor_cmd)
+        t = w.time_s
+        gyro, accel = w.imu()
+        truth = w.truth()
+        rf = w.rangefinder
+        msgs = self.sensors.step(t, gyro, accel, truth.q_body_to_ned, truth.p_ned, w.range_m(), rf.latest_stamp_s)
+        answered = self.hil.actuator_messages
+        for m in msgs:
+            self.hil.send(m)
+        self.vio_out.send(self.vio.update(t, truth))
+        tilt = math.degrees(float(truth.tilt_rad))
+        self.max_tilt_deg = max(self.max_tilt_deg, tilt)
+        self.crashed = self.crashed or bool(truth.crashed)
+        if answered > 0:
+            t0 = time.monotonic()
+            if not self.hil.wait_actuators(answered, ACTUATOR_WAIT_S):
+                self.stalls += 1
+            self.max_answer_wait_ms = max(self.max_answer_wait_ms, (time.monotonic() - t0) * 1000)
+        else:
+            self.hil.poll(0.0)
+        act = self.hil.last_actuator
+        if act is not None:
+            self.motor_cmd = motor_commands(act)
+            self.armed = bool(act.mode & 128)  # MAV_MODE_FLAG_SAFETY_ARMED
+        if self.truth_log and t >= self.next_log_s:
+            self.next_log_s = t + TRUTH_LOG_PERIOD_S
+            self._log(t, truth)
+
+    def _log(self, t: float, truth) -> None:
+        vio_p = self.vio.world_to_vio_enu(np.array((truth.p_ned[1], truth.p_ned[0], -truth.p_ned[2])))
+        rec = {
+            "t": round(t, 4), "wall": round(time.time(), 4),
+            "p": [round(float(x), 4) for x in truth.p_ned], "v": [round(float(x), 4) for x in truth.v_ned],
+            # the truth in the VIO's frame as NED (x = VIO north-ish = ENU y): PX4's local frame
+            "p_vio_ned": [round(float(vio_p[1]), 4), round(float(vio_p[0]), 4), round(float(-vio_p[2]), 4)],
+            "range_m": None if self.world.range_m() is None else round(float(self.world.range_m()), 4),
+            "tilt_deg": round(math.degrees(float(truth.tilt_rad)), 3), "on_ground": bool(truth.on_ground),
+            "crashed": bool(truth.crashed), "armed": self.armed,
+            "motors": [round(float(u), 3) for u in self.motor_cmd],
+        }
+        self.truth_log.write(json.dumps(rec) + "\n")
+
+    # ---- the loop ------------------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> dict:
+        dt_step = self.world.dt_s * PHYSICS_PER_IMU
+        self.wall_start = time.monotonic()
+        sim_start = self.world.time_s
+        last_answer_wall = time.monotonic()
+        last_answers = 0
+        while not self.stop:
+            self._step()
+            if self.camera is not None:
+                self.camera.maybe_render(self.world.time_s)
+            now = time.monotonic()
+            if self.hil.actuator_messages != last_answers:
+                last_answers = self.hil.actuator_messages
+                last_answer_wall = now
+            if not self.px4.alive():
+                self.end_reason = (f"PX4 exited (status {self.px4.returncode()}) at t={self.world.time_s:.2f} s; "
+                                   f"last lines of {self.px4.log_path}:\n{self.px4.log_tail()}")
+                break
+            if self.hil.closed_by_px4:
+                self.end_reason = f"PX4 closed the simulator link at t={self.world.time_s:.2f} s"
+                break
+            if last_answers > 0 and now - last_answer_wall > STALL_LIMIT_S:
+                self.end_reason = (f"PX4 stopped answering HIL_SENSOR for {STALL_LIMIT_S:.0f} s "
+                                   f"(lockstep stalled at t={self.world.time_s:.2f} s)")
+                break
+            if duration_s is not None and self.world.time_s - sim_start >= duration_s:
+                break
+            # pace to the wall clock: never ahead of it (behind, we simply run as fast as we can)
+            ahead = (self.world.time_s - sim_start) - (time.monotonic() - self.wall_start)
+            if ahead > 0:
+                time.sleep(min(ahead, dt_step * 5))
+        return self.stats()
+
+    def stats(self) -> dict:
+        wall = time.monotonic() - self.wall_start if self.wall_start else 0.0
+        sim = self.world.time_s
+        ulog = self.px4.ulog()
+        return {
+            "autopilot": "px4",
+            "sim_time_s": round(sim, 3), "wall_time_s": round(wall, 3),
+            "realtime_factor": round(sim / wall, 3) if wall > 0 else None,
+            "hil_sensor_sent": self.sensors.sensor_messages, "hil_actuator_received": self.hil.actuator_messages,
+            "lockstep_stalls": self.stalls, "max_answer_wait_ms": round(self.max_answer_wait_ms, 1),
+            "vio_sent": self.vio_out.sent, "vio_outliers": self.vio.outliers,
+            "max_tilt_deg": round(self.max_tilt_deg, 2), "crashed": self.crashed,
+            "px4_alive": self.px4.alive(), "px4_returncode": self.px4.returncode(),
+            "ulog": str(ulog) if ulog else None, "end_reason": self.end_reason,
+        }
+
+    def close(self) -> None:
+        if self.camera is not None and hasattr(self.camera, "close"):
+            self.camera.close()
+        self.px4.stop()
+        self.hil.close()
+        self.vio_out.close()
+        if self.truth_log:
+            self.truth_log.close()
+        self.world.close()
+        self.lock.release()
