@@ -328,6 +328,9 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
     if gcs is not None:
         gcs_data = {"heartbeats": gcs.heartbeats(), "local_positions": gcs.local_positions()}
         (logs / "px4_statustext.log").write_text("\n".join(gcs.statustexts()) + "\n")
+        with open(logs / "px4_local_position.jsonl", "w") as f:
+            for r in gcs_data["local_positions"]:
+                f.write(json.dumps(r) + "\n")
     out = judge(scenario, sim_ctx.truth(), events, rc, sim_ctx.stats or {}, killed.get("wall"), ev_delay, gcs_data)
     out["log_dir"] = str(logs)
     return out

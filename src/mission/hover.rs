@@ -109,7 +109,17 @@ pub struct HoverMission {
     last: Snapshot,
     finished: Option<Outcome>,
     started: bool,
+    /// Preflight: since when (s) the local position has stayed within [`SETTLE_TOL_M`] of the
+    /// position it had then.
+    settle: Option<(f64, Vector3<f64>)>,
 }
+
+/// On the ground, disarmed, PX4's estimate must stay within this of itself for [`SETTLE_S`]
+/// before it becomes home: right after boot, EKF2 starts from the baro and then resets its height
+/// to the VIO's; measured against real PX4 SITL, z moved from -0.54 to -0.25 m over the first 1.5
+/// s, and a home taken in that window put the hover 16 cm too high.
+pub const SETTLE_TOL_M: f64 = 0.03;
+pub const SETTLE_S: f64 = 1.0;
 
 impl HoverMission {
     pub fn new(params: HoverParams, now_s: f64) -> Self {
@@ -126,6 +136,7 @@ impl HoverMission {
             last: Snapshot::default(),
             finished: None,
             started: false,
+            settle: None,
         };
         m.actions.push_back(Action::EnterPhase(Phase::Preflight));
         m
@@ -168,7 +179,7 @@ impl HoverMission {
         }
         let elapsed_s = now_s - self.phase_started_s;
         match self.phase {
-            Phase::Preflight => self.preflight(snap, elapsed_s),
+            Phase::Preflight => self.preflight(now_s, snap, elapsed_s),
             Phase::Prestream => {
                 if snap.p_ned_m.is_none() {
                     self.finish(
@@ -286,8 +297,12 @@ impl HoverMission {
                         self.finish(Outcome::Failed, "preflight: local position invalid".into());
                         return;
                     };
+                    let Some(yaw_rad) = self.last.yaw_rad else {
+                        self.finish(Outcome::Failed, "preflight: no attitude (yaw)".into());
+                        return;
+                    };
                     self.home_ned_m = Some(home);
-                    self.yaw_rad = self.last.yaw_rad.unwrap_or(0.0);
+                    self.yaw_rad = yaw_rad;
                     self.enter(Phase::Prestream, now_s);
                     let sp = Setpoint::CompanionPosition {
                         p_ned_m: home,
@@ -340,7 +355,7 @@ impl HoverMission {
         }
     }
 
-    fn preflight(&mut self, snap: &Snapshot, elapsed_s: f64) {
+    fn preflight(&mut self, now_s: f64, snap: &Snapshot, elapsed_s: f64) {
         if self.pending.is_some() {
             return;
         }
@@ -351,14 +366,34 @@ impl HoverMission {
             );
             return;
         }
-        if snap.p_ned_m.is_none() {
+        let steady = match (snap.p_ned_m, self.settle) {
+            (None, _) => {
+                self.settle = None;
+                false
+            }
+            (Some(p), Some((since, reference))) if (p - reference).norm() <= SETTLE_TOL_M => {
+                now_s - since >= SETTLE_S
+            }
+            (Some(p), _) => {
+                self.settle = Some((now_s, p));
+                false
+            }
+        };
+        // The heading is held through the flight: without one, the vehicle would turn north.
+        if !steady || snap.yaw_rad.is_none() {
             if elapsed_s > self.params.phase_timeout_s {
+                let why = if snap.p_ned_m.is_none() {
+                    "no valid local position".to_string()
+                } else if !steady {
+                    format!(
+                        "the local position did not stay within {SETTLE_TOL_M} m for {SETTLE_S} s"
+                    )
+                } else {
+                    "no attitude (yaw) from the autopilot".to_string()
+                };
                 self.finish(
                     Outcome::Failed,
-                    format!(
-                        "preflight: no valid local position within {} s",
-                        self.params.phase_timeout_s
-                    ),
+                    format!("preflight: {why} within {} s", self.params.phase_timeout_s),
                 );
             }
             return;
@@ -781,6 +816,38 @@ mod tests {
             "{reason}"
         );
         assert!(sim.t_s > 10.0 && sim.t_s < 10.2);
+    }
+
+    /// Real PX4 right after boot: EKF2's height starts from the baro and is reset to the VIO's.
+    /// Home must be taken once the estimate is steady, not in the transient.
+    #[test]
+    fn home_waits_for_a_steady_estimate() {
+        let mut sim = Sim::new();
+        let mut m = HoverMission::new(params(), 0.0);
+        // z settles from -0.54 to -0.1 over the first 1.5 s (exponentially, as measured)
+        while sim.t_s < 1.5 {
+            let z = -0.1 - 0.44 * (-sim.t_s / 0.3).exp();
+            sim.snap.p_ned_m = Some(Vector3::new(1.0, 2.0, z));
+            sim.run(&mut m, sim.t_s + DT);
+            assert!(m.home_ned_m().is_none(), "home taken at t={} z={z}", sim.t_s);
+        }
+        sim.snap.p_ned_m = Some(Vector3::new(1.0, 2.0, -0.1));
+        while m.home_ned_m().is_none() && sim.t_s < 10.0 {
+            sim.run(&mut m, sim.t_s + DT);
+        }
+        let home = m.home_ned_m().expect("home once steady");
+        assert!((home.z - -0.1).abs() < 0.01, "{home:?}");
+    }
+
+    #[test]
+    fn no_yaw_never_takes_off_facing_north() {
+        let mut sim = Sim::new();
+        sim.snap.yaw_rad = None;
+        let mut m = HoverMission::new(params(), 0.0);
+        let (outcome, reason) = sim.run(&mut m, 30.0).unwrap();
+        assert_eq!(outcome, Outcome::Failed);
+        assert!(reason.contains("no attitude (yaw)"), "{reason}");
+        assert!(!sim.log.iter().any(|a| matches!(a, Action::StartStream(_))));
     }
 
     #[test]
