@@ -1,11 +1,13 @@
-//! The daemon against the MuJoCo PX4 stand-in (`sitl/`, `python -m aerograsp_sitl.sim`): hover
-//! missions started through the CLI and judged by the simulator's ground truth (height reached,
-//! back on the ground, not crashed), the VIO delay estimate written to EKF2_EV_DELAY, and the
-//! safe state on SIGTERM in flight (the stream stops; PX4 fails safe and lands by itself).
-//! Skipped, saying so, when the simulator or its Python is not in this checkout (they are built
-//! in parallel): set AEROGRASP_SITL_DIR and AEROGRASP_PYTHON to run it from elsewhere.
-//! Ports: the daemon binds 0 for the link and VIO and reports them in `status`; the simulator
-//! is then pointed at them, so runs can go side by side.
+//! The daemon against real PX4 SITL firmware flying the MuJoCo world (`sitl/`, `python -m
+//! aerograsp_sitl.sim`, PX4 built by scripts/build-px4): hover missions started through the CLI
+//! and judged by the simulator's ground truth (height reached, back on the ground, not crashed),
+//! the VIO delay estimate written to EKF2_EV_DELAY, and the safe state on SIGTERM in flight.
+//! Without the simulator, its Python or the PX4 build these tests fail, naming what is missing
+//! (scripts/test sets all three up): a test that cannot run its peer must not pass.
+//! Set AEROGRASP_SITL_DIR and AEROGRASP_PYTHON to run it from elsewhere.
+//! Ports: the simulator starts PX4 instance N on free ports and says which in its ready line
+//! (PX4 sends to 14540+N, its system id is N+1); the daemon is then configured for them, so
+//! runs can go side by side.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -28,6 +30,14 @@ fn sitl() -> Option<(PathBuf, PathBuf)> {
         .map(PathBuf::from)
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python"));
     (dir.join("aerograsp_sitl/sim.py").exists() && python.exists()).then_some((dir, python))
+}
+
+fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 /// A child process stopped (SIGTERM, then SIGKILL) and reaped on drop.
@@ -93,20 +103,63 @@ struct Rig {
 }
 
 impl Rig {
-    fn start(hover_s: f64) -> Option<Rig> {
-        let (sitl, python) = sitl()?;
+    fn start(hover_s: f64) -> Rig {
+        let Some((sitl, python)) = sitl() else {
+            panic!(
+                "no sitl/aerograsp_sitl/sim.py or no .venv python: run scripts/setup \
+                 (or set AEROGRASP_SITL_DIR, AEROGRASP_PYTHON)"
+            );
+        };
         let dir = tempfile::tempdir().unwrap();
         let socket = dir.path().join("control.sock");
         let config = dir.path().join("aerograsp.toml");
+        let vio_port = free_udp_port();
+
+        // The simulator (and PX4) first: PX4's ports follow from the instance it gets.
+        let truth = dir.path().join("truth.jsonl");
+        let mut sim = Proc(
+            Command::new(&python)
+                .args(["-m", "aerograsp_sitl.sim", "--autopilot", "px4", "--no-camera"])
+                .args(["--vio", &format!("127.0.0.1:{vio_port}"), "--log-dir"])
+                .arg(dir.path())
+                .arg("--truth-log")
+                .arg(&truth)
+                .current_dir(&sitl)
+                .env("PYTHONPATH", &sitl)
+                .env("MUJOCO_GL", "egl")
+                .stdout(Stdio::piped())
+                .stderr(std::fs::File::create(dir.path().join("sim.log")).unwrap())
+                .spawn()
+                .unwrap(),
+        );
+        let stdout = sim.0.stdout.take().unwrap();
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let sim_log = || std::fs::read_to_string(dir.path().join("sim.log")).unwrap_or_default();
+        let ready: Value = match rx.recv_timeout(Duration::from_secs(90)) {
+            Ok(line) => serde_json::from_str(&line).unwrap_or(Value::Null),
+            Err(_) => Value::Null,
+        };
+        assert_eq!(ready["event"], "ready", "simulator not ready: {ready}\n{}", sim_log());
+        let remote = ready["mavlink"]["remote"].as_str().expect("mavlink.remote");
+        let port = remote.rsplit(':').next().unwrap();
+        let sysid = ready["sysid"].as_u64().expect("sysid");
+
         let text = DEFAULT
             .replace(
                 "address = \"udpin:0.0.0.0:14540\"",
-                "address = \"udpin:127.0.0.1:0\"",
+                &format!("address = \"udpin:127.0.0.1:{port}\""),
             )
             .replace(
                 "address = \"udpin:127.0.0.1:14600\"",
-                "address = \"udpin:127.0.0.1:0\"",
+                &format!("address = \"udpin:127.0.0.1:{vio_port}\""),
             )
+            .replace("\nsysid = 1\n", &format!("\nsysid = {sysid}\n"))
+            .replace("autopilot_sysid = 1", &format!("autopilot_sysid = {sysid}"))
             .replace(
                 "socket_path = \"\"",
                 &format!("socket_path = \"{}\"", socket.display()),
@@ -125,79 +178,23 @@ impl Rig {
         );
         let log_text = || std::fs::read_to_string(&log).unwrap_or_default();
         let end = Instant::now() + DEADLINE;
-        let first = loop {
-            if let Some(s) = status(&socket) {
-                break s;
-            }
-            assert!(
-                Instant::now() < end,
-                "daemon did not answer: {}",
-                log_text()
-            );
-            std::thread::sleep(Duration::from_millis(100));
-        };
-        let link_addr = first["link"]["local_addr"]
-            .as_str()
-            .expect("link local_addr")
-            .to_string();
-        let vio_addr = first["vio_local_addr"]
-            .as_str()
-            .expect("vio local addr")
-            .to_string();
-
-        let truth = dir.path().join("truth.jsonl");
-        let mut sim = Proc(
-            Command::new(&python)
-                .args([
-                    "-m",
-                    "aerograsp_sitl.sim",
-                    "--no-camera",
-                    "--mavlink-listen",
-                    "127.0.0.1:0",
-                ])
-                .args([
-                    "--mavlink-remote",
-                    &link_addr,
-                    "--vio",
-                    &vio_addr,
-                    "--truth-log",
-                ])
-                .arg(&truth)
-                .current_dir(&sitl)
-                .env("PYTHONPATH", &sitl)
-                .env("MUJOCO_GL", "egl")
-                .stdout(Stdio::piped())
-                .stderr(std::fs::File::create(dir.path().join("sim.log")).unwrap())
-                .spawn()
-                .unwrap(),
-        );
-        let stdout = sim.0.stdout.take().unwrap();
-        let (tx, rx) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                let _ = tx.send(line);
-            }
-        });
-        let ready = rx.recv_timeout(DEADLINE).expect("simulator ready line");
-        assert!(ready.contains("\"ready\""), "{ready}");
-        let end = Instant::now() + DEADLINE;
         while !status(&socket).is_some_and(|s| s["link"]["connected"] == true) {
             assert!(
                 Instant::now() < end,
                 "link never came up: {}\nsim: {}",
                 log_text(),
-                std::fs::read_to_string(dir.path().join("sim.log")).unwrap_or_default()
+                sim_log()
             );
             std::thread::sleep(Duration::from_millis(100));
         }
-        Some(Rig {
+        Rig {
             socket,
             log,
             truth,
             daemon,
             _sim: sim,
             _dir: dir,
-        })
+        }
     }
 
     fn log_text(&self) -> String {
@@ -225,20 +222,6 @@ impl Rig {
     }
 }
 
-macro_rules! rig {
-    ($hover_s:expr) => {
-        match Rig::start($hover_s) {
-            Some(rig) => rig,
-            None => {
-                eprintln!(
-                    "SKIP: no sitl/aerograsp_sitl/sim.py or no .venv python (set AEROGRASP_SITL_DIR, AEROGRASP_PYTHON)"
-                );
-                return;
-            }
-        }
-    };
-}
-
 /// Height above the first truth sample, m (NED: up is −z).
 fn climbed_m(records: &[Value]) -> f64 {
     let z0 = records[0]["p"][2].as_f64().unwrap();
@@ -251,7 +234,7 @@ fn climbed_m(records: &[Value]) -> f64 {
 
 #[test]
 fn hover_mission_in_the_mujoco_sitl_reaches_the_height_and_lands() {
-    let rig = rig!(3.0);
+    let rig = Rig::start(3.0);
     let out = Command::new(env!("CARGO_BIN_EXE_aerograsp"))
         .args(["mission", "start", "--watch", "--socket"])
         .arg(&rig.socket)
@@ -303,7 +286,7 @@ fn hover_mission_in_the_mujoco_sitl_reaches_the_height_and_lands() {
 
 #[test]
 fn sigterm_in_flight_stops_the_stream_and_px4_lands_by_itself() {
-    let mut rig = rig!(60.0);
+    let mut rig = Rig::start(60.0);
     let out = Command::new(env!("CARGO_BIN_EXE_aerograsp"))
         .args(["mission", "start", "--socket"])
         .arg(&rig.socket)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import math
-import select
+import os
 import time
 from pathlib import Path
 
@@ -34,7 +34,7 @@ from .sim import TRUTH_LOG_PERIOD_S, vio_stand_in
 from .vio_out import VioOut
 
 PHYSICS_PER_IMU = 2  # 500 Hz physics → 250 Hz IMU / lockstep step
-PX4_CONNECT_TIMEOUT_S = 60.0
+PX4_CONNECT_TIMEOUT_S = 60.0  # AEROGRASP_PX4_CONNECT_TIMEOUT_S overrides (tests of a PX4 that never connects)
 ACTUATOR_WAIT_S = 1.0  # wall time PX4 may take for one lockstep answer before we call it stalled
 STALL_LIMIT_S = 10.0  # this long without any answer: PX4 is hung, the run ends
 
@@ -86,6 +86,7 @@ class Px4Sim:
             "simulator_tcp": f"127.0.0.1:{p['simulator_tcp']}",
             "vio": f"{self.vio_remote[0]}:{self.vio_remote[1]}",
             "camera": f"127.0.0.1:{self.camera_port}" if self.camera_port is not None else None,
+            "px4_pid": self.px4.proc.pid if self.px4.proc else None,
             "px4_log": str(self.px4.log_path),
             "px4_work_dir": str(self.px4.work_dir),
             "vio_frame": {"origin_ned_m": list(self.scenario.vio["frame_origin_ned_m"]),
@@ -97,7 +98,8 @@ class Px4Sim:
         """Start PX4 and wait for its simulator_mavlink to connect (HilError/Px4Error on failure)."""
         self.px4.start()
         try:
-            self.hil.accept(PX4_CONNECT_TIMEOUT_S, alive=self.px4.alive)
+            timeout = float(os.environ.get("AEROGRASP_PX4_CONNECT_TIMEOUT_S", PX4_CONNECT_TIMEOUT_S))
+            self.hil.accept(timeout, alive=self.px4.alive)
         except HilError as e:
             raise HilError(f"{e}; PX4 log {self.px4.log_path}:\n{self.px4.log_tail()}") from None
 
@@ -110,7 +112,12 @@ class Px4Sim:
         gyro, accel = w.imu()
         truth = w.truth()
         rf = w.rangefinder
-        msgs = self.sensors.step(t, gyro, accel, truth.q_body_to_ned, truth.p_ned, w.range_m(), rf.latest_stamp_s)
+        # MuJoCo computes sensordata in the forward pass *before* integrating, so after
+        # mj_step the IMU reading is of the state one physics step ago: stamp it then (PX4's
+        # clock is this stamp). Stamped at world time it made EKF2's velocity 2 ms late.
+        t_imu = t - w.dt_s
+        msgs = self.sensors.step(t_imu, gyro, accel, truth.q_body_to_ned, truth.p_ned, w.range_m(),
+                                 rf.latest_stamp_s)
         answered = self.hil.actuator_messages
         for m in msgs:
             self.hil.send(m)

@@ -243,8 +243,9 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
     logs = Path(log_dir or tempfile.mkdtemp(prefix=f"aerograsp-{scenario.name}-"))
     logs.mkdir(parents=True, exist_ok=True)
     vio_port = harness.free_udp_port()
-    overrides = {"mission": {"takeoff_alt_m": scenario.mission["takeoff_alt_m"],
-                             "hover_s": scenario.mission["hover_s"]}}
+    overrides = {section: dict(values) for section, values in scenario.daemon.items()}
+    overrides.setdefault("mission", {}).update({"takeoff_alt_m": scenario.mission["takeoff_alt_m"],
+                                                "hover_s": scenario.mission["hover_s"]})
     sim_ctx = None
     link_port = harness.free_udp_port()
     if autopilot:
@@ -268,7 +269,7 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
             sim_remote_port = sim_ctx.remote_port
             if not via_mavproxy:
                 link_port = sim_remote_port
-            overrides["link"] = {"sysid": sim_ctx.sysid, "autopilot_sysid": sim_ctx.sysid}
+            overrides.setdefault("link", {}).update({"sysid": sim_ctx.sysid, "autopilot_sysid": sim_ctx.sysid})
             gcs = harness.GcsMonitor(sim_ctx.gcs, sim_ctx.sysid)
     try:
         router = harness.MavproxyProcess(logs, sim_remote_port, link_port) if via_mavproxy and sim_ctx else None

@@ -15,6 +15,7 @@ Layout (every table optional except `mission`; unknown keys are errors):
                frame_origin_ned_m = [x, y, z], frame_yaw_deg (the VIO frame against the world)
     [camera]   rate_hz
     [faults]   vio_dropouts = [[start_s, duration_s], ...], kill_daemon_after_hover_s
+    [daemon.SECTION]  overrides of the daemon's config.toml for this run (the daemon checks them)
     [judge]    max_hover_std_cm, max_tilt_deg, min_realtime_factor, max_alt_err_cm,
                max_pos_err_cm, max_ekf_err_cm
 """
@@ -50,7 +51,7 @@ _SCHEMA = {
               "max_pos_err_cm": (float, 10.0), "max_ekf_err_cm": (float, 5.0)},
 }
 _TOP = {"name": str, "seed": int, "description": str, "autopilot": str}
-_FREE_TABLES = ("vehicle", "controller", "params")
+_FREE_TABLES = ("vehicle", "controller", "params", "daemon")
 
 # PX4 parameters the stand-in boots with unless the scenario says otherwise: the aerial
 # manipulator's airframe file (VIO + range finder height, offboard loss → land).
@@ -80,6 +81,7 @@ class Scenario:
     camera: dict = field(default_factory=dict)
     faults: dict = field(default_factory=dict)
     judge: dict = field(default_factory=dict)
+    daemon: dict = field(default_factory=dict)
 
     @property
     def camera_rate_hz(self) -> float:
@@ -186,10 +188,14 @@ def parse_scenario(data: dict, path: str = "<scenario>") -> Scenario:
         params[key] = value if isinstance(value, int) else num
     for key, value in free["controller"].items():
         _check(path, f"controller.{key}", value, float)
+    for key, value in free["daemon"].items():
+        if not isinstance(value, dict):
+            raise ScenarioError(f"{path}: 'daemon.{key}' must be a table of the daemon's config section [{key}]")
     return Scenario(path=path, name=top.get("name", Path(path).stem), seed=top.get("seed", 0),
                     description=top.get("description", ""), mission=m, autopilot=autopilot, vehicle=free["vehicle"],
                     controller=free["controller"], params=params, target=tables["target"], vio=v,
-                    camera=tables["camera"], faults=tables["faults"], judge=tables["judge"])
+                    camera=tables["camera"], faults=tables["faults"], judge=tables["judge"],
+                    daemon=free["daemon"])
 
 
 def load_scenario(path) -> Scenario:

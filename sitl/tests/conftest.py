@@ -4,8 +4,8 @@
 With the stand-in, one simulator process serves the whole session (on OS-assigned ports, logs under
 pytest's tmp dir); tests that change state put it back (disarm, mode, parameters). Tests marked
 `standin_only` need the stand-in (a fresh process, or its internals) and are skipped against a real
-PX4. The end-to-end tests need the release daemon (`target/release/aerograsp`, or $AEROGRASP_BIN)
-and skip with the reason when it is missing.
+PX4. The end-to-end tests fly real PX4 SITL (built by scripts/build-px4) and need the release daemon
+(`target/release/aerograsp`, or $AEROGRASP_BIN); they fail, naming what is missing, without them.
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ def pytest_addoption(parser):
 def pytest_configure(config):
     config.addinivalue_line("markers", "standin_only: needs the simulator stand-in, not a real PX4")
     config.addinivalue_line("markers", "e2e: end to end with the daemon binary")
+    config.addinivalue_line("markers", "px4: real PX4 SITL firmware in the loop")
 
 
 def pytest_collection_modifyitems(config, items):
@@ -60,7 +61,9 @@ def target(request, tmp_path_factory):
         yield Target(parse_udp_address(addr), standin=False)
         return
     log_dir = tmp_path_factory.mktemp("sim")
-    with harness.SimProcess(log_dir, truth_log=True) as sim:
+    # The wire tests' fast peer is the stand-in (one process for the session, its internals
+    # inspectable); real PX4 SITL flies the end-to-end tests and test_px4_sitl.py.
+    with harness.SimProcess(log_dir, truth_log=True, autopilot="standin") as sim:
         yield Target(sim.listen, sim=sim)
     # the simulator's own account (real-time factor, lost time) for whoever reads a failure
     print(f"\nsession simulator: {sim.stats} (logs in {log_dir})")
@@ -127,5 +130,16 @@ def daemon_binary() -> Path:
 def daemon_bin():
     b = daemon_binary()
     if not b.exists():
-        pytest.skip(f"daemon binary {b} not built (cargo build --release); end-to-end test skipped")
+        # a test that cannot run its real peer fails: scripts/test builds the binary first
+        pytest.fail(f"daemon binary {b} not built (cargo build --release, or scripts/setup)")
     return b
+
+
+@pytest.fixture
+def px4_bin():
+    from aerograsp_sitl.px4_sitl import Px4Error, px4_binary
+
+    try:
+        return px4_binary()
+    except Px4Error as e:
+        pytest.fail(str(e))

@@ -1,5 +1,7 @@
-"""End to end with the release daemon (skipped with the reason when it is not built): the hover
-scenario judged by ground truth, the daemon killed mid-hover, and MAVProxy in the middle."""
+"""End to end: the release daemon flies real PX4 SITL firmware (scripts/build-px4) in the MuJoCo
+world: the hover scenario judged by ground truth (height, position, spread, EKF2 against the
+truth), the daemon killed mid-hover (what real PX4 does then), MAVProxy in the middle, and a PX4
+that starts in MAVLink 1. Without the daemon or PX4 build these fail, naming what is missing."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ from aerograsp_sitl import run_scenario
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
-pytestmark = [pytest.mark.e2e, pytest.mark.standin_only]
+pytestmark = [pytest.mark.e2e, pytest.mark.px4]
 
 
 def check_judged(result):
@@ -19,36 +21,43 @@ def check_judged(result):
     assert result["realtime_factor"] is not None and round(result["realtime_factor"], 2) >= 1.0
 
 
-def test_hover_succeeds_with_small_hover_sigma(daemon_bin, tmp_path):
+def test_hover_succeeds_with_small_hover_sigma(daemon_bin, px4_bin, tmp_path):
     r = run_scenario.run(str(SCENARIOS / "hover.toml"), log_dir=str(tmp_path), daemon_bin=str(daemon_bin))
     check_judged(r)
+    assert r["autopilot"] == "px4"
     assert r["outcome"] == "success", f"{r['reason']} (logs: {r['log_dir']})"
     assert all(v <= 5.0 for v in r["hover_std_cm"].values()), r["hover_std_cm"]
+    assert abs(r["hover_alt_err_cm"]) <= 5.0 and r["hover_pos_err_cm"] <= 10.0, r
+    assert r["ekf_err_cm"]["median"] <= 5.0, r["ekf_err_cm"]
+    assert r["hover_s"] >= 19.5
+    assert r["ulog"] and Path(r["ulog"]).stat().st_size > 100_000, "no ULog of the flight"
     assert not r["crashed"]
     for phase in ("takeoff", "hover", "land"):
         assert phase in r["phases"], f"no {phase} phase in {r['phases']}"
 
 
-def test_daemon_killed_mid_hover_fails_safe(daemon_bin, tmp_path):
+def test_daemon_killed_mid_hover_fails_safe(daemon_bin, px4_bin, tmp_path):
+    """What real PX4 does when its companion dies (COM_OBL_RC_ACT 4, COM_FAIL_ACT_T 5, no RC):
+    it leaves OFFBOARD for Land and comes down at its landing speed; see the scenario file."""
     r = run_scenario.run(str(SCENARIOS / "hover_daemon_kill.toml"), log_dir=str(tmp_path),
                          daemon_bin=str(daemon_bin))
     check_judged(r)
     fs = r["failsafe"]
-    assert fs["held"] and fs["hold_s"] >= 3.0, f"no hold after the daemon died: {fs}"
+    assert fs["land_after_s"] is not None and fs["land_after_s"] <= 8.0, f"PX4 never switched to land: {fs}"
     assert fs["landed_by_autopilot"], f"did not land: {fs}"
     assert fs["max_descent_mps"] < 1.5, f"fell: {fs}"
     assert not r["crashed"]
     assert r["outcome"] == "success", r["reason"]
 
 
-def test_hover_through_mavproxy(daemon_bin, tmp_path):
+def test_hover_through_mavproxy(daemon_bin, px4_bin, tmp_path):
     r = run_scenario.run(str(SCENARIOS / "hover.toml"), log_dir=str(tmp_path), daemon_bin=str(daemon_bin),
                          via_mavproxy=True)
     check_judged(r)
     assert r["outcome"] == "success", f"{r['reason']} (logs: {r['log_dir']})"
 
 
-def test_hover_with_an_autopilot_that_starts_in_mavlink1(daemon_bin, tmp_path):
+def test_hover_with_an_autopilot_that_starts_in_mavlink1(daemon_bin, px4_bin, tmp_path):
     """PX4 ≤ v1.16 (MAV_PROTO_VER 0) talks MAVLink 1 until it hears MAVLink 2: a daemon that only
     answered v2 partners would never connect (both sides waiting)."""
     r = run_scenario.run(str(SCENARIOS / "hover_mavlink1.toml"), log_dir=str(tmp_path),

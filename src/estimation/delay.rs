@@ -1,7 +1,9 @@
 //! VIO delay by velocity cross-correlation (the paper's method).
 //!
-//! The VIO positions are differentiated into velocity (central differences, which add no lag),
-//! both the VIO velocity and the autopilot's own velocity estimate are resampled on one uniform
+//! The VIO's own velocity is used when it sends one (ODOMETRY carries it; VINS-mono estimates it
+//! and its noise is a fraction of differentiated positions': at 10 Hz, 1 cm of position noise is
+//! 7 cm/s of velocity noise); otherwise the VIO positions are differentiated into velocity
+//! (central differences, which add no lag). Both the VIO velocity and the autopilot's own velocity estimate are resampled on one uniform
 //! grid over their common span, and the normalised cross-correlation over the three axes is
 //! searched for its peak over candidate lags. The peak is refined below the grid step by a
 //! parabola through it and its neighbours. The lag is how much later the VIO shows a motion than
@@ -17,7 +19,7 @@ use nalgebra::Vector3;
 pub struct DelayEstimatorConfig {
     /// Sliding window kept and correlated, s.
     pub window_s: f64,
-    /// Resampling grid step, s.
+    /// Step of the searched lags, s (the peak is refined below it by a parabola).
     pub grid_dt_s: f64,
     /// Lags searched: [min_lag_s, max_lag_s].
     pub min_lag_s: f64,
@@ -33,8 +35,11 @@ pub struct DelayEstimatorConfig {
 impl Default for DelayEstimatorConfig {
     fn default() -> Self {
         Self {
-            window_s: 15.0,
-            grid_dt_s: 0.01,
+            // A hover mission's motion is its take-off and its landing, 25-35 s apart: the
+            // window holds both (measured against real PX4 SITL: with 15 s the estimate at the
+            // end of a 20 s hover saw only the landing and scattered by +-40 ms).
+            window_s: 40.0,
+            grid_dt_s: 0.002,
             min_lag_s: -0.1,
             max_lag_s: 0.4,
             min_velocity_variance: 0.01,
@@ -78,6 +83,8 @@ pub enum DelayError {
 pub struct DelayEstimator {
     cfg: DelayEstimatorConfig,
     vio: VecDeque<(f64, Vector3<f64>)>,
+    /// The VIO's own velocity (NED), when it sends one.
+    vio_vel: VecDeque<(f64, Vector3<f64>)>,
     reference: VecDeque<(f64, Vector3<f64>)>,
 }
 
@@ -120,6 +127,7 @@ impl DelayEstimator {
         Self {
             cfg,
             vio: VecDeque::new(),
+            vio_vel: VecDeque::new(),
             reference: VecDeque::new(),
         }
     }
@@ -139,6 +147,17 @@ impl DelayEstimator {
         }
     }
 
+    /// The VIO's own velocity (NED, m/s) at the arrival time of its sample; once the VIO sends
+    /// velocities they are used instead of differentiated positions.
+    pub fn push_vio_velocity(&mut self, t_s: f64, v_ned: Vector3<f64>) {
+        if push(&mut self.vio_vel, t_s, v_ned) {
+            trim(
+                &mut self.vio_vel,
+                t_s - self.cfg.window_s - self.cfg.max_lag_s.abs() - 1.0,
+            );
+        }
+    }
+
     /// The autopilot's velocity (NED, m/s) at its arrival time.
     pub fn push_reference_velocity(&mut self, t_s: f64, v_ned: Vector3<f64>) {
         if push(&mut self.reference, t_s, v_ned) {
@@ -152,11 +171,15 @@ impl DelayEstimator {
     /// Forgets everything (after a VIO reset, the positions jump).
     pub fn clear(&mut self) {
         self.vio.clear();
+        self.vio_vel.clear();
         self.reference.clear();
     }
 
-    /// VIO velocity by central differences at the interior samples.
+    /// The VIO's velocity: its own, else central differences of its positions.
     fn vio_velocity(&self) -> Vec<(f64, Vector3<f64>)> {
+        if self.vio_vel.len() >= 3 {
+            return self.vio_vel.iter().copied().collect();
+        }
         let p: Vec<_> = self.vio.iter().copied().collect();
         (1..p.len().saturating_sub(1))
             .filter_map(|i| {
@@ -187,12 +210,17 @@ impl DelayEstimator {
                 need_s: c.min_span_s,
             });
         }
-        let n = (span_s / c.grid_dt_s).floor() as usize + 1;
-        let mut hint = 0;
-        let a: Vec<Vector3<f64>> = (0..n)
-            .filter_map(|k| interp(&vio_v, start + k as f64 * c.grid_dt_s, &mut hint))
+        // Correlated at the VIO's own sample times: interpolating a 10 Hz series onto a fine
+        // grid bends its edges (chords under a concave rise) and biased the lag by ~+6 ms; the
+        // 30 Hz reference is interpolated instead, where that error is 9x smaller.
+        let samples: Vec<(f64, Vector3<f64>)> = vio_v
+            .iter()
+            .copied()
+            .filter(|(t, _)| *t >= start && *t <= end)
             .collect();
-        if a.len() < n {
+        let n = samples.len();
+        let a: Vec<Vector3<f64>> = samples.iter().map(|(_, v)| *v).collect();
+        if n < 3 {
             return Err(DelayError::NotEnoughData {
                 span_s,
                 need_s: c.min_span_s,
@@ -200,8 +228,9 @@ impl DelayEstimator {
         }
         // Motion check on the reference over the same span.
         let mut hint = 0;
-        let ref_span: Vec<Vector3<f64>> = (0..n)
-            .filter_map(|k| interp(&reference, start + k as f64 * c.grid_dt_s, &mut hint))
+        let ref_span: Vec<Vector3<f64>> = samples
+            .iter()
+            .filter_map(|(t, _)| interp(&reference, *t, &mut hint))
             .collect();
         let variance = total_variance(&ref_span);
         if variance < c.min_velocity_variance {
@@ -210,17 +239,24 @@ impl DelayEstimator {
                 need: c.min_velocity_variance,
             });
         }
+        // Only the axes that moved: in a hover mission x and y carry centimetres of drift whose
+        // shape in EKF2's estimate is its own fusion error, not the VIO's timing; pooled in,
+        // they pulled the lag 3 ms off on real PX4 SITL data (and far more on their own).
+        let axis_var = axis_variances(&ref_span);
+        let max_var = axis_var.iter().cloned().fold(0.0, f64::max);
+        let axes: Vec<usize> = (0..3).filter(|&i| axis_var[i] >= 0.1 * max_var).collect();
         let k_min = (c.min_lag_s / c.grid_dt_s).round() as i64;
         let k_max = (c.max_lag_s / c.grid_dt_s).round() as i64;
         let mut scores = Vec::with_capacity((k_max - k_min + 1) as usize);
         for k in k_min..=k_max {
             let lag = k as f64 * c.grid_dt_s;
             let mut hint = 0;
-            let b: Vec<Vector3<f64>> = (0..n)
-                .filter_map(|i| interp(&reference, start + i as f64 * c.grid_dt_s - lag, &mut hint))
+            let b: Vec<Vector3<f64>> = samples
+                .iter()
+                .filter_map(|(t, _)| interp(&reference, *t - lag, &mut hint))
                 .collect();
             scores.push(if b.len() == n {
-                normalized_correlation(&a, &b)
+                normalized_correlation(&a, &b, &axes)
             } else {
                 f64::NAN
             });
@@ -273,15 +309,28 @@ fn total_variance(v: &[Vector3<f64>]) -> f64 {
     v.iter().map(|x| (x - m).norm_squared()).sum::<f64>() / v.len().max(1) as f64
 }
 
-/// Pearson correlation with the three axes pooled (each axis centred on its own mean).
-fn normalized_correlation(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
+fn axis_variances(v: &[Vector3<f64>]) -> [f64; 3] {
+    let m = mean(v);
+    let mut out = [0.0; 3];
+    for x in v {
+        for (i, o) in out.iter_mut().enumerate() {
+            *o += (x[i] - m[i]).powi(2);
+        }
+    }
+    out.map(|s| s / v.len().max(1) as f64)
+}
+
+/// Pearson correlation with the given axes pooled (each axis centred on its own mean).
+fn normalized_correlation(a: &[Vector3<f64>], b: &[Vector3<f64>], axes: &[usize]) -> f64 {
     let (ma, mb) = (mean(a), mean(b));
     let (mut ab, mut aa, mut bb) = (0.0, 0.0, 0.0);
     for (x, y) in a.iter().zip(b) {
         let (dx, dy) = (x - ma, y - mb);
-        ab += dx.dot(&dy);
-        aa += dx.norm_squared();
-        bb += dy.norm_squared();
+        for &i in axes {
+            ab += dx[i] * dy[i];
+            aa += dx[i] * dx[i];
+            bb += dy[i] * dy[i];
+        }
     }
     if aa <= 0.0 || bb <= 0.0 {
         return 0.0;
@@ -348,6 +397,66 @@ mod tests {
         // The SITL's VIO stand-in: 10 Hz, ~140 ms.
         let e = run(0.14, 10.0, 20.0).unwrap();
         assert!((e.lag_ms - 140.0).abs() < 5.0, "{e:?}");
+    }
+
+    /// The hover mission's motion (what real PX4 SITL flies): on the ground, a 0.7 m/s climb of
+    /// 1.5 m, a still hover, a 0.5 m/s descent; VIO at 10 Hz with 1 cm / 2 cm/s noise.
+    fn hover_profile_vz(t: f64) -> f64 {
+        let edge = |t0: f64, t1: f64, v: f64| {
+            // first-order response (0.25 s) of PX4's velocity loop to a step on and off
+            let on = if t > t0 { 1.0 - (-(t - t0) / 0.25).exp() } else { 0.0 };
+            let off = if t > t1 { 1.0 - (-(t - t1) / 0.25).exp() } else { 0.0 };
+            v * (on - off)
+        };
+        edge(3.0, 5.14, -0.7) + edge(28.0, 31.0, 0.5)
+    }
+
+    fn run_hover_profile(lag_s: f64, with_velocity: bool) -> Result<DelayEstimate, DelayError> {
+        let mut est = DelayEstimator::new(DelayEstimatorConfig::default());
+        let mut seed = 99u64;
+        let mut noise = move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            // uniform in [-0.5, 0.5) * sqrt(12) = unit variance
+            ((seed >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 12f64.sqrt()
+        };
+        let dt = 1.0 / 300.0;
+        let lag_steps = (lag_s / dt).round() as usize;
+        let mut z_hist: Vec<f64> = Vec::new();
+        let mut z = 0.0;
+        for k in 0..(34.0 / dt) as usize {
+            let t = k as f64 * dt;
+            z += hover_profile_vz(t) * dt;
+            z_hist.push(z);
+            if k % 10 == 0 {
+                est.push_reference_velocity(t, Vector3::new(0.0, 0.0, hover_profile_vz(t)));
+            }
+            if k % 30 == 0 && k >= lag_steps {
+                // captured lag_s ago, arriving now
+                let tc = t - lag_steps as f64 * dt;
+                let zc = z_hist[k - lag_steps];
+                let p = Vector3::new(0.01 * noise(), 0.01 * noise(), zc + 0.01 * noise());
+                est.push_vio_position(t, p);
+                if with_velocity {
+                    let vz = hover_profile_vz(tc) + 0.02 * noise();
+                    let v = Vector3::new(0.02 * noise(), 0.02 * noise(), vz);
+                    est.push_vio_velocity(t, v);
+                }
+            }
+        }
+        est.estimate()
+    }
+
+    #[test]
+    fn recovers_the_lag_of_a_hover_mission_within_10_ms() {
+        for lag_ms in [80.0, 140.0, 200.0] {
+            let e = run_hover_profile(lag_ms / 1000.0, true).unwrap();
+            assert!((e.lag_ms - lag_ms).abs() < 10.0, "lag {lag_ms}: got {e:?}");
+            // differentiated positions alone: noisier, reported for comparison
+            let d = run_hover_profile(lag_ms / 1000.0, false);
+            eprintln!("lag {lag_ms}: with VIO velocity {:.1} ms, differentiated {:?}", e.lag_ms, d.map(|d| d.lag_ms));
+        }
     }
 
     #[test]

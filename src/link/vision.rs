@@ -362,7 +362,6 @@ pub async fn spawn(
         tx,
         dropped_busy: Default::default(),
     });
-    let epoch = Instant::now();
     let shared = Arc::new(Mutex::new(Shared {
         converter: VioConverter::new(cfg),
         rate: RateMeter::default(),
@@ -374,14 +373,13 @@ pub async fn spawn(
     }));
     let (status_tx, status_rx) = watch::channel(VioStatus::default());
     tokio::spawn(run_reader(conn.clone(), sink.clone(), shutdown.clone()));
-    tokio::spawn(forward(rx, link.clone(), shared.clone(), epoch));
+    tokio::spawn(forward(rx, link.clone(), shared.clone()));
     tokio::spawn(monitor(
         cfg.clone(),
         link,
         Input { conn, sink },
         shared,
         status_tx,
-        epoch,
         shutdown,
     ));
     tracing::info!(address = %cfg.address, "vio: listening");
@@ -406,7 +404,6 @@ async fn forward(
     mut rx: mpsc::Receiver<(Instant, u64, ODOMETRY_DATA)>,
     link: Link,
     shared: Arc<Mutex<Shared>>,
-    epoch: Instant,
 ) {
     while let Some((arrival, stamp, odo)) = rx.recv().await {
         let converted = {
@@ -416,8 +413,13 @@ async fn forward(
             s.first_arrival.get_or_insert(arrival);
             match s.converter.convert(&odo, stamp) {
                 Ok((msg, sample)) => {
-                    let t_s = arrival.duration_since(epoch).as_secs_f64();
+                    // our monotonic clock (`timesync::mono_ns`), the one PX4's stamps map into
+                    let t_s = stamp as f64 / 1e6;
                     s.delay.push_vio_position(t_s, sample.p_ned_m);
+                    let v_ned = sample.q_frd_to_ned * sample.v_frd_mps;
+                    if v_ned.iter().all(|x| x.is_finite()) {
+                        s.delay.push_vio_velocity(t_s, v_ned);
+                    }
                     Some(msg)
                 }
                 Err(e) => {
@@ -437,16 +439,31 @@ async fn forward(
     }
 }
 
+/// When PX4 estimated the velocity, on our monotonic clock (s): its own stamp mapped through
+/// the timesync offset once that has converged, else the arrival time. PX4 streams
+/// LOCAL_POSITION_NED at 30 Hz with the newest estimate, so an arrival stamp is on average half
+/// a period (17 ms) late, and the VIO lag came out that much short (measured against real PX4
+/// SITL: 64 ms for an injected 80 ms).
+pub fn reference_time_s(arrival: Instant, time_boot_ms: Option<u32>, ts: &timesync::TimesyncState) -> f64 {
+    match (time_boot_ms, ts.converged, ts.offset_ns) {
+        (Some(ms), true, Some(offset_ns)) => (ms as i64 * 1_000_000 - offset_ns) as f64 / 1e9,
+        _ => {
+            let age_ns = arrival.elapsed().as_nanos().min(i64::MAX as u128) as i64;
+            (timesync::mono_ns() - age_ns) as f64 / 1e9
+        }
+    }
+}
+
 async fn monitor(
     cfg: VioConfig,
     link: Link,
     input: Input,
     shared: Arc<Mutex<Shared>>,
     status_tx: watch::Sender<VioStatus>,
-    epoch: Instant,
     mut shutdown: watch::Receiver<bool>,
 ) {
     let mut telemetry = link.telemetry();
+    let timesync = link.timesync();
     let mut ticker = tokio::time::interval(Duration::from_millis(100));
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut last_ref: Option<Instant> = None;
@@ -461,14 +478,14 @@ async fn monitor(
             _ = ticker.tick() => {}
             c = telemetry.changed() => {
                 if c.is_err() { return; }
-                let (at, v) = {
+                let (at, boot_ms, v) = {
                     let t = telemetry.borrow_and_update();
-                    (t.position_received_at, t.v_ned_mps)
+                    (t.position_received_at, t.position_time_boot_ms, t.v_ned_mps)
                 };
                 if let (Some(at), Some(v)) = (at, v) {
                     if last_ref != Some(at) {
                         last_ref = Some(at);
-                        let t_s = at.saturating_duration_since(epoch).as_secs_f64();
+                        let t_s = reference_time_s(at, boot_ms, &timesync.borrow());
                         lock(&shared).delay.push_reference_velocity(t_s, v);
                     }
                 }
@@ -488,7 +505,8 @@ async fn monitor(
                 // The positions jumped: the old history would correlate a step, not the delay.
                 s.delay.clear();
             }
-            let estimate = run_estimate.then(|| s.delay.estimate());
+            // the correlation runs outside the lock the forward path takes for every sample
+            let history = run_estimate.then(|| s.delay.clone());
             (
                 s.rate.rate_hz(now),
                 s.first_arrival,
@@ -496,9 +514,10 @@ async fn monitor(
                 s.forwarded,
                 s.rejected,
                 resets,
-                estimate,
+                history,
             )
         };
+        let estimate = estimate.map(|h| h.estimate());
         last_resets = resets;
         if let Some(e) = estimate {
             last_estimate = now;

@@ -1,0 +1,217 @@
+"""Real PX4 SITL firmware in the loop (built by scripts/build-px4): what the simulator, the harness
+and the set-up promise about it, against the real binary. A missing build fails these tests (the
+README's test command builds it first); nothing here skips.
+
+Measured facts these tests pin (PX4 b67c65bfe6, airframe 22080): PX4 refuses to arm in POSCTL
+without RC ("Resolve system health failures first") and arms in OFFBOARD with a live setpoint
+stream; its HEARTBEAT says hexarotor (13) / PX4 (12); EKF2_EV_CTRL is an INT32 15; a vision-only
+EKF2 gives a local position from the forwarded VIO."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from aerograsp_sitl import harness
+
+REPO = Path(__file__).resolve().parents[2]
+SITL = REPO / "sitl"
+
+pytestmark = [pytest.mark.px4]
+
+
+@pytest.fixture
+def px4_sim(px4_bin, tmp_path):
+    vio_port = harness.free_udp_port()
+    with harness.SimProcess(tmp_path, vio_port=vio_port, autopilot="px4") as sim:
+        yield sim
+
+
+def peer_for(sim) -> harness.MavPeer:
+    p = harness.MavPeer(sim.listen, bind_port=sim.remote_port, sysid=sim.sysid)
+    p.send(p.mav.heartbeat_encode(18, 8, 0, 0, 4))
+    assert p.wait("HEARTBEAT", lambda m: m.get_srcComponent() == 1, timeout_s=10.0) is not None, \
+        "PX4: no HEARTBEAT on the offboard link within 10 s"
+    return p
+
+
+def read_param(peer, sysid, name, timeout_s=3.0):
+    for _ in range(3):
+        t0 = peer.mark()
+        peer.send(peer.mav.param_request_read_encode(sysid, 1, name.encode(), -1))
+        m = peer.wait("PARAM_VALUE", lambda m: m.param_id == name, timeout_s, since=t0)
+        if m is not None:
+            return m
+    return None
+
+
+def test_build_px4_is_skipped_when_nothing_changed(px4_bin):
+    r = subprocess.run([str(REPO / "scripts" / "build-px4")], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PATH": f"{REPO / '.venv' / 'bin'}:{os.environ['PATH']}"})
+    assert r.returncode == 0, r.stderr
+    assert "up to date" in r.stdout, r.stdout
+
+
+def test_build_px4_refuses_a_tree_that_is_not_px4(tmp_path):
+    (tmp_path / "Makefile").write_text("all:\n")
+    r = subprocess.run([str(REPO / "scripts" / "build-px4")], capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PX4_SRC": str(tmp_path), "PX4_BUILD_ROOT": str(tmp_path / "out")})
+    assert r.returncode == 1
+    assert "does not look like a PX4-Autopilot tree" in r.stderr and str(tmp_path) in r.stderr
+
+
+def test_px4_boots_the_airframe_in_lockstep_and_speaks_on_its_ports(px4_sim):
+    ready = px4_sim.ready
+    assert ready["autopilot"] == "px4" and ready["px4_instance"] >= 0
+    peer = peer_for(px4_sim)
+    try:
+        hb = peer.wait("HEARTBEAT", lambda m: m.get_srcComponent() == 1, timeout_s=5.0)
+        assert hb.type == mavlink.MAV_TYPE_HEXAROTOR and hb.autopilot == mavlink.MAV_AUTOPILOT_PX4
+        assert hb.get_srcSystem() == ready["sysid"] == ready["px4_instance"] + 1
+        ev = read_param(peer, px4_sim.sysid, "EKF2_EV_CTRL")
+        assert ev is not None and ev.param_type == mavlink.MAV_PARAM_TYPE_INT32
+        # bytewise INT32 in a float field
+        import struct
+        assert struct.unpack("<i", struct.pack("<f", ev.param_value))[0] == 15
+        rotors = read_param(peer, px4_sim.sysid, "CA_ROTOR_COUNT")
+        assert rotors is not None and struct.unpack("<i", struct.pack("<f", rotors.param_value))[0] == 6
+    finally:
+        peer.close()
+    # PX4's clock is the simulation's: lockstep answered (almost) every HIL_SENSOR
+    log = Path(ready["px4_log"]).read_text()
+    assert "Simulator connected on TCP port" in log and "22080" in log
+
+
+def test_arming_without_rc_is_refused_in_posctl_and_taken_in_offboard(px4_sim):
+    peer = peer_for(px4_sim)
+    fwd = harness.VioForwarder(peer, px4_sim.vio_port)
+    sysid = px4_sim.sysid
+    try:
+        lp = peer.wait("LOCAL_POSITION_NED", timeout_s=15.0)
+        assert lp is not None, "no local position from the forwarded VIO within 15 s"
+        ack = peer.command(176, (1, 3, 0), target=(sysid, 1))  # POSCTL
+        assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
+        ack = peer.command(400, (1,), target=(sysid, 1))
+        assert ack is not None and ack.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED, ack
+        p0 = (lp.x, lp.y, lp.z)
+        peer.setpoint = lambda: peer.mav.set_position_target_local_ned_encode(
+            0, sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, 2552, *p0, 0, 0, 0, 0, 0, 0, 0.0, 0)
+        time.sleep(1.5)
+        ack = peer.command(176, (1, 6, 0), target=(sysid, 1))  # OFFBOARD
+        assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
+        ack = peer.command(400, (1,), target=(sysid, 1))
+        assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED, ack
+        peer.command(400, (0, 21196), target=(sysid, 1))
+    finally:
+        peer.setpoint = None
+        fwd.close()
+        peer.close()
+
+
+def test_mavproxy_attaches_to_the_gcs_link_of_a_running_simulation(px4_sim, tmp_path):
+    host, gcs_port = px4_sim.gcs
+    out_port = harness.free_udp_port()
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.bind(("127.0.0.1", out_port))
+    listener.settimeout(0.5)
+    exe = Path(sys.executable).parent / "mavproxy.py"
+    state = tmp_path / "mavproxy"
+    state.mkdir()
+    proc = subprocess.Popen([sys.executable, str(exe), f"--master=udpout:{host}:{gcs_port}",
+                             f"--out=udpout:127.0.0.1:{out_port}", "--daemon", "--non-interactive",
+                             f"--state-basedir={state}", "--default-modules="],
+                            cwd=state, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    try:
+        deadline = time.monotonic() + 20.0
+        seen = None
+        while time.monotonic() < deadline and seen is None:
+            try:
+                data, _ = listener.recvfrom(65535)
+            except socket.timeout:
+                continue
+            for m in mav.parse_buffer(data) or []:
+                if m.get_type() == "HEARTBEAT" and m.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+                    seen = m
+        assert seen is not None, "MAVProxy relayed no PX4 HEARTBEAT from the GCS link within 20 s"
+        assert seen.get_srcSystem() == px4_sim.sysid
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        listener.close()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie is dead for us
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def test_px4_dying_ends_the_run_with_the_reason(px4_sim):
+    pid = px4_sim.ready["px4_pid"]
+    os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + 15.0
+    while px4_sim.alive() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not px4_sim.alive(), "the simulator kept running after PX4 died"
+    px4_sim.__exit__(None, None, None)
+    assert px4_sim.stats is not None and "PX4 exited" in (px4_sim.stats.get("end_reason") or ""), px4_sim.stats
+
+
+def test_no_px4_is_left_running_when_the_simulator_is_killed(px4_bin, tmp_path):
+    sim = harness.SimProcess(tmp_path, autopilot="px4")
+    sim.__enter__()
+    pid = sim.ready["px4_pid"]
+    assert _alive(pid)
+    sim.proc.kill()  # SIGKILL: no teardown code runs
+    sim.proc.wait(10)
+    deadline = time.monotonic() + 10.0
+    while _alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    sim.__exit__(None, None, None)
+    assert not _alive(pid), f"PX4 (pid {pid}) outlived its simulator"
+
+
+def test_px4_that_never_connects_names_the_port(tmp_path):
+    fake = tmp_path / "px4"
+    fake.write_text("#!/bin/sh\nsleep 60\n")
+    fake.chmod(0o755)
+    etc = tmp_path / "etc" / "init.d-posix" / "airframes"
+    etc.mkdir(parents=True)
+    (tmp_path / "etc" / "init.d-posix" / "rcS").write_text("")
+    (etc / "22080_aerograsp_hexa_x").write_text("")
+    env = {**os.environ, "AEROGRASP_PX4_BIN": str(fake), "AEROGRASP_PX4_CONNECT_TIMEOUT_S": "3",
+           "PYTHONPATH": str(SITL), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    r = subprocess.run([sys.executable, "-m", "aerograsp_sitl.sim", "--no-camera", "--log-dir", str(tmp_path / "logs")],
+                       capture_output=True, text=True, timeout=60, env=env, cwd=SITL)
+    assert r.returncode == 2
+    assert "did not connect to tcp 127.0.0.1:456" in r.stderr and "waited for the TCP connection" in r.stderr, r.stderr
+
+
+def test_unknown_scenario_key_is_refused_before_px4_starts(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text('[mission]\nkind = "hover"\n[vio]\nlatency = 80\n')
+    r = subprocess.run([str(SITL / "run-scenario"), str(p)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "vio.latency" in r.stderr and "bad.toml" in r.stderr
