@@ -27,15 +27,15 @@ fn python() -> Option<PathBuf> {
     p.exists().then_some(p)
 }
 
-/// Starts the stand-in, or says why the test is skipped.
+/// Starts the stand-in; without its Python the test fails (it must not pass untested).
 macro_rules! stand_in {
     ($params:expr) => {
         match StandIn::with_params($params) {
             Some(s) => s,
-            None => {
-                eprintln!("SKIP: no python with pymavlink (set AEROGRASP_PYTHON or create .venv)");
-                return;
-            }
+            None => panic!(
+                "no python with pymavlink: run scripts/setup (or set AEROGRASP_PYTHON); \
+                 this test needs its real peer"
+            ),
         }
     };
 }

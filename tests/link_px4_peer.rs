@@ -48,8 +48,10 @@ impl Peer {
     /// The peer sending to `target` (HOST:PORT, or a device with `--transport serial`).
     async fn start_at(target: &str, extra: &[&str]) -> Option<Peer> {
         let Some(py) = python() else {
-            eprintln!("SKIP: no python with pymavlink (set AEROGRASP_PYTHON or create .venv)");
-            return None;
+            panic!(
+                "no python with pymavlink: run scripts/setup (or set AEROGRASP_PYTHON); \
+                 this test needs its real peer"
+            );
         };
         let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/peers/px4_peer.py");
         let mut child = Command::new(py)

@@ -142,11 +142,14 @@ class Px4Sim:
 
     def _log(self, t: float, truth) -> None:
         vio_p = self.vio.world_to_vio_enu(np.array((truth.p_ned[1], truth.p_ned[0], -truth.p_ned[2])))
+        # what the VIO believes (its drift and reset jumps, without the white noise)
+        vio_d = vio_p + self.vio.drift_enu
         rec = {
             "t": round(t, 4), "wall": round(time.time(), 4),
             "p": [round(float(x), 4) for x in truth.p_ned], "v": [round(float(x), 4) for x in truth.v_ned],
             # the truth in the VIO's frame as NED (x = VIO north-ish = ENU y): PX4's local frame
             "p_vio_ned": [round(float(vio_p[1]), 4), round(float(vio_p[0]), 4), round(float(-vio_p[2]), 4)],
+            "p_vio_drifted_ned": [round(float(vio_d[1]), 4), round(float(vio_d[0]), 4), round(float(-vio_d[2]), 4)],
             "range_m": None if self.world.range_m() is None else round(float(self.world.range_m()), 4),
             "tilt_deg": round(math.degrees(float(truth.tilt_rad)), 3), "on_ground": bool(truth.on_ground),
             "crashed": bool(truth.crashed), "armed": self.armed,

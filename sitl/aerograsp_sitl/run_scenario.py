@@ -67,6 +67,7 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
            "hover_std_cm": None, "max_tilt_deg": None, "crashed": None, "ev_delay_est_ms": ev_delay_ms,
            "realtime_factor": stats.get("realtime_factor") if stats else None, "mission_rc": mission_rc,
            "hover_alt_err_cm": None, "hover_pos_err_cm": None, "hover_s": None, "ekf_err_cm": None,
+           "ekf_vs_vio_cm": None,
            "ulog": stats.get("ulog") if stats else None}
     for ev in events:
         if ev.get("event") == "phase" and ev.get("phase") not in out["phases"]:
@@ -100,6 +101,7 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
             out["hover_s"] = round(land_t - ph["hover"], 2)
         if gcs is not None and "p_vio_ned" in truth[0]:
             out["ekf_err_cm"] = ekf_error_cm(truth, gcs.get("local_positions", []), t0, t1)
+            out["ekf_vs_vio_cm"] = ekf_error_cm(truth, gcs.get("local_positions", []), t0, t1, "p_vio_drifted_ned")
     last = truth[-1]
     landed_disarmed = last["on_ground"] and not last["armed"]
     rtf = out["realtime_factor"]
@@ -170,14 +172,15 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
     return out
 
 
-def ekf_error_cm(truth, local_positions, t0: float, t1: float) -> dict | None:
+def ekf_error_cm(truth, local_positions, t0: float, t1: float, key: str = "p_vio_ned") -> dict | None:
     """EKF2's LOCAL_POSITION_NED against the truth in the VIO's frame (PX4's local frame), over
-    [t0, t1]; both clocks are the simulation's (lockstep)."""
+    [t0, t1]; both clocks are the simulation's (lockstep). With key "p_vio_drifted_ned": against
+    what the VIO believes (its drift included), i.e. EKF2's own fusion error."""
     est = [r for r in local_positions if t0 <= r["t"] <= t1]
-    if len(est) < 5:
+    if len(est) < 5 or key not in truth[0]:
         return None
     tt = np.array([r["t"] for r in truth])
-    pv = np.array([r["p_vio_ned"] for r in truth])
+    pv = np.array([r[key] for r in truth])
     errs = []
     for r in est:
         truth_p = np.array([np.interp(r["t"], tt, pv[:, k]) for k in range(3)])
@@ -253,9 +256,12 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
         link_port = 14540  # a real PX4 SITL sends its offboard stream to 14540
     binary = Path(daemon_bin) if daemon_bin else None
     sim_remote_port = harness.free_udp_port() if via_mavproxy else link_port
+    # the camera runs when something looks: the grasp mission, or the daemon's inline detector
+    vision_on = bool(scenario.daemon.get("vision", {}).get("enabled", False))
+    camera = scenario.mission["kind"] == "grasp" or vision_on
     if not autopilot:
         sim_ctx = harness.SimProcess(logs, scenario_path, mavlink_remote_port=sim_remote_port, vio_port=vio_port,
-                                     camera=scenario.mission["kind"] == "grasp", autopilot=sim_autopilot)
+                                     camera=camera, autopilot=sim_autopilot)
     killed = {}
     events: list[dict] = []
     rc = None
@@ -271,6 +277,8 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
                 link_port = sim_remote_port
             overrides.setdefault("link", {}).update({"sysid": sim_ctx.sysid, "autopilot_sysid": sim_ctx.sysid})
             gcs = harness.GcsMonitor(sim_ctx.gcs, sim_ctx.sysid)
+        if camera and sim_ctx.ready.get("camera"):
+            overrides.setdefault("vision", {})["source"] = f"tcp:{sim_ctx.ready['camera']}"
     try:
         router = harness.MavproxyProcess(logs, sim_remote_port, link_port) if via_mavproxy and sim_ctx else None
         if router:

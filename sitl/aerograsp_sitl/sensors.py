@@ -83,6 +83,11 @@ class VioStandIn:
         self._last_delivery_s = -math.inf
         self.outliers = 0
 
+    @property
+    def drift_enu(self) -> np.ndarray:
+        """The VIO's error now, without its white noise: drift plus the jumps of past resets."""
+        return self._drift_enu + self._offset_enu
+
     def world_to_vio_enu(self, p_world_enu) -> np.ndarray:
         """A world ENU position in the VIO's frame (without the drift and resets)."""
         return self.r_world_to_vio @ (np.asarray(p_world_enu, float) - self.frame_origin_enu)

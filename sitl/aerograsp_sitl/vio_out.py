@@ -1,5 +1,8 @@
-"""The VIO stand-in's wire: its samples as MAVLink ODOMETRY (ENU/FLU, estimator_type VIO) on UDP
-to the daemon's VIO port, the way a VINS-mono bridge on the companion would send them.
+"""The VIO stand-in's wire: its samples as MAVLink ODOMETRY (estimator_type VIO) on UDP to the
+daemon's VIO port, the way a VINS-mono bridge on the companion would send them: pose in the VIO's
+own world frame, declared MAV_FRAME_LOCAL_FLU (gravity-aligned, z up, heading arbitrary: where
+VINS-mono was initialised, not north), velocity in that same world frame (child_frame_id
+LOCAL_FLU), ENU/ROS axis conventions.
 
 Shared by both simulators (stand-in and real PX4): what goes to the daemon must not depend on
 which autopilot flies. The scenario's ``faults.vio_dropouts`` silence it here.
@@ -34,7 +37,7 @@ class VioOut:
             pose_cov[0] = pose_cov[6] = pose_cov[11] = self.var_m2
             pose_cov[15] = pose_cov[18] = pose_cov[20] = 0.003 ** 2
             msg = self.mav.odometry_encode(
-                int(s.stamp_s * 1e6), mavlink.MAV_FRAME_LOCAL_ENU, mavlink.MAV_FRAME_LOCAL_ENU,
+                int(s.stamp_s * 1e6), mavlink.MAV_FRAME_LOCAL_FLU, mavlink.MAV_FRAME_LOCAL_FLU,
                 float(s.p_enu[0]), float(s.p_enu[1]), float(s.p_enu[2]), [float(x) for x in s.q_flu_to_enu],
                 float(s.v_enu[0]), float(s.v_enu[1]), float(s.v_enu[2]), math.nan, math.nan, math.nan,
                 pose_cov, nan21, s.reset_counter & 0xFF, mavlink.MAV_ESTIMATOR_TYPE_VIO, 100)

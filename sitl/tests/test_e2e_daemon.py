@@ -37,13 +37,15 @@ def test_hover_succeeds_with_small_hover_sigma(daemon_bin, px4_bin, tmp_path):
 
 
 def test_daemon_killed_mid_hover_fails_safe(daemon_bin, px4_bin, tmp_path):
-    """What real PX4 does when its companion dies (COM_OBL_RC_ACT 4, COM_FAIL_ACT_T 5, no RC):
-    it leaves OFFBOARD for Land and comes down at its landing speed; see the scenario file."""
+    """What real PX4 does when its companion dies (COM_OBL_RC_ACT 4, no RC): after COM_OF_LOSS_T
+    (1 s) it leaves OFFBOARD straight for Land (measured 1.26 s after the kill, on the ground 3.8 s
+    after it) and comes down at its landing speed; see the scenario file."""
     r = run_scenario.run(str(SCENARIOS / "hover_daemon_kill.toml"), log_dir=str(tmp_path),
                          daemon_bin=str(daemon_bin))
     check_judged(r)
     fs = r["failsafe"]
-    assert fs["land_after_s"] is not None and fs["land_after_s"] <= 8.0, f"PX4 never switched to land: {fs}"
+    assert fs["land_after_s"] is not None and 0.8 <= fs["land_after_s"] <= 3.0, f"PX4 did not switch to land: {fs}"
+    assert fs["modes"][0][1] == "offboard", fs
     assert fs["landed_by_autopilot"], f"did not land: {fs}"
     assert fs["max_descent_mps"] < 1.5, f"fell: {fs}"
     assert not r["crashed"]

@@ -194,7 +194,8 @@ def test_no_px4_is_left_running_when_the_simulator_is_killed(px4_bin, tmp_path):
 
 
 def test_px4_that_never_connects_names_the_port(tmp_path):
-    fake = tmp_path / "px4"
+    (tmp_path / "bin").mkdir()
+    fake = tmp_path / "bin" / "px4"
     fake.write_text("#!/bin/sh\nsleep 60\n")
     fake.chmod(0o755)
     etc = tmp_path / "etc" / "init.d-posix" / "airframes"
