@@ -107,8 +107,8 @@ fn hover_mission_flies_every_phase_and_watch_exits_zero() {
         [
             "preflight",
             "prestream",
-            "arming",
             "offboard",
+            "arming",
             "takeoff",
             "hover",
             "land",
@@ -349,7 +349,7 @@ fn ekf2_preflight_writes_runtime_params_and_refuses_boot_time_ones() {
     let (ok, _, stderr) = daemon.cli(&["mission", "start"], Duration::from_secs(10));
     assert!(ok, "{stderr}");
     daemon.wait_for("prestream", MISSION_DEADLINE, |s| {
-        s["mission"]["phase"] == "prestream" || s["mission"]["phase"] == "arming"
+        s["mission"]["phase"] == "prestream" || s["mission"]["phase"] == "offboard"
     });
     assert!(
         daemon.log_text().contains("EKF2_EV_CTRL"),
@@ -360,14 +360,29 @@ fn ekf2_preflight_writes_runtime_params_and_refuses_boot_time_ones() {
     drop(daemon);
     drop(px4);
 
-    // EKF2_EV_DELAY differs: PX4 reads it at boot, so the preflight fails and says why.
+    // EKF2_EV_DELAY differs: EKF2 applies it to the next vision sample (real PX4 b67c65bfe6,
+    // within EKF2_DELAY_MAX), so it is written and the mission goes on.
     let dir = tempfile::tempdir().unwrap();
     let px4 = stand_in!(r#"{"EKF2_EV_DELAY": 0.0}"#);
+    let daemon = Daemon::start(dir.path(), &format!("udpout:127.0.0.1:{}", px4.port), &[]);
+    let (ok, _, stderr) = daemon.cli(&["mission", "start"], Duration::from_secs(10));
+    assert!(ok, "{stderr}");
+    daemon.wait_for("prestream", MISSION_DEADLINE, |s| {
+        s["mission"]["phase"] == "prestream" || s["mission"]["phase"] == "offboard"
+    });
+    assert!(daemon.log_text().contains("EKF2_EV_DELAY"), "{}", daemon.log_text());
+    let _ = daemon.cli(&["mission", "abort"], Duration::from_secs(10));
+    drop(daemon);
+    drop(px4);
+
+    // EKF2_HGT_REF differs: PX4 reads it at boot, so the preflight fails and says why.
+    let dir = tempfile::tempdir().unwrap();
+    let px4 = stand_in!(r#"{"EKF2_HGT_REF": 2}"#);
     let daemon = Daemon::start(dir.path(), &format!("udpout:127.0.0.1:{}", px4.port), &[]);
     let (ok, stdout, _) = daemon.cli(&["mission", "start", "--watch"], MISSION_DEADLINE);
     assert!(!ok);
     assert!(
-        stdout.contains("EKF2_EV_DELAY which PX4 only reads at boot; reboot the autopilot"),
+        stdout.contains("EKF2_HGT_REF which PX4 only reads at boot; reboot the autopilot"),
         "{stdout}"
     );
     assert!(!stdout.contains("phase arming"), "{stdout}");

@@ -3,8 +3,8 @@
 It answers on the wire the way PX4 SITL does for what the hover mission uses: HEARTBEAT with
 PX4's custom_mode, LOCAL_POSITION_NED, ATTITUDE, EXTENDED_SYS_STATE, COMMAND_LONG (arm, DO_SET_MODE
 in PX4's main/sub form, NAV_LAND) with COMMAND_ACK, PARAM_REQUEST_READ / PARAM_SET with
-PARAM_VALUE (INT32 bytewise), TIMESYNC. Arming needs a live setpoint stream (as PX4's offboard
-check); OFFBOARD needs the stream while armed. Kinematics are a point that follows the velocity
+PARAM_VALUE (INT32 bytewise), TIMESYNC. Arming needs OFFBOARD and a live setpoint stream (real
+PX4 without RC refuses to arm in POSCTL); OFFBOARD needs the stream while armed. Kinematics are a point that follows the velocity
 (or position) setpoint; landing descends at 0.5 m/s and disarms on the ground.
 
 STANDIN_PARAMS='{"EKF2_EV_CTRL": 0}' overrides parameter values.
@@ -28,8 +28,9 @@ OFFBOARD = 6 << 16
 POSCTL = 3 << 16
 AUTO_LAND = (4 << 16) | (6 << 24)
 PARAMS = {
-    "EKF2_EV_CTRL": ("i", 1),
-    "EKF2_HGT_REF": ("i", 2),
+    # as the airframe (sitl/px4/airframes/22080_aerograsp_hexa_x) and config.toml's [ekf2]
+    "EKF2_EV_CTRL": ("i", 15),
+    "EKF2_HGT_REF": ("i", 3),
     "EKF2_EV_DELAY": ("f", 140.0),
     "COM_OF_LOSS_T": ("f", 1.0),
     "COM_OBL_RC_ACT": ("i", 4),
@@ -79,8 +80,10 @@ def main():
                 result = mav.MAV_RESULT_ACCEPTED
                 streaming = now - last_sp < 0.5
                 if msg.command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-                    if msg.param1 == 1 and not (streaming or mode != OFFBOARD):
+                    # as real PX4 without RC: POSCTL needs manual control, OFFBOARD a live stream
+                    if msg.param1 == 1 and (mode != OFFBOARD or not streaming):
                         result = mav.MAV_RESULT_TEMPORARILY_REJECTED
+                        conn.mav.statustext_send(3, b"Arming denied: Resolve system health failures first")
                     else:
                         armed = msg.param1 == 1
                         if armed:
