@@ -124,6 +124,13 @@ class SimProcess:
         if not done.wait(self.ready_timeout_s) or ready.get("event") != "ready":
             self.__exit__(None, None, None)
             why = ready.get("reason") if ready.get("event") == "failed" else None
+            if not why:
+                # what the simulator said before it gave up (e.g. no PX4 build)
+                try:
+                    tail = (self.log_dir / "sim.stderr.log").read_text(errors="replace").strip().splitlines()[-3:]
+                except OSError:
+                    tail = []
+                why = "; ".join(tail) or None
             raise HarnessError(f"sim: {why}" if why else
                                f"sim: no ready line within {self.ready_timeout_s} s "
                                f"(got {ready!r}; see {self.log_dir / 'sim.stderr.log'})")

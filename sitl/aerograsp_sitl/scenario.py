@@ -175,8 +175,9 @@ def parse_scenario(data: dict, path: str = "<scenario>") -> Scenario:
         if not isinstance(raw, dict):
             raise ScenarioError(f"{path}: '{table}' must be a table")
         free[table] = dict(raw)
-    # the stand-in boots with its airframe dict; real PX4 with sitl/px4/airframes/ (only overrides here)
-    params = dict(AIRFRAME_PARAMS) if autopilot == "standin" else {}
+    # only the scenario's overrides: real PX4 boots sitl/px4/airframes/, the stand-in AIRFRAME_PARAMS
+    # (sim.Sim merges them), whichever flies this run (run-sim --autopilot may override the file)
+    params = {}
     for key, value in free["params"].items():
         if autopilot == "standin" and key not in PARAM_NAMES:
             raise ScenarioError(f"{path}: unknown PX4 parameter 'params.{key}' (the stand-in knows "

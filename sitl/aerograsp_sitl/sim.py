@@ -27,7 +27,7 @@ import numpy as np
 
 from .px4.autopilot import Autopilot
 from .px4.link import UdpLink, parse_udp_address
-from .scenario import Scenario, ScenarioError, load_scenario, default_scenario
+from .scenario import AIRFRAME_PARAMS, Scenario, ScenarioError, load_scenario, default_scenario
 from .vio_out import VioOut
 
 CONTROL_DECIMATION = 2  # 500 Hz physics → 250 Hz controller / IMU / commander
@@ -58,7 +58,8 @@ class Sim:
         self._ControlState, self._TrajectorySetpoint = ControlState, TrajectorySetpoint
         self.world = World(scenario.vehicle, scenario.seed)
         self.controller = MulticopterController(dict(scenario.controller))
-        self.ap = Autopilot(scenario.params)
+        # the stand-in's airframe, then the scenario's parameters on top
+        self.ap = Autopilot({**AIRFRAME_PARAMS, **scenario.params})
         self.link = UdpLink(mavlink_listen, mavlink_remote, proto_ver=int(self.ap.params.get("MAV_PROTO_VER")))
         v = scenario.vio
         self.vio = vio_stand_in(scenario)
@@ -297,10 +298,10 @@ def main(argv=None) -> int:
     print(json.dumps({"event": "ready", "pid": os.getpid(), **ep}), flush=True)
     if autopilot == "px4":
         print(f"run-sim: scenario {scenario.name} (seed {scenario.seed}), real PX4 SITL instance {ep['px4_instance']}\n"
-              f"  PX4 offboard link:           udp {ep['mavlink']['listen']} -> {ep['mavlink']['remote']} "
+              f"  MAVLink, PX4 offboard link:  udp {ep['mavlink']['listen']} -> {ep['mavlink']['remote']} "
               f"(the daemon's link.address udpin:0.0.0.0:{ep['mavlink']['remote'].rsplit(':', 1)[1]}, "
               f"sysid {ep['sysid']})\n"
-              f"  PX4 GCS link:                udp {ep['gcs']} (mavproxy.py --master udpout:{ep['gcs']}, "
+              f"  MAVLink, PX4 GCS link:       udp {ep['gcs']} (mavproxy.py --master udpout:{ep['gcs']}, "
               f"or QGroundControl on 14550)\n"
               f"  VIO ODOMETRY (ENU/FLU) to:   udp {ep['vio']}\n"
               f"  camera frames (AGF1):        tcp {ep['camera'] or 'off'}\n"

@@ -68,7 +68,7 @@ def statustext_after(peer, t0, needle, timeout_s=2.0):
 @pytest.mark.standin_only
 def test_link_sends_mavlink2_to_remote_before_any_partner(tmp_path):
     """§6.1: PX4 sends to its remote from the start; current PX4 (MAV_PROTO_VER 2) in MAVLink 2."""
-    with harness.SimProcess(tmp_path, truth_log=False) as sim:
+    with harness.SimProcess(tmp_path, truth_log=False, autopilot="standin") as sim:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.bind(("127.0.0.1", sim.mavlink_remote_port))
         s.settimeout(3.0)
@@ -84,7 +84,7 @@ def test_link_mavlink1_until_it_hears_mavlink2_with_proto_ver_0(tmp_path):
     """§6.1: with MAV_PROTO_VER 0 (PX4 <= v1.16's default) it talks MAVLink 1 until a v2 frame."""
     scenario = tmp_path / "proto0.toml"
     scenario.write_text('[mission]\nkind = "hover"\n[params]\nMAV_PROTO_VER = 0\n')
-    with harness.SimProcess(tmp_path, scenario=str(scenario), truth_log=False) as sim:
+    with harness.SimProcess(tmp_path, scenario=str(scenario), truth_log=False, autopilot="standin") as sim:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.bind(("127.0.0.1", sim.mavlink_remote_port))
         s.settimeout(3.0)
@@ -546,7 +546,7 @@ def test_offboard_flight_stream_loss_holds_then_lands(peer, vio, restore):
 def test_remote_stamps_trusted_only_after_timesync_converges(tmp_path):
     """§6.6: after 500 good TIMESYNC samples the EV `usec` is translated and used: a sample stamped
     2 s in the past is then too old to fuse, one stamped now is fused."""
-    with harness.SimProcess(tmp_path, truth_log=False) as sim:
+    with harness.SimProcess(tmp_path, truth_log=False, autopilot="standin") as sim:
         peer = harness.MavPeer(sim.listen, bind_port=sim.mavlink_remote_port)
         try:
             peer.send(peer.mav.heartbeat_encode(18, 8, 0, 0, 4))
@@ -577,7 +577,7 @@ def test_remote_stamps_trusted_only_after_timesync_converges(tmp_path):
 def test_reboot_refused_armed_keeps_params(tmp_path):
     """§4.2/§6.7: reboot-required params are stored and echoed; MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN is
     DENIED while armed, ACCEPTED disarmed, and the stored value survives it."""
-    with harness.SimProcess(tmp_path, truth_log=False) as sim:
+    with harness.SimProcess(tmp_path, truth_log=False, autopilot="standin") as sim:
         peer = harness.MavPeer(sim.listen, bind_port=sim.mavlink_remote_port)
         try:
             peer.send(peer.mav.heartbeat_encode(18, 8, 0, 0, 4))
@@ -598,7 +598,7 @@ def test_mavproxy_routes_between_autopilot_and_companion(tmp_path):
     """MAVProxy headless in the middle (--daemon --non-interactive): the companion peer reaches the
     autopilot through it (heartbeats, a command and its ACK, the streams), as the e2e test needs."""
     master, out = harness.free_udp_port(), harness.free_udp_port()
-    with harness.SimProcess(tmp_path, mavlink_remote_port=master, truth_log=False) as sim:
+    with harness.SimProcess(tmp_path, mavlink_remote_port=master, truth_log=False, autopilot="standin") as sim:
         with harness.MavproxyProcess(tmp_path, master, out):
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             s.bind(("127.0.0.1", out))

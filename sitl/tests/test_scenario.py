@@ -18,7 +18,24 @@ def test_shipped_scenarios_load(path):
 def test_hover_scenario_values():
     s = load_scenario(SCENARIOS / "hover.toml")
     assert s.mission["takeoff_alt_m"] == 1.5 and s.mission["hover_s"] == 20.0
-    assert s.params["EKF2_HGT_REF"] == 2 and s.params["EKF2_EV_CTRL"] == 1
+    assert s.autopilot == "px4"
+    # the airframe file has EKF2's settings; a scenario carries only its overrides
+    assert "EKF2_HGT_REF" not in s.params
+    assert s.vio["frame_yaw_deg"] == 30.0 and s.vio["frame_origin_ned_m"] == [2.0, 0.5, 0.0]
+
+
+def test_the_stand_in_boots_its_airframe_under_the_scenario():
+    from aerograsp_sitl.scenario import AIRFRAME_PARAMS
+
+    assert AIRFRAME_PARAMS["EKF2_EV_CTRL"] == 15 and AIRFRAME_PARAMS["EKF2_HGT_REF"] == 3
+    s = parse_scenario({"autopilot": "standin", "mission": {"kind": "hover"}, "params": {"COM_OBL_RC_ACT": 5}}, "x.toml")
+    assert s.params == {"COM_OBL_RC_ACT": 5}
+
+
+def test_px4_parameters_keep_their_integer_type():
+    s = parse_scenario({"mission": {"kind": "hover"}, "params": {"EKF2_EV_CTRL": 11, "EKF2_EVP_NOISE": 0.05}}, "x.toml")
+    assert s.params == {"EKF2_EV_CTRL": 11, "EKF2_EVP_NOISE": 0.05}
+    assert isinstance(s.params["EKF2_EV_CTRL"], int)
 
 
 @pytest.mark.parametrize("data, needle", [
@@ -28,7 +45,14 @@ def test_hover_scenario_values():
     ({"mission": {"kind": "hover", "hover_s": "long"}}, "mission.hover_s"),
     ({"mission": {"kind": "hover", "hover_z": 1}}, "mission.hover_z"),
     ({"mission": {"kind": "hover"}, "vio": {"latency_ms": -1}}, "vio.latency_ms"),
-    ({"mission": {"kind": "hover"}, "params": {"EKF2_NOPE": 1}}, "params.EKF2_NOPE"),
+    ({"autopilot": "standin", "mission": {"kind": "hover"}, "params": {"EKF2_NOPE": 1}}, "params.EKF2_NOPE"),
+    ({"mission": {"kind": "hover"}, "params": {"ekf2-nope": 1}}, "params.ekf2-nope"),
+    ({"mission": {"kind": "hover"}, "params": {"EKF2_EV_CTRL": "all"}}, "params.EKF2_EV_CTRL"),
+    ({"autopilot": "ardupilot", "mission": {"kind": "hover"}}, "'autopilot'"),
+    ({"mission": {"kind": "hover"}, "vio": {"frame_origin_ned_m": [1, 2]}}, "vio.frame_origin_ned_m"),
+    ({"mission": {"kind": "hover"}, "vio": {"jitter_ms": -5}}, "vio.jitter_ms"),
+    ({"mission": {"kind": "hover"}, "vio": {"outlier_prob": 2}}, "vio.outlier_prob"),
+    ({"mission": {"kind": "hover"}, "daemon": {"offboard": 1}}, "daemon.offboard"),
     ({"mission": {"kind": "hover"}, "faults": {"vio_dropouts": [[1]]}}, "faults.vio_dropouts[0]"),
     ({"mission": {"kind": "hover"}, "target": {"p_ned_m": [1, 2]}}, "target.p_ned_m"),
     ({"mission": {"kind": "hover"}, "sed": 1}, "'sed'"),

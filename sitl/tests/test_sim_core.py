@@ -1,5 +1,6 @@
-"""The simulator loop's core, stepped by hand (no wall clock): the same seed gives the same flight,
-and the VIO goes out as ENU ODOMETRY (estimator_type VIO) to the configured port."""
+"""The stand-in simulator loop's core, stepped by hand (no wall clock): the same seed gives the same
+flight, and the VIO goes out as ODOMETRY (its own gravity-aligned frame, LOCAL_FLU, estimator_type
+VIO) to the configured port."""
 
 from __future__ import annotations
 
@@ -74,7 +75,7 @@ def test_vio_goes_out_as_enu_odometry():
     mav = mavlink.MAVLink(None)
     (m,) = mav.parse_buffer(data)
     assert m.get_type() == "ODOMETRY" and m.estimator_type == mavlink.MAV_ESTIMATOR_TYPE_VIO
-    assert m.frame_id == mavlink.MAV_FRAME_LOCAL_ENU
+    assert m.frame_id == mavlink.MAV_FRAME_LOCAL_FLU and m.child_frame_id == mavlink.MAV_FRAME_LOCAL_FLU
     assert m.get_srcComponent() == 197
     truth = sim.world.truth()
     assert m.z == pytest.approx(-truth.p_ned[2], abs=0.1), "ENU z is up"
