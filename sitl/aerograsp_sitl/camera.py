@@ -308,3 +308,11 @@ class FrameServer:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def start_frame_server(world, rate_hz: float, camera_port: int | None):
+    """The scenario's camera for either simulator: (server, port), or (None, None) when off."""
+    if camera_port is None:
+        return None, None
+    server = FrameServer(world, port=camera_port, rate_hz=rate_hz)
+    return server, getattr(server, "port", camera_port)

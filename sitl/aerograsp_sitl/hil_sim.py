@@ -50,18 +50,18 @@ class Px4Sim:
         self.instance = self.lock.instance
         self.ports = ports(self.instance)
         self.world = World(scenario.vehicle, scenario.seed)
-        self.sensors = HilSensors(scenario.seed)
+        bias = scenario.vehicle.get("imu_accel_bias_mps2", (0.03, -0.02, 0.04))
+        if not (isinstance(bias, (list, tuple)) and len(bias) == 3
+                and all(isinstance(b, (int, float)) and not isinstance(b, bool) for b in bias)):
+            raise ValueError(f"scenario: vehicle.imu_accel_bias_mps2 must be 3 numbers, got {bias!r}")
+        self.sensors = HilSensors(scenario.seed, accel_bias_mps2=bias)
         self.vio = vio_stand_in(scenario)
         self.vio_remote = vio_remote
         self.vio_out = VioOut(vio_remote, scenario.vio["noise_m"], scenario.vio_blocked, sysid=self.instance + 1)
         self.hil = HilServer(self.ports["simulator_tcp"])
         self.px4 = Px4Process(self.instance, self.work_dir / "px4", scenario.params)
-        self.camera = None
-        self.camera_port = None
-        if camera_port is not None:
-            from .camera import FrameServer
-            self.camera = FrameServer(self.world, port=camera_port, rate_hz=scenario.camera_rate_hz)
-            self.camera_port = getattr(self.camera, "port", camera_port)
+        from .camera import start_frame_server
+        self.camera, self.camera_port = start_frame_server(self.world, scenario.camera_rate_hz, camera_port)
         self.truth_log = open(truth_log, "w") if truth_log else None
         self.motor_cmd = np.zeros(6)
         self.armed = False

@@ -301,6 +301,15 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
             if not daemon.wait_link(15.0):
                 print("run-scenario: the daemon did not report its autopilot link within 15 s; "
                       "starting the mission anyway", file=sys.stderr)
+            # the vehicle sits on the ground after boot, as a real one does while PX4's estimator
+            # settles (bounded: the truth log's clock is the simulation's)
+            wait_until = scenario.mission["start_after_s"]
+            deadline = time.monotonic() + wait_until * 2 + 10
+            while sim_ctx and wait_until > 0 and time.monotonic() < deadline and sim_ctx.alive():
+                truth = sim_ctx.truth()
+                if truth and truth[-1]["t"] >= wait_until:
+                    break
+                time.sleep(0.2)
             try:
                 rc, events = daemon.mission(scenario.mission["kind"], on_event, scenario.mission["timeout_s"])
             finally:

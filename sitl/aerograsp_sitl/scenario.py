@@ -5,7 +5,8 @@ Layout (every table optional except `mission`; unknown keys are errors):
 
     name = "hover"            seed = 1            description = "..."
     autopilot = "px4" (real PX4 SITL firmware, the default) | "standin" (the Python look-alike)
-    [mission]  kind = "hover" | "grasp", takeoff_alt_m, hover_s, timeout_s
+    [mission]  kind = "hover" | "grasp", takeoff_alt_m, hover_s, timeout_s, start_after_s (simulated
+               seconds after boot before the mission is started: the vehicle sits on the ground)
     [vehicle]  passed to World as is (the vehicle author's keys)
     [controller]  PX4 controller parameters by name (MPC_XY_P = ...)
     [params]   PX4 parameters at boot on top of the airframe (sitl/px4/airframes/; real PX4 gets them
@@ -38,6 +39,7 @@ PARAM_NAMES = {d.name for d in DEFINITIONS}
 # table → key → (type, default); None default = optional without value
 _SCHEMA = {
     "mission": {"kind": (str, None), "takeoff_alt_m": (float, 1.5), "hover_s": (float, 20.0),
+                "start_after_s": (float, 0.0),
                 "timeout_s": (float, 120.0)},
     "target": {"p_ned_m": (list, [2.0, 0.0, 0.0]), "yaw_deg": (float, 0.0)},
     "vio": {"rate_hz": (float, 10.0), "latency_ms": (float, 140.0), "noise_m": (float, 0.01),
@@ -141,6 +143,8 @@ def parse_scenario(data: dict, path: str = "<scenario>") -> Scenario:
     for key in ("takeoff_alt_m", "hover_s", "timeout_s"):
         if m[key] <= 0:
             raise ScenarioError(f"{path}: key 'mission.{key}' must be > 0, got {m[key]}")
+    if not 0 <= m["start_after_s"] <= 600:
+        raise ScenarioError(f"{path}: key 'mission.start_after_s' must be in [0, 600], got {m['start_after_s']}")
     tgt = tables["target"]["p_ned_m"]
     if len(tgt) != 3 or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in tgt):
         raise ScenarioError(f"{path}: key 'target.p_ned_m' must be 3 numbers, got {tgt!r}")

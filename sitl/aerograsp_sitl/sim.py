@@ -65,12 +65,8 @@ class Sim:
         self.vio = vio_stand_in(scenario)
         self.vio_remote = vio_remote
         self.vio_out = VioOut(vio_remote, v["noise_m"], scenario.vio_blocked)
-        self.camera = None
-        self.camera_port = None
-        if camera_port is not None:
-            from .camera import FrameServer
-            self.camera = FrameServer(self.world, port=camera_port, rate_hz=scenario.camera_rate_hz)
-            self.camera_port = getattr(self.camera, "port", camera_port)
+        from .camera import start_frame_server
+        self.camera, self.camera_port = start_frame_server(self.world, scenario.camera_rate_hz, camera_port)
         self.truth_log = open(truth_log, "w") if truth_log else None
         self.rng = np.random.default_rng(scenario.seed + 2)
         self.baro_drift_m = 0.0
@@ -272,7 +268,7 @@ def main(argv=None) -> int:
             log_dir = args.log_dir or tempfile.mkdtemp(prefix="aerograsp-px4-")
             try:
                 sim = Px4Sim(scenario, log_dir, vio, camera, args.truth_log, args.px4_instance)
-            except (Px4Error, HilError) as e:
+            except (Px4Error, HilError, ValueError) as e:
                 print(f"run-sim: {e}", file=sys.stderr)
                 return 2
         else:

@@ -201,7 +201,9 @@ SCENARIO_KEYS = frozenset((
     "wind_ned_mps", "wind_gust_std_mps", "wind_gust_tau_s",
     "motor_tau_s", "rotor_thrust_max_n", "downwash", "ground_effect", "imu_gyro_noise_rad_s",
     "imu_accel_noise_mps2", "imu_gyro_bias_rad_s", "range_noise_m", "range_latency_s",
-    "crash_tilt_deg", "crash_impact_mps"))
+    "crash_tilt_deg", "crash_impact_mps",
+    # read by hil.HilSensors (the accelerometer bias PX4's EKF2 estimates), not by World
+    "imu_accel_bias_mps2"))
 
 
 class World:
