@@ -523,6 +523,13 @@ async fn monitor(
             last_estimate = now;
             match e {
                 Ok(d) => {
+                    tracing::debug!(
+                        lag_ms = d.lag_ms,
+                        confidence = d.confidence,
+                        samples = d.samples,
+                        timesync_offset_ns = timesync.borrow().offset_ns,
+                        "vio: delay estimate"
+                    );
                     delay = Some(d);
                     delay_problem = None;
                 }
