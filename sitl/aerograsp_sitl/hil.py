@@ -41,6 +41,7 @@ HOME_ALT_AMSL_M = 488.0
 SEA_LEVEL_HPA = 1013.25
 SIM_COMPID = 51  # any id but PX4's; simulator_mavlink ignores it
 PX4_NUM_MOTORS = 6
+SEND_TIMEOUT_S = 1.0  # PX4 not reading for this long: the lockstep is stalled (counted, not fatal)
 
 
 def pressure_hpa(alt_amsl_m: float) -> float:
@@ -130,7 +131,8 @@ class HilError(RuntimeError):
 
 
 class HilServer:
-    """TCP server for one PX4 instance's simulator_mavlink; non-blocking after accept."""
+    """TCP server for one PX4 instance's simulator_mavlink: blocking sends with a deadline,
+    reads only what has arrived (select, then MSG_DONTWAIT)."""
 
     def __init__(self, port: int, host: str = "127.0.0.1"):
         self.listen_sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -151,6 +153,7 @@ class HilServer:
         self.last_actuator = None
         self.last_actuator_wall = None
         self.bad_bytes = 0
+        self.send_timeouts = 0
         self.closed_by_px4 = False
 
     def accept(self, timeout_s: float, alive=lambda: True) -> None:
@@ -168,24 +171,18 @@ class HilServer:
                     raise HilError(f"hil: PX4's simulator_mavlink did not connect to tcp {self.host}:{self.port} "
                                    f"within {timeout_s:.0f} s (waited for the TCP connection from PX4)")
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        conn.setblocking(False)
+        conn.settimeout(SEND_TIMEOUT_S)
         self.conn = conn
 
     def send(self, msg) -> None:
-        if self.conn is None:
+        if self.conn is None or self.closed_by_px4:
             return
-        data = msg.pack(self._mav_out)
         try:
-            self.conn.sendall(data)
-        except BlockingIOError:
-            # PX4 is not reading: the lockstep is stalled; sendall on a non-blocking socket may
-            # have written a part, so finish it blocking rather than corrupt the stream
-            self.conn.setblocking(True)
-            self.conn.settimeout(1.0)
-            try:
-                self.conn.sendall(data)
-            finally:
-                self.conn.setblocking(False)
+            # blocking with a deadline: a partial write of a non-blocking send could not be
+            # finished without resending its first bytes, which would corrupt the stream
+            self.conn.sendall(msg.pack(self._mav_out))
+        except socket.timeout:
+            self.send_timeouts += 1
         except OSError:
             self.closed_by_px4 = True
 
@@ -199,8 +196,8 @@ class HilServer:
         out = []
         while True:
             try:
-                data = self.conn.recv(65536)
-            except BlockingIOError:
+                data = self.conn.recv(65536, socket.MSG_DONTWAIT)
+            except (BlockingIOError, socket.timeout):
                 break
             except OSError:
                 self.closed_by_px4 = True

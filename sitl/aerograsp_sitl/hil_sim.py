@@ -201,6 +201,7 @@ class Px4Sim:
             "realtime_factor": round(sim / wall, 3) if wall > 0 else None,
             "hil_sensor_sent": self.sensors.sensor_messages, "hil_actuator_received": self.hil.actuator_messages,
             "lockstep_stalls": self.stalls, "max_answer_wait_ms": round(self.max_answer_wait_ms, 1),
+            "hil_send_timeouts": self.hil.send_timeouts,
             "vio_sent": self.vio_out.sent, "vio_outliers": self.vio.outliers,
             "max_tilt_deg": round(self.max_tilt_deg, 2), "crashed": self.crashed,
             "px4_alive": self.px4.alive(), "px4_returncode": self.px4.returncode(),
