@@ -370,7 +370,11 @@ fn ekf2_preflight_writes_runtime_params_and_refuses_boot_time_ones() {
     daemon.wait_for("prestream", MISSION_DEADLINE, |s| {
         s["mission"]["phase"] == "prestream" || s["mission"]["phase"] == "offboard"
     });
-    assert!(daemon.log_text().contains("EKF2_EV_DELAY"), "{}", daemon.log_text());
+    assert!(
+        daemon.log_text().contains("EKF2_EV_DELAY"),
+        "{}",
+        daemon.log_text()
+    );
     let _ = daemon.cli(&["mission", "abort"], Duration::from_secs(10));
     drop(daemon);
     drop(px4);

@@ -119,7 +119,13 @@ impl Rig {
         let truth = dir.path().join("truth.jsonl");
         let mut sim = Proc(
             Command::new(&python)
-                .args(["-m", "aerograsp_sitl.sim", "--autopilot", "px4", "--no-camera"])
+                .args([
+                    "-m",
+                    "aerograsp_sitl.sim",
+                    "--autopilot",
+                    "px4",
+                    "--no-camera",
+                ])
                 .args(["--vio", &format!("127.0.0.1:{vio_port}"), "--log-dir"])
                 .arg(dir.path())
                 .arg("--truth-log")
@@ -144,7 +150,12 @@ impl Rig {
             Ok(line) => serde_json::from_str(&line).unwrap_or(Value::Null),
             Err(_) => Value::Null,
         };
-        assert_eq!(ready["event"], "ready", "simulator not ready: {ready}\n{}", sim_log());
+        assert_eq!(
+            ready["event"],
+            "ready",
+            "simulator not ready: {ready}\n{}",
+            sim_log()
+        );
         let remote = ready["mavlink"]["remote"].as_str().expect("mavlink.remote");
         let port = remote.rsplit(':').next().unwrap();
         let sysid = ready["sysid"].as_u64().expect("sysid");

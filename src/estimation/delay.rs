@@ -404,8 +404,16 @@ mod tests {
     fn hover_profile_vz(t: f64) -> f64 {
         let edge = |t0: f64, t1: f64, v: f64| {
             // first-order response (0.25 s) of PX4's velocity loop to a step on and off
-            let on = if t > t0 { 1.0 - (-(t - t0) / 0.25).exp() } else { 0.0 };
-            let off = if t > t1 { 1.0 - (-(t - t1) / 0.25).exp() } else { 0.0 };
+            let on = if t > t0 {
+                1.0 - (-(t - t0) / 0.25).exp()
+            } else {
+                0.0
+            };
+            let off = if t > t1 {
+                1.0 - (-(t - t1) / 0.25).exp()
+            } else {
+                0.0
+            };
             v * (on - off)
         };
         edge(3.0, 5.14, -0.7) + edge(28.0, 31.0, 0.5)
@@ -455,7 +463,11 @@ mod tests {
             assert!((e.lag_ms - lag_ms).abs() < 10.0, "lag {lag_ms}: got {e:?}");
             // differentiated positions alone: noisier, reported for comparison
             let d = run_hover_profile(lag_ms / 1000.0, false);
-            eprintln!("lag {lag_ms}: with VIO velocity {:.1} ms, differentiated {:?}", e.lag_ms, d.map(|d| d.lag_ms));
+            eprintln!(
+                "lag {lag_ms}: with VIO velocity {:.1} ms, differentiated {:?}",
+                e.lag_ms,
+                d.map(|d| d.lag_ms)
+            );
         }
     }
 

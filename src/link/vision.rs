@@ -444,7 +444,11 @@ async fn forward(
 /// LOCAL_POSITION_NED at 30 Hz with the newest estimate, so an arrival stamp is on average half
 /// a period (17 ms) late, and the VIO lag came out that much short (measured against real PX4
 /// SITL: 64 ms for an injected 80 ms).
-pub fn reference_time_s(arrival: Instant, time_boot_ms: Option<u32>, ts: &timesync::TimesyncState) -> f64 {
+pub fn reference_time_s(
+    arrival: Instant,
+    time_boot_ms: Option<u32>,
+    ts: &timesync::TimesyncState,
+) -> f64 {
     match (time_boot_ms, ts.converged, ts.offset_ns) {
         (Some(ms), true, Some(offset_ns)) => (ms as i64 * 1_000_000 - offset_ns) as f64 / 1e9,
         _ => {

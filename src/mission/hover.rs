@@ -545,8 +545,10 @@ mod tests {
                             .handle_result(
                                 self.t_s,
                                 CommandKind::Arm,
-                                Err("TEMPORARILY_REJECTED (Resolve system health failures first)"
-                                    .into()),
+                                Err(
+                                    "TEMPORARILY_REJECTED (Resolve system health failures first)"
+                                        .into(),
+                                ),
                             ),
                         Action::Arm => {
                             self.snap.armed = true;
@@ -829,7 +831,11 @@ mod tests {
             let z = -0.1 - 0.44 * (-sim.t_s / 0.3).exp();
             sim.snap.p_ned_m = Some(Vector3::new(1.0, 2.0, z));
             sim.run(&mut m, sim.t_s + DT);
-            assert!(m.home_ned_m().is_none(), "home taken at t={} z={z}", sim.t_s);
+            assert!(
+                m.home_ned_m().is_none(),
+                "home taken at t={} z={z}",
+                sim.t_s
+            );
         }
         sim.snap.p_ned_m = Some(Vector3::new(1.0, 2.0, -0.1));
         while m.home_ned_m().is_none() && sim.t_s < 10.0 {
