@@ -342,42 +342,24 @@ fn watch_exits_nonzero_when_the_link_is_lost_in_flight() {
 
 #[test]
 fn ekf2_preflight_writes_runtime_params_and_refuses_boot_time_ones() {
-    // EKF2_EV_CTRL differs: written, and the mission goes on.
-    let dir = tempfile::tempdir().unwrap();
-    let px4 = stand_in!(r#"{"EKF2_EV_CTRL": 0}"#);
-    let daemon = Daemon::start(dir.path(), &format!("udpout:127.0.0.1:{}", px4.port), &[]);
-    let (ok, _, stderr) = daemon.cli(&["mission", "start"], Duration::from_secs(10));
-    assert!(ok, "{stderr}");
-    daemon.wait_for("prestream", MISSION_DEADLINE, |s| {
-        s["mission"]["phase"] == "prestream" || s["mission"]["phase"] == "offboard"
-    });
-    assert!(
-        daemon.log_text().contains("EKF2_EV_CTRL"),
-        "{}",
-        daemon.log_text()
-    );
-    let _ = daemon.cli(&["mission", "abort"], Duration::from_secs(10));
-    drop(daemon);
-    drop(px4);
-
-    // EKF2_EV_DELAY differs: EKF2 applies it to the next vision sample (real PX4 b67c65bfe6,
-    // within EKF2_DELAY_MAX), so it is written and the mission goes on.
-    let dir = tempfile::tempdir().unwrap();
-    let px4 = stand_in!(r#"{"EKF2_EV_DELAY": 0.0}"#);
-    let daemon = Daemon::start(dir.path(), &format!("udpout:127.0.0.1:{}", px4.port), &[]);
-    let (ok, _, stderr) = daemon.cli(&["mission", "start"], Duration::from_secs(10));
-    assert!(ok, "{stderr}");
-    daemon.wait_for("prestream", MISSION_DEADLINE, |s| {
-        s["mission"]["phase"] == "prestream" || s["mission"]["phase"] == "offboard"
-    });
-    assert!(
-        daemon.log_text().contains("EKF2_EV_DELAY"),
-        "{}",
-        daemon.log_text()
-    );
-    let _ = daemon.cli(&["mission", "abort"], Duration::from_secs(10));
-    drop(daemon);
-    drop(px4);
+    // Parameters EKF2 uses at once differ: written, and the mission goes on. EKF2_EV_DELAY is one
+    // of them: EKF2 applies it to the next vision sample (real PX4 b67c65bfe6, within
+    // EKF2_DELAY_MAX), although PX4's metadata calls it reboot-required.
+    for (params, name) in [
+        (r#"{"EKF2_EV_CTRL": 0}"#, "EKF2_EV_CTRL"),
+        (r#"{"EKF2_EV_DELAY": 0.0}"#, "EKF2_EV_DELAY"),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let px4 = stand_in!(params);
+        let daemon = Daemon::start(dir.path(), &format!("udpout:127.0.0.1:{}", px4.port), &[]);
+        let (ok, _, stderr) = daemon.cli(&["mission", "start"], Duration::from_secs(10));
+        assert!(ok, "{name}: {stderr}");
+        daemon.wait_for("prestream", MISSION_DEADLINE, |s| {
+            s["mission"]["phase"] == "prestream" || s["mission"]["phase"] == "offboard"
+        });
+        assert!(daemon.log_text().contains(name), "{}", daemon.log_text());
+        let _ = daemon.cli(&["mission", "abort"], Duration::from_secs(10));
+    }
 
     // EKF2_HGT_REF differs: PX4 reads it at boot, so the preflight fails and says why.
     let dir = tempfile::tempdir().unwrap();
