@@ -152,6 +152,11 @@ class SimProcess:
         return int(self.ready.get("sysid", 1))
 
     @property
+    def ptys(self) -> dict:
+        """The arm's device ptys ({"servo_bus": path, "gy53": path}; {} with the arm disabled)."""
+        return dict(self.ready.get("ptys") or {}) if self.ready else {}
+
+    @property
     def real_px4(self) -> bool:
         return self.ready is not None and self.ready.get("autopilot") == "px4"
 
@@ -227,15 +232,33 @@ def dump_toml(data: dict) -> str:
     return "\n".join(lines)
 
 
-def daemon_config(base_path: Path, link_port: int, vio_port: int, socket_path: Path, overrides: dict | None = None) -> str:
+def pty_overrides(base: dict, ptys: dict | None) -> dict:
+    """The daemon config overrides that point its ``[arm]`` at the simulator's ptys: ``arm.bus_port``
+    (the servo bus) and ``arm.gy53_port``. Only when the base config has an ``[arm]`` table: a
+    daemon without one would refuse an unknown section."""
+    if not ptys or not isinstance(base.get("arm"), dict):
+        return {}
+    arm = {}
+    if ptys.get("servo_bus"):
+        arm["bus_port"] = ptys["servo_bus"]
+    if ptys.get("gy53"):
+        arm["gy53_port"] = ptys["gy53"]
+    return {"arm": arm} if arm else {}
+
+
+def daemon_config(base_path: Path, link_port: int, vio_port: int, socket_path: Path, overrides: dict | None = None,
+                  ptys: dict | None = None) -> str:
+    """The daemon's config for a run: the base file, the harness's ports, the simulator's ptys
+    (``pty_overrides``), then the scenario's overrides."""
     import tomllib
 
     data = tomllib.loads(Path(base_path).read_text())
     data.setdefault("link", {})["address"] = f"udpin:127.0.0.1:{link_port}"
     data.setdefault("vio", {})["address"] = f"udpin:127.0.0.1:{vio_port}"
     data.setdefault("control", {})["socket_path"] = str(socket_path)
-    for section, values in (overrides or {}).items():
-        data.setdefault(section, {}).update(values)
+    for overlay in (pty_overrides(data, ptys), overrides or {}):
+        for section, values in overlay.items():
+            data.setdefault(section, {}).update(values)
     return dump_toml(data)
 
 
@@ -260,7 +283,8 @@ class DaemonProcess:
     """`aerograsp run --config TEMP` on chosen ports; ready when its control socket answers."""
 
     def __init__(self, log_dir, link_port: int, vio_port: int, binary: Path | None = None,
-                 base_config: Path = DEFAULT_CONFIG, overrides: dict | None = None, ready_timeout_s: float = 20.0):
+                 base_config: Path = DEFAULT_CONFIG, overrides: dict | None = None, ready_timeout_s: float = 20.0,
+                 ptys: dict | None = None):
         self.log_dir = Path(log_dir)
         self.binary = Path(binary or os.environ.get("AEROGRASP_BIN", DEFAULT_DAEMON))
         self.link_port, self.vio_port = link_port, vio_port
@@ -268,6 +292,7 @@ class DaemonProcess:
         self.config_path = self.log_dir / "aerograsp.toml"
         self.base_config = base_config
         self.overrides = overrides
+        self.ptys = ptys  # the simulator's ready-line "ptys": {"servo_bus": path, "gy53": path}
         self.ready_timeout_s = ready_timeout_s
         self.proc: subprocess.Popen | None = None
 
@@ -276,7 +301,7 @@ class DaemonProcess:
             raise HarnessError(f"daemon: binary {self.binary} not found (cargo build --release)")
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.config_path.write_text(daemon_config(self.base_config, self.link_port, self.vio_port,
-                                                  self.socket_path, self.overrides))
+                                                  self.socket_path, self.overrides, self.ptys))
         self._log = open(self.log_dir / "daemon.log", "w")
         env = dict(os.environ)
         env.setdefault("RUST_LOG", "info")

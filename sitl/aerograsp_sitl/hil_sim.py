@@ -5,7 +5,8 @@ on it): two physics steps (500 Hz), then one IMU step — HIL_SENSOR at 250 Hz (
 100 Hz, baro at 50 Hz; ``hil.py``), DISTANCE_SENSOR when the rangefinder has a new reading — and
 PX4's HIL_ACTUATOR_CONTROLS drive the six motors (PX4's hexa-X order, world.py). PX4's clock is the
 simulation's (HIL_SENSOR ``time_usec``), so its ULog timestamps are simulated seconds, the same
-clock as the truth log. The VIO stand-in (its own frame, delay with jitter, noise, drift, outliers,
+clock as the truth log. The arm's servo bus and GY-53 (``arm_devices``) live on ptys, their
+threads answering the daemon, stepped here once per lockstep step. The VIO stand-in (its own frame, delay with jitter, noise, drift, outliers,
 resets) goes to the daemon's VIO port, never to PX4: the daemon's conversions are what real EKF2
 fuses. The camera FrameServer renders on its own thread.
 
@@ -62,6 +63,10 @@ class Px4Sim:
         self.px4 = Px4Process(self.instance, self.work_dir / "px4", scenario.params)
         from .camera import start_frame_server
         self.camera, self.camera_port = start_frame_server(self.world, scenario.camera_rate_hz, camera_port)
+        self.arm = None
+        if scenario.arm.get("enabled", True):
+            from .arm_devices import ArmDevices  # the servo bus and the GY-53 on ptys
+            self.arm = ArmDevices(self.world, scenario.arm, scenario.seed, link_dir=self.work_dir)
         self.truth_log = open(truth_log, "w") if truth_log else None
         self.motor_cmd = np.zeros(6)
         self.armed = False
@@ -91,7 +96,7 @@ class Px4Sim:
             "px4_work_dir": str(self.px4.work_dir),
             "vio_frame": {"origin_ned_m": list(self.scenario.vio["frame_origin_ned_m"]),
                           "yaw_deg": self.scenario.vio["frame_yaw_deg"]},
-            "ptys": {},
+            "ptys": self.arm.ptys() if self.arm is not None else {},
         }
 
     def start_px4(self) -> None:
@@ -122,6 +127,8 @@ class Px4Sim:
         for m in msgs:
             self.hil.send(m)
         self.vio_out.send(self.vio.update(t, truth))
+        if self.arm is not None:
+            self.arm.step(t)
         tilt = math.degrees(float(truth.tilt_rad))
         self.max_tilt_deg = max(self.max_tilt_deg, tilt)
         self.crashed = self.crashed or bool(truth.crashed)
@@ -211,6 +218,8 @@ class Px4Sim:
     def close(self) -> None:
         if self.camera is not None and hasattr(self.camera, "close"):
             self.camera.close()
+        if self.arm is not None:
+            self.arm.close()
         self.px4.stop()
         self.hil.close()
         self.vio_out.close()

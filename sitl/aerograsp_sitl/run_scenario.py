@@ -283,7 +283,9 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
         router = harness.MavproxyProcess(logs, sim_remote_port, link_port) if via_mavproxy and sim_ctx else None
         if router:
             router.__enter__()
-        with harness.DaemonProcess(logs, link_port, vio_port, binary=binary, overrides=overrides) as daemon:
+        ptys = sim_ctx.ptys if sim_ctx else None
+        with harness.DaemonProcess(logs, link_port, vio_port, binary=binary, overrides=overrides,
+                                   ptys=ptys) as daemon:
             kill_after = scenario.faults.get("kill_daemon_after_hover_s")
 
             timers = []

@@ -16,6 +16,9 @@ Layout (every table optional except `mission`; unknown keys are errors):
                frame_origin_ned_m = [x, y, z], frame_yaw_deg (the VIO frame against the world)
     [camera]   rate_hz
     [faults]   vio_dropouts = [[start_s, duration_s], ...], kill_daemon_after_hover_s
+    [arm]      enabled, echo, reply_latency_ms, slider_max_speed_mps, servo_max_speed_dps,
+               gy53_garbage_prob, gy53_mode, silent_servos (the servo bus and GY-53 emulators on
+               ptys, arm_devices.py)
     [daemon.SECTION]  overrides of the daemon's config.toml for this run (the daemon checks them)
     [judge]    max_hover_std_cm, max_tilt_deg, min_realtime_factor, max_alt_err_cm,
                max_pos_err_cm, max_ekf_err_cm
@@ -29,6 +32,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .arm_devices import ARM_SCHEMA, check_config as check_arm_config
 from .px4.params import DEFINITIONS
 
 MISSION_KINDS = ("hover", "grasp")
@@ -48,6 +52,7 @@ _SCHEMA = {
             "frame_yaw_deg": (float, 0.0)},
     "camera": {"rate_hz": (float, 15.0)},
     "faults": {"vio_dropouts": (list, []), "kill_daemon_after_hover_s": (float, None)},
+    "arm": dict(ARM_SCHEMA),
     "judge": {"max_hover_std_cm": (float, 5.0), "max_tilt_deg": (float, 35.0),
               "min_realtime_factor": (float, 1.0), "max_alt_err_cm": (float, 5.0),
               "max_pos_err_cm": (float, 10.0), "max_ekf_err_cm": (float, 5.0)},
@@ -83,6 +88,7 @@ class Scenario:
     camera: dict = field(default_factory=dict)
     faults: dict = field(default_factory=dict)
     judge: dict = field(default_factory=dict)
+    arm: dict = field(default_factory=lambda: check_arm_config({}))
     daemon: dict = field(default_factory=dict)
 
     @property
@@ -173,6 +179,10 @@ def parse_scenario(data: dict, path: str = "<scenario>") -> Scenario:
             raise ScenarioError(f"{path}: key 'faults.vio_dropouts[{i}]' must be [start_s, duration_s >= 0], got {d!r}")
         drops.append((float(d[0]), float(d[1])))
     tables["faults"]["vio_dropouts"] = drops
+    try:
+        tables["arm"] = check_arm_config(tables["arm"])
+    except ValueError as e:
+        raise ScenarioError(f"{path}: {e}") from None
     free = {}
     for table in _FREE_TABLES:
         raw = data.get(table, {})
@@ -200,7 +210,7 @@ def parse_scenario(data: dict, path: str = "<scenario>") -> Scenario:
                     description=top.get("description", ""), mission=m, autopilot=autopilot, vehicle=free["vehicle"],
                     controller=free["controller"], params=params, target=tables["target"], vio=v,
                     camera=tables["camera"], faults=tables["faults"], judge=tables["judge"],
-                    daemon=free["daemon"])
+                    arm=tables["arm"], daemon=free["daemon"])
 
 
 def load_scenario(path) -> Scenario:

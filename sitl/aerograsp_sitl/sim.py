@@ -3,7 +3,8 @@
 One loop, one thread: physics at 500 Hz (World.dt_s), the controller, IMU → EKF prediction and
 commander at 250 Hz, the range finder and a baro into the EKF, the VIO stand-in sent as MAVLink
 ODOMETRY (ENU/FLU) to the daemon's VIO port, the PX4 stand-in's MAVLink on its UDP port, and the
-camera FrameServer (its own thread, rendering only while a client is connected). Physics is stepped
+camera FrameServer (its own thread, rendering only while a client is connected), and the arm's
+servo bus and GY-53 on ptys (``arm_devices``; their threads answer, the loop steps them). Physics is stepped
 to catch up with the wall clock; the real-time factor (simulated over wall time) is measured and,
 when the loop falls behind for good, it says so instead of pretending.
 
@@ -67,6 +68,10 @@ class Sim:
         self.vio_out = VioOut(vio_remote, v["noise_m"], scenario.vio_blocked)
         from .camera import start_frame_server
         self.camera, self.camera_port = start_frame_server(self.world, scenario.camera_rate_hz, camera_port)
+        self.arm = None
+        if scenario.arm.get("enabled", True):
+            from .arm_devices import ArmDevices  # the servo bus and the GY-53 on ptys
+            self.arm = ArmDevices(self.world, scenario.arm, scenario.seed)
         self.truth_log = open(truth_log, "w") if truth_log else None
         self.rng = np.random.default_rng(scenario.seed + 2)
         self.baro_drift_m = 0.0
@@ -90,7 +95,7 @@ class Sim:
             "mavlink": {"listen": f"{host}:{port}", "remote": f"{self.link.remote[0]}:{self.link.remote[1]}"},
             "vio": f"{self.vio_remote[0]}:{self.vio_remote[1]}",
             "camera": f"127.0.0.1:{self.camera_port}" if self.camera_port is not None else None,
-            "ptys": {},
+            "ptys": self.arm.ptys() if self.arm is not None else {},
         }
 
     # ---- one physics step -----------------------------------------------------------------------
@@ -125,6 +130,8 @@ class Sim:
             self.motor_cmd = np.asarray(self.controller.update(w.dt_s * CONTROL_DECIMATION, est, tsp, armed, landed),
                                         float)
             self._vio(t, truth)
+            if self.arm is not None:
+                self.arm.step(t)
             self._judge(truth)
             if self.truth_log and t >= self.next_log_s:
                 self.next_log_s = t + TRUTH_LOG_PERIOD_S
@@ -222,6 +229,8 @@ class Sim:
     def close(self) -> None:
         if self.camera is not None and hasattr(self.camera, "close"):
             self.camera.close()
+        if self.arm is not None:
+            self.arm.close()
         self.link.close()
         self.vio_out.close()
         if self.truth_log:
