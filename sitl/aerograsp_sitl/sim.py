@@ -311,6 +311,7 @@ def main(argv=None) -> int:
               f"  VIO ODOMETRY (ENU/FLU) to:   udp {ep['vio']}\n"
               f"  camera frames (AGF1):        tcp {ep['camera'] or 'off'}\n"
               f"  PX4 log, ULog:               {ep['px4_log']}, {ep['px4_work_dir']}/log/\n"
+              f"  ptys:                        {ep['ptys'] or 'none'}\n"
               f"  Ctrl-C stops.", file=sys.stderr, flush=True)
     else:
         print(f"run-sim: scenario {scenario.name} (seed {scenario.seed}), PX4 stand-in\n"
