@@ -526,12 +526,12 @@ def test_a_third_party_client_drives_the_emulator():
             assert shoulder.get_position() == round(JointMap().shoulder.units(0.5))
             assert ctl.get_voltage(2) == 7400
             assert ctl.get_temperature(3) == 35
-            shoulder.move(640, 0)
-            time.sleep(0.05)  # 224 units at 1562 units/s: still on the way
-            assert 420 < shoulder.get_position() < 600
-            time.sleep(0.2)
+            shoulder.move(640, 500)
+            time.sleep(0.05)  # 224 units in 0.5 s: on the way
+            assert 420 < shoulder.get_position() < 640
+            time.sleep(0.5)
             assert shoulder.get_position() == 640
-            assert shoulder.get_prepared_move() == (640, 0)
+            assert shoulder.get_prepared_move() == (640, 500)
             ctl.set_motor_mode(4, -250)
             assert ctl.get_motor_speed(4) == -250
             assert ctl.is_motor_on(4)
