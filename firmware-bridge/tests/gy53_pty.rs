@@ -58,6 +58,39 @@ async fn corrupted_stream_yields_every_good_frame_in_order() {
 }
 
 #[tokio::test]
+async fn garbage_between_frames_is_resynced_and_every_byte_counted() {
+    // Line noise with no header byte, a false header with a bad type, more noise: the reader
+    // must give the three good frames and account for exactly the 14 bytes it threw away.
+    let mut script = vec![0x00, 0x13, 0xFF, 0x42];
+    script.extend_from_slice(&gy53_frame(100, 1));
+    script.extend_from_slice(&[0x5A, 0x5A, 0x16]);
+    script.extend_from_slice(&gy53_frame(200, 1));
+    script.extend_from_slice(&[0x01, 0x02, 0x03, 0xA5, 0x5B, 0x00, 0x99]);
+    script.extend_from_slice(&gy53_frame(300, 1));
+    let emu = Gy53Emu::start(Gy53State {
+        script: script.into(),
+        chunk: 3,
+        period_ms: 1,
+        ..Gy53State::default()
+    });
+    let mut r = reader(&emu, 2000);
+    for want in [100, 200, 300] {
+        assert_eq!(r.next().await.unwrap().distance_mm, want);
+    }
+    let s = r.stats();
+    assert_eq!(
+        (s.measurements, s.decoder.errors, s.decoder.skipped_bytes),
+        (3, 1, 14),
+        "{s:?}"
+    );
+    assert!(r
+        .last_decode_error()
+        .unwrap()
+        .to_string()
+        .contains("data type 0x16"));
+}
+
+#[tokio::test]
 async fn mode_command_changes_the_mode_byte_and_query_mode_answers_queries() {
     let emu = Gy53Emu::start(Gy53State {
         mode: 2,

@@ -1,6 +1,7 @@
 //! `Gy53Reader`: the async reader of a GY-53 in continuous-output mode. It streams distances,
-//! drops (and counts) corrupt frames, and calls the sensor stale when no good frame arrives
-//! within the configured time, so a dead cable is an error rather than a hang.
+//! drops (and counts, in [`Gy53Stats::decoder`]) corrupt frames and noise, resyncing on the next
+//! header, and calls the sensor stale when no good frame arrives within the configured time, so
+//! a dead cable is an error rather than a hang.
 
 use std::time::Duration;
 
@@ -78,9 +79,13 @@ impl<P: AsyncRead + AsyncWrite + Unpin> Gy53Reader<P> {
     }
 
     /// Sends a command (mode, output mode, baud, save).
+    ///
+    /// Not flushed: on tokio-serial `flush` is `tcdrain`, which blocks a reactor thread for the
+    /// wire time (3 bytes at 9600 baud is 3 ms) or, on a pty, until the peer reads. `write_all`
+    /// has already handed the bytes to the kernel, which sends them in order; the module's
+    /// answer is awaited through [`Gy53Reader::next`]'s own deadline anyway.
     pub async fn send(&mut self, cmd: Command) -> Result<(), Gy53Error> {
         self.port.write_all(&cmd.encode()).await?;
-        self.port.flush().await?;
         Ok(())
     }
 
@@ -106,6 +111,7 @@ impl<P: AsyncRead + AsyncWrite + Unpin> Gy53Reader<P> {
                 }
                 Ok(Ok(0)) => return Err(Gy53Error::Closed),
                 Ok(Ok(n)) => self.decoder.push(&self.buf[..n]),
+                Ok(Err(e)) if e.kind() == std::io::ErrorKind::Interrupted => {}
                 Ok(Err(e)) => return Err(Gy53Error::Io(e)),
             }
         }

@@ -4,9 +4,13 @@
 
 mod gy53_reader;
 mod lx_bus;
+mod lx_commands;
+mod lx_stats;
+mod read_now;
 mod serial;
 
 pub use crate::lx::TimeoutError;
 pub use gy53_reader::{Gy53Config, Gy53Error, Gy53Reader, Gy53Stats};
-pub use lx_bus::{BusConfig, BusError, BusStats, Echo, LxBus};
+pub use lx_bus::{BusConfig, BusError, BusStats, Echo, LxBus, ServoStats};
+pub use lx_commands::{AngleLimits, ModeReading};
 pub use serial::{open_gy53_port, open_lx_port, OpenError, GY53_BAUD, LX_BAUD};

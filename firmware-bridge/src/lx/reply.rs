@@ -74,6 +74,9 @@ pub enum Reply {
     MotorMode {
         motor: bool,
         speed: i16,
+        /// The byte between mode and speed, which the doc says is 0. Servos are not strict about
+        /// it, so any value is accepted; it is kept so the frame re-encodes byte for byte.
+        unused: u8,
     },
     LoadOrUnload {
         loaded: bool,
@@ -168,21 +171,11 @@ impl Reply {
             Cmd::PosRead => Reply::Pos {
                 pos_units: i16::from_le_bytes([p[0], p[1]]),
             },
-            Cmd::MotorModeRead => {
-                if p[1] != 0 {
-                    return Err(ReplyError::BadValue {
-                        id,
-                        cmd,
-                        field: "reserved byte",
-                        value: p[1],
-                        expected: "0",
-                    });
-                }
-                Reply::MotorMode {
-                    motor: flag("mode", p[0])?,
-                    speed: i16::from_le_bytes([p[2], p[3]]),
-                }
-            }
+            Cmd::MotorModeRead => Reply::MotorMode {
+                motor: flag("mode", p[0])?,
+                speed: i16::from_le_bytes([p[2], p[3]]),
+                unused: p[1],
+            },
             Cmd::LoadOrUnloadRead => Reply::LoadOrUnload {
                 loaded: flag("load flag", p[0])?,
             },
@@ -228,8 +221,13 @@ impl Reply {
                 p[2..].copy_from_slice(&b.to_le_bytes());
                 4
             }
-            Reply::MotorMode { motor, speed } => {
+            Reply::MotorMode {
+                motor,
+                speed,
+                unused,
+            } => {
                 p[0] = u8::from(motor);
+                p[1] = unused;
                 p[2..].copy_from_slice(&speed.to_le_bytes());
                 4
             }
@@ -332,6 +330,29 @@ mod tests {
     }
 
     #[test]
+    fn motor_mode_reply_with_a_non_zero_unused_byte_is_accepted() {
+        // Mode 1 (motor), unused byte 0x7F, speed -500: the doc says the second byte is 0, but
+        // servos are not strict there, and rejecting the reply would make the mode unreadable.
+        let f = Frame::new(4, 30, &[0x01, 0x7F, 0x0C, 0xFE]).unwrap();
+        let r = Reply::parse(&f).unwrap();
+        assert_eq!(
+            r,
+            Reply::MotorMode {
+                motor: true,
+                speed: -500,
+                unused: 0x7F
+            }
+        );
+        assert_eq!(r.encode(4), Some(f));
+        // The mode byte is still judged: it selects what the speed means.
+        let bad_mode = Frame::new(4, 30, &[0x02, 0x00, 0x00, 0x00]).unwrap();
+        assert_eq!(
+            Reply::parse(&bad_mode).unwrap_err().to_string(),
+            "servo 4: OR_MOTOR_MODE_READ reply mode is 2, expected 0 or 1"
+        );
+    }
+
+    #[test]
     fn every_reply_round_trips() {
         let all = [
             Reply::MoveTime {
@@ -359,6 +380,7 @@ mod tests {
             Reply::MotorMode {
                 motor: false,
                 speed: -12,
+                unused: 0,
             },
             Reply::LoadOrUnload { loaded: true },
             Reply::LedCtrl { on: true },

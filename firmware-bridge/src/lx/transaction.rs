@@ -67,6 +67,22 @@ pub enum TimeoutError {
     },
 }
 
+impl TimeoutError {
+    /// The servo that did not answer.
+    pub fn id(&self) -> u8 {
+        match *self {
+            TimeoutError::NoReply { id, .. } | TimeoutError::NoEcho { id, .. } => id,
+        }
+    }
+
+    /// How many times the request went on the wire.
+    pub fn tries(&self) -> u32 {
+        match *self {
+            TimeoutError::NoReply { tries, .. } | TimeoutError::NoEcho { tries, .. } => tries,
+        }
+    }
+}
+
 /// What a frame did to the exchange.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Step {
@@ -82,6 +98,10 @@ pub struct TransactionStats {
     pub tries: u32,
     pub echoes: u32,
     pub stale_frames: u32,
+    /// With [`Echo::Expect`]: tries whose echo did not come back intact, because a corrupt
+    /// frame or someone else's frame came where it should have been (a bus collision, a
+    /// garbled line). At most one per try.
+    pub echo_mismatches: u32,
 }
 
 #[derive(Debug, Clone)]
@@ -92,6 +112,7 @@ pub struct Transaction {
     wants_reply: bool,
     wants_echo: bool,
     echo_seen: bool,
+    mismatch_this_try: bool,
     cfg: BusConfig,
     stats: TransactionStats,
 }
@@ -110,6 +131,7 @@ impl Transaction {
             wants_reply,
             wants_echo,
             echo_seen: !wants_echo,
+            mismatch_this_try: false,
             cfg: BusConfig {
                 tries: cfg.tries.max(1),
                 ..cfg
@@ -128,6 +150,35 @@ impl Transaction {
 
     pub fn cmd(&self) -> Cmd {
         self.cmd
+    }
+
+    /// The servo the request is addressed to ([`BROADCAST_ID`] for broadcast).
+    pub fn id(&self) -> u8 {
+        self.id
+    }
+
+    /// With [`Echo::Expect`], whether this try's echo is still to come: anything that arrives
+    /// now is where our own bytes should be.
+    pub fn awaiting_echo(&self) -> bool {
+        !self.echo_seen
+    }
+
+    /// The decoder dropped a corrupt frame. Returns `true` when it came where our echo should
+    /// have been, so it is our own garbled bytes (counted as an echo mismatch) rather than a
+    /// servo's bad reply.
+    pub fn on_corrupt_frame(&mut self) -> bool {
+        if self.echo_seen {
+            return false;
+        }
+        self.note_echo_mismatch();
+        true
+    }
+
+    fn note_echo_mismatch(&mut self) {
+        if !self.mismatch_this_try {
+            self.mismatch_this_try = true;
+            self.stats.echo_mismatches += 1;
+        }
     }
 
     /// A write on a bus whose echo is ignored: nothing will come back to wait for.
@@ -149,11 +200,16 @@ impl Transaction {
             }
             return Ok(Step::Pending);
         }
+        // Both id and command must match: a late reply to an earlier request for another servo,
+        // or for another read of this one, must not answer this one.
         let ours =
             got.cmd_byte() == self.cmd as u8 && (got.id() == self.id || self.id == BROADCAST_ID);
         // A reply cannot precede the echo of its request, so before the echo it is stale.
         if self.wants_reply && self.echo_seen && ours {
             return Ok(Step::Done(Some(Reply::parse(got)?)));
+        }
+        if !self.echo_seen {
+            self.note_echo_mismatch();
         }
         self.stats.stale_frames += 1;
         Ok(Step::Pending)
@@ -164,6 +220,7 @@ impl Transaction {
         if self.stats.tries < self.cfg.tries {
             self.stats.tries += 1;
             self.echo_seen = !self.wants_echo;
+            self.mismatch_this_try = false;
             return Ok(());
         }
         let (id, cmd, tries) = (self.id, self.cmd, self.cfg.tries);
@@ -209,6 +266,58 @@ mod tests {
         );
         let s = t.stats();
         assert_eq!((s.tries, s.echoes, s.stale_frames), (1, 1, 2));
+        // Only the frame before our echo was where the echo should have been.
+        assert_eq!(s.echo_mismatches, 1);
+    }
+
+    #[test]
+    fn a_garbled_echo_is_one_echo_mismatch_per_try() {
+        let mut t = Transaction::new(1, Request::PosRead, BusConfig::default()).unwrap();
+        // The echo fails its checksum, then the servo's reply comes while the echo is still
+        // missing: one collision, counted once, and the reply is not trusted.
+        assert!(t.on_corrupt_frame());
+        assert_eq!(t.on_frame(&pos_reply(1, 500)), Ok(Step::Pending));
+        t.on_timeout().unwrap();
+        let echo = *t.frame();
+        t.on_frame(&echo).unwrap();
+        // After the echo, a corrupt frame is the servo's, not ours.
+        assert!(!t.on_corrupt_frame());
+        assert_eq!(t.stats().echo_mismatches, 1);
+        let ignore = BusConfig {
+            echo: Echo::Ignore,
+            ..BusConfig::default()
+        };
+        let mut t = Transaction::new(1, Request::PosRead, ignore).unwrap();
+        assert!(!t.on_corrupt_frame());
+    }
+
+    #[test]
+    fn a_late_reply_is_taken_only_when_id_and_command_both_match() {
+        for echo in [Echo::Expect, Echo::Ignore] {
+            let cfg = BusConfig {
+                echo,
+                ..BusConfig::default()
+            };
+            let mut t = Transaction::new(2, Request::PosRead, cfg).unwrap();
+            let own = *t.frame();
+            t.on_frame(&own).unwrap();
+            // Late replies to earlier requests: the same command from another servo, another
+            // command from the same servo, and both different.
+            let late = [
+                pos_reply(5, 111),
+                Reply::Vin { vin_mv: 7400 }.encode(2).unwrap(),
+                Reply::Temp { temp_c: 40 }.encode(7).unwrap(),
+            ];
+            for f in &late {
+                assert_eq!(t.on_frame(f), Ok(Step::Pending), "{echo:?} {f:?}");
+            }
+            assert_eq!(
+                t.on_frame(&pos_reply(2, 250)),
+                Ok(Step::Done(Some(Reply::Pos { pos_units: 250 })))
+            );
+            let s = t.stats();
+            assert_eq!((s.stale_frames, s.echo_mismatches), (3, 0), "{echo:?}");
+        }
     }
 
     #[test]
@@ -258,14 +367,16 @@ mod tests {
         let mut silent = Transaction::new(4, Request::MoveStop, BusConfig::default()).unwrap();
         silent.on_timeout().unwrap();
         silent.on_timeout().unwrap();
+        let e = silent.on_timeout().unwrap_err();
         assert!(matches!(
-            silent.on_timeout(),
-            Err(TimeoutError::NoEcho {
+            e,
+            TimeoutError::NoEcho {
                 id: 4,
                 tries: 3,
                 ..
-            })
+            }
         ));
+        assert_eq!((e.id(), e.tries()), (4, 3));
     }
 
     #[test]

@@ -12,7 +12,7 @@ use std::os::fd::{AsRawFd, FromRawFd, OwnedFd, RawFd};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// One pty pair: the master fd (the "device" side) and the slave path the driver opens.
 pub struct Pty {
@@ -20,7 +20,7 @@ pub struct Pty {
     pub slave_path: String,
     /// Held open so the master never reads EIO between driver opens, and so the slave is raw
     /// before any device byte arrives (a cooked slave would echo them back to the device).
-    _slave: OwnedFd,
+    pub slave: OwnedFd,
 }
 
 fn check(rc: libc::c_int, what: &str) -> std::io::Result<libc::c_int> {
@@ -59,7 +59,7 @@ impl Pty {
             Ok(Pty {
                 master,
                 slave_path,
-                _slave: slave,
+                slave,
             })
         }
     }
@@ -124,6 +124,12 @@ pub enum Fault {
     /// Flip a bit in the echo of the next bytes received (a bus collision), while the servo
     /// still hears the request right and answers it.
     CorruptEcho,
+    /// Send the next reply this long after the request (later than the driver waits), while
+    /// the emulator keeps serving other requests.
+    Late(Duration),
+    /// On the next frame received, close the master: the port vanishes mid-request, as when a
+    /// USB adapter is pulled.
+    Unplug,
 }
 
 #[derive(Debug, Clone)]
@@ -133,6 +139,15 @@ pub struct Servo {
     pub vin_mv: u16,
     pub temp_c: u8,
     pub loaded: bool,
+    pub offset_units: i8,
+    /// What ANGLE_OFFSET_WRITE stored.
+    pub saved_offset_units: Option<i8>,
+    pub limit_min_units: u16,
+    pub limit_max_units: u16,
+    pub motor: bool,
+    pub speed: i16,
+    /// The byte OR_MOTOR_MODE_READ sends between mode and speed (the doc says 0).
+    pub mode_unused_byte: u8,
 }
 
 impl Servo {
@@ -143,6 +158,13 @@ impl Servo {
             vin_mv: 7400,
             temp_c: 31,
             loaded: false,
+            offset_units: 0,
+            saved_offset_units: None,
+            limit_min_units: 0,
+            limit_max_units: 1000,
+            motor: false,
+            speed: 0,
+            mode_unused_byte: 0,
         }
     }
 }
@@ -154,13 +176,16 @@ pub struct BusState {
     /// Every well-formed frame the emulator received, as raw bytes.
     pub received: Vec<Vec<u8>>,
     pub bad_frames: usize,
+    /// Replies held back by [`Fault::Late`], with when to send them.
+    late: Vec<(Instant, Vec<u8>)>,
+    pub unplugged: bool,
 }
 
 pub struct ServoBusEmu {
     pub state: Arc<Mutex<BusState>>,
     _stopper: Stopper,
     pub slave_path: String,
-    _pty: Arc<Pty>,
+    _slave: OwnedFd,
 }
 
 fn lx_sum(bytes: &[u8]) -> u8 {
@@ -176,26 +201,30 @@ pub fn lx_frame(id: u8, cmd: u8, params: &[u8]) -> Vec<u8> {
 
 impl ServoBusEmu {
     /// Starts a bus with these servos; `echo` repeats every received byte, as a single-wire
-    /// half-duplex bus does.
+    /// half-duplex bus does (without it, the bus is an adapter with a tri-state buffer).
     pub fn start(servos: Vec<Servo>, echo: bool) -> ServoBusEmu {
-        let pty = Arc::new(Pty::open().expect("open pty"));
+        let Pty {
+            master,
+            slave_path,
+            slave,
+        } = Pty::open().expect("open pty");
         let state = Arc::new(Mutex::new(BusState {
             servos,
             ..BusState::default()
         }));
         let stop = Arc::new(AtomicBool::new(false));
         let thread = {
-            let (pty, state, stop) = (pty.clone(), state.clone(), stop.clone());
-            std::thread::spawn(move || lx_loop(&pty, &state, &stop, echo))
+            let (state, stop) = (state.clone(), stop.clone());
+            std::thread::spawn(move || lx_loop(master, &state, &stop, echo))
         };
         ServoBusEmu {
-            slave_path: pty.slave_path.clone(),
+            slave_path,
             state,
             _stopper: Stopper {
                 stop,
                 thread: Some(thread),
             },
-            _pty: pty,
+            _slave: slave,
         }
     }
 
@@ -206,14 +235,43 @@ impl ServoBusEmu {
     pub fn received(&self) -> Vec<Vec<u8>> {
         self.state.lock().unwrap().received.clone()
     }
+
+    pub fn servo(&self, id: u8) -> Option<Servo> {
+        let st = self.state.lock().unwrap();
+        st.servos.iter().find(|s| s.id == id).cloned()
+    }
+
+    pub fn with_servo(&self, id: u8, f: impl FnOnce(&mut Servo)) {
+        let mut st = self.state.lock().unwrap();
+        if let Some(s) = st.servos.iter_mut().find(|s| s.id == id) {
+            f(s);
+        }
+    }
 }
 
-fn lx_loop(pty: &Pty, state: &Mutex<BusState>, stop: &AtomicBool, echo: bool) {
-    let fd = pty.master.as_raw_fd();
+fn lx_loop(master: OwnedFd, state: &Mutex<BusState>, stop: &AtomicBool, echo: bool) {
+    let fd = master.as_raw_fd();
     let mut rx: Vec<u8> = Vec::new();
     let mut buf = [0u8; 256];
     while !stop.load(Ordering::SeqCst) {
-        if !readable(fd, Duration::from_millis(20)) {
+        let wait = {
+            let mut st = state.lock().unwrap();
+            let now = Instant::now();
+            let (due, later): (Vec<_>, Vec<_>) = st.late.drain(..).partition(|(t, _)| *t <= now);
+            st.late = later;
+            drop(st);
+            for (_, reply) in due {
+                write_fd(fd, &reply);
+            }
+            let st = state.lock().unwrap();
+            st.late
+                .iter()
+                .map(|(t, _)| t.saturating_duration_since(now))
+                .min()
+                .unwrap_or(Duration::from_millis(20))
+                .min(Duration::from_millis(20))
+        };
+        if !readable(fd, wait) {
             continue;
         }
         let n = read_fd(fd, &mut buf);
@@ -256,6 +314,18 @@ fn lx_loop(pty: &Pty, state: &Mutex<BusState>, stop: &AtomicBool, echo: bool) {
                 state.lock().unwrap().bad_frames += 1;
                 continue;
             }
+            {
+                let mut st = state.lock().unwrap();
+                if matches!(st.faults.front(), Some(Fault::Unplug)) {
+                    st.faults.pop_front();
+                    st.received.push(frame);
+                    st.unplugged = true;
+                    drop(st);
+                    // Closing the only master fd hangs up every open slave.
+                    drop(master);
+                    return;
+                }
+            }
             if let Some(reply) = lx_handle(state, &frame) {
                 // A little turnaround, as a servo's MCU needs.
                 std::thread::sleep(Duration::from_micros(300));
@@ -270,6 +340,7 @@ fn lx_handle(state: &Mutex<BusState>, frame: &[u8]) -> Option<Vec<u8>> {
     st.received.push(frame.to_vec());
     let (id, cmd) = (frame[2], frame[4]);
     let p = &frame[5..frame.len() - 1];
+    let u16_at = |i: usize| u16::from_le_bytes([p[i], p[i + 1]]);
     let mut reply = None;
     for s in st.servos.iter_mut() {
         if s.id != id && id != 0xFE {
@@ -277,11 +348,29 @@ fn lx_handle(state: &Mutex<BusState>, frame: &[u8]) -> Option<Vec<u8>> {
         }
         let r = match (cmd, p.len()) {
             (1, 4) => {
-                s.pos_units = i16::from_le_bytes([p[0], p[1]]);
+                s.pos_units = u16_at(0) as i16;
                 None
             }
+            (12, 0) => None,
             (13, 1) => {
                 s.id = p[0];
+                None
+            }
+            (17, 1) => {
+                s.offset_units = p[0] as i8;
+                None
+            }
+            (18, 0) => {
+                s.saved_offset_units = Some(s.offset_units);
+                None
+            }
+            (20, 4) => {
+                (s.limit_min_units, s.limit_max_units) = (u16_at(0), u16_at(2));
+                None
+            }
+            (29, 4) => {
+                s.motor = p[0] == 1;
+                s.speed = u16_at(2) as i16;
                 None
             }
             (31, 1) => {
@@ -289,9 +378,21 @@ fn lx_handle(state: &Mutex<BusState>, frame: &[u8]) -> Option<Vec<u8>> {
                 None
             }
             (14, 0) => Some(lx_frame(s.id, 14, &[s.id])),
+            (19, 0) => Some(lx_frame(s.id, 19, &[s.offset_units as u8])),
+            (21, 0) => {
+                let mut q = s.limit_min_units.to_le_bytes().to_vec();
+                q.extend_from_slice(&s.limit_max_units.to_le_bytes());
+                Some(lx_frame(s.id, 21, &q))
+            }
             (26, 0) => Some(lx_frame(s.id, 26, &[s.temp_c])),
             (27, 0) => Some(lx_frame(s.id, 27, &s.vin_mv.to_le_bytes())),
             (28, 0) => Some(lx_frame(s.id, 28, &s.pos_units.to_le_bytes())),
+            (30, 0) => {
+                let [lo, hi] = s.speed.to_le_bytes();
+                let q = [u8::from(s.motor), s.mode_unused_byte, lo, hi];
+                Some(lx_frame(s.id, 30, &q))
+            }
+            (32, 0) => Some(lx_frame(s.id, 32, &[u8::from(s.loaded)])),
             _ => None,
         };
         // No servo answers a broadcast except ID_READ.
@@ -310,7 +411,11 @@ fn lx_handle(state: &Mutex<BusState>, frame: &[u8]) -> Option<Vec<u8>> {
             reply = g;
         }
         Some(Fault::Silence) => return None,
-        Some(f @ Fault::CorruptEcho) => st.faults.push_front(f),
+        Some(Fault::Late(after)) => {
+            st.late.push((Instant::now() + after, reply));
+            return None;
+        }
+        Some(f @ (Fault::CorruptEcho | Fault::Unplug)) => st.faults.push_front(f),
         None => {}
     }
     Some(reply)
