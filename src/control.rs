@@ -48,10 +48,27 @@ pub struct Request {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "event", rename_all = "snake_case")]
 pub enum Event {
-    Phase { phase: Phase, t_s: f64 },
-    MissionEnd { outcome: Outcome, reason: String },
-    Link { state: String },
-    Statustext { severity: u8, text: String },
+    Phase {
+        phase: Phase,
+        t_s: f64,
+    },
+    MissionEnd {
+        outcome: Outcome,
+        reason: String,
+    },
+    Link {
+        state: String,
+    },
+    Statustext {
+        severity: u8,
+        text: String,
+    },
+    /// An arm event of a mission: `sweep_start`, `sweep_end`, `sweep_failed`.
+    Arm {
+        what: String,
+        t_s: f64,
+        detail: Option<String>,
+    },
 }
 
 #[derive(Debug, thiserror::Error)]

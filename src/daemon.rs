@@ -18,12 +18,13 @@ use std::time::{Duration, Instant};
 use serde_json::{json, Map, Value};
 use tokio::sync::{broadcast, mpsc, watch};
 
+use crate::arm::ArmHandle;
 use crate::config::{self, Config, LogConfig};
 use crate::control::{wait_true, Command, ControlError, ControlSocket, Event, Reply, Request};
 use crate::link::vision::VioStatus;
 use crate::link::{Link, LinkError, LinkEvent, ParamValue, Telemetry};
-use crate::mission::runner::{spawn_hover, MissionHandle, MissionState};
-use crate::mission::KINDS;
+use crate::mission::runner::{MissionHandle, MissionState};
+use crate::mission::{MissionKind, KINDS};
 use crate::vision::pipeline::{FrameSourceConfig, Pipeline, VisionOutput};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -265,6 +266,22 @@ pub async fn serve(cfg: Config, mut shutdown: watch::Receiver<bool>) -> Result<(
     let vision = vision.map(|(pipeline, source)| {
         spawn_vision(pipeline, source, &cfg, tracker.token(), shutdown.clone())
     });
+    // The config was checked at load, the named points included; the ports open in the task,
+    // which keeps trying (a USB adapter plugged in late, or unplugged in flight).
+    let arm = if cfg.arm.enabled {
+        match crate::arm::settings::model(&cfg.arm) {
+            Ok(model) => {
+                tracing::info!(bus = %cfg.arm.bus_port, gy53 = %cfg.arm.gy53_port, dcs = cfg.arm.dcs, "daemon: arm enabled");
+                Some(crate::arm::spawn(model, shutdown.clone(), tracker.token()))
+            }
+            Err(problems) => {
+                tracing::error!("daemon: [arm] is invalid, arm not started: {problems:?}");
+                None
+            }
+        }
+    } else {
+        None
+    };
 
     let watchdog_period = watchdog_period();
     let mut watchdog = tokio::time::interval(watchdog_period.unwrap_or(Duration::from_secs(3600)));
@@ -274,6 +291,7 @@ pub async fn serve(cfg: Config, mut shutdown: watch::Receiver<bool>) -> Result<(
         vio,
         vio_local_addr,
         vision,
+        arm,
         events: events_tx.clone(),
         shutdown: shutdown.clone(),
         mission: None,
@@ -403,6 +421,7 @@ struct Core {
     /// Where the VIO forwarder listens (for `udpin:...:0`).
     vio_local_addr: Option<std::net::SocketAddr>,
     vision: Option<VisionTask>,
+    arm: Option<ArmHandle>,
     events: broadcast::Sender<Event>,
     shutdown: watch::Receiver<bool>,
     mission: Option<MissionHandle>,
@@ -436,10 +455,15 @@ impl Core {
     }
 
     fn start_mission(&mut self, kind: &str) -> Reply {
-        if !KINDS.contains(&kind) {
+        let Some(mission_kind) = MissionKind::parse(kind) else {
             return Err(format!(
                 "mission: unknown kind '{kind}' (known: {})",
                 KINDS.join(", ")
+            ));
+        };
+        if mission_kind.needs_arm() && self.arm.is_none() {
+            return Err(format!(
+                "mission: {kind} needs the arm: set [arm] enabled = true with bus_port and gy53_port"
             ));
         }
         if let Some(m) = &self.mission {
@@ -457,9 +481,11 @@ impl Core {
                 self.cfg.link.address
             ));
         }
-        let handle = spawn_hover(
+        let handle = crate::mission::runner::spawn(
+            mission_kind,
             self.link.clone(),
             self.cfg.clone(),
+            self.arm.clone(),
             self.events.clone(),
             self.shutdown.clone(),
         );
@@ -494,6 +520,7 @@ impl Core {
             "vio": vio,
             "vio_local_addr": self.vio_local_addr.map(|a| a.to_string()),
             "vision": self.vision.as_ref().map(VisionTask::status),
+            "arm": self.arm.as_ref().map(ArmHandle::report),
             "mission": mission,
         }))
     }

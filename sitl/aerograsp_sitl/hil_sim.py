@@ -162,6 +162,13 @@ class Px4Sim:
             "crashed": bool(truth.crashed), "armed": self.armed,
             "motors": [round(float(u), 3) for u in self.motor_cmd],
         }
+        if self.arm is not None:
+            # the arm as MuJoCo has it (rad, m) and the whole vehicle's CoG offset along body x:
+            # what the DCS is judged by
+            j = self.world.arm_joint_positions()
+            rec["arm"] = [round(j["shoulder"], 4), round(j["elbow"], 4), round(j["wrist"], 4)]
+            rec["slider_m"] = round(j["slider"], 4)
+            rec["cog_x_cm"] = round(float(self.world.cog_frd_m()[0]) * 100, 3)
         self.truth_log.write(json.dumps(rec) + "\n")
 
     # ---- the loop ------------------------------------------------------------------------------

@@ -78,15 +78,39 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
     out["crashed"] = any(r["crashed"] for r in truth)
     out["max_tilt_deg"] = round(max(r["tilt_deg"] for r in truth), 2)
     ph = out["phases"]
+    sweep = scenario.mission["kind"] == "arm-sweep"
+    if sweep:
+        arm_events = {e.get("what"): wall_to_sim(truth, e["_wall"]) for e in events if e.get("event") == "arm"}
+        out["sweep"] = {"start_s": arm_events.get("sweep_start"), "end_s": arm_events.get("sweep_end"),
+                        "failed": next((e.get("detail") for e in events
+                                        if e.get("event") == "arm" and e.get("what") == "sweep_failed"), None)}
     if "hover" in ph and ph["hover"] is not None:
         t0 = ph["hover"] + HOVER_SETTLE_S
         ends = [t for name, t in ph.items() if name in ("land", "landed") and t is not None and t > t0]
         t1 = min(ends) if ends else None
+        if sweep and out["sweep"]["start_s"] is not None:
+            # the arm test is judged over the sweep itself: from its first move to its end
+            t0 = out["sweep"]["start_s"]
+            t1 = out["sweep"]["end_s"] or t1
         if killed_at_wall is not None:
             t1 = min(t1 or math.inf, wall_to_sim(truth, killed_at_wall))
         if t1 is None:
             t1 = truth[-1]["t"]
         win = np.array([r["p"] for r in truth if t0 <= r["t"] <= t1])
+        if sweep:
+            arm_rows = [r for r in truth if t0 <= r["t"] <= t1 and "slider_m" in r]
+            if arm_rows:
+                sl = [r["slider_m"] for r in arm_rows]
+                cog = np.array([r["cog_x_cm"] for r in arm_rows])
+                out["sweep"].update({
+                    "s": round(t1 - t0, 2),
+                    "slider_range_m": [round(min(sl), 4), round(max(sl), 4)],
+                    "cog_x_cm": {"max_abs": round(float(np.abs(cog).max()), 2),
+                                 "rms": round(float(np.sqrt((cog ** 2).mean())), 2)},
+                    "shoulder_range_deg": [round(math.degrees(min(r["arm"][0] for r in arm_rows)), 1),
+                                           round(math.degrees(max(r["arm"][0] for r in arm_rows)), 1)],
+                    "wrist_max_deg": round(math.degrees(max(abs(r["arm"][2]) for r in arm_rows)), 1),
+                })
         if len(win) > 10:
             sd = win.std(axis=0) * 100
             out["hover_std_cm"] = {"x": round(float(sd[0]), 2), "y": round(float(sd[1]), 2),
@@ -140,7 +164,13 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
             problems.append("no mission_end event")
         elif end[-1].get("outcome") != "success":
             problems.append(f"mission ended {end[-1].get('outcome')}: {end[-1].get('reason', '')}")
-        if scenario.mission["kind"] == "hover":
+        if sweep:
+            sw = out["sweep"]
+            if sw["start_s"] is None:
+                problems.append("the arm sweep never started (no sweep_start event)")
+            elif sw["end_s"] is None:
+                problems.append(f"the arm sweep did not complete: {sw['failed'] or 'no sweep_end event'}")
+        if scenario.mission["kind"] in ("hover", "arm-sweep"):
             sd = out["hover_std_cm"]
             if sd is None:
                 problems.append("no hover window (no 'hover' phase event)")
@@ -156,7 +186,7 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
                                     f"(limit {j['max_pos_err_cm']})")
             if out["hover_s"] is None:
                 problems.append("no hover duration (no 'land' phase after 'hover')")
-            elif out["hover_s"] < scenario.mission["hover_s"] - 0.5:
+            elif not sweep and out["hover_s"] < scenario.mission["hover_s"] - 0.5:
                 problems.append(f"hovered {out['hover_s']} s of {scenario.mission['hover_s']} s")
             if gcs is not None:
                 e = out["ekf_err_cm"]

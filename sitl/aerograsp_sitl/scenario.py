@@ -5,7 +5,7 @@ Layout (every table optional except `mission`; unknown keys are errors):
 
     name = "hover"            seed = 1            description = "..."
     autopilot = "px4" (real PX4 SITL firmware, the default) | "standin" (the Python look-alike)
-    [mission]  kind = "hover" | "grasp", takeoff_alt_m, hover_s, timeout_s, start_after_s (simulated
+    [mission]  kind = "hover" | "arm-sweep" | "grasp", takeoff_alt_m, hover_s, timeout_s, start_after_s (simulated
                seconds after boot before the mission is started: the vehicle sits on the ground)
     [vehicle]  passed to World as is (the vehicle author's keys)
     [controller]  PX4 controller parameters by name (MPC_XY_P = ...)
@@ -35,7 +35,7 @@ from pathlib import Path
 from .arm_devices import ARM_SCHEMA, check_config as check_arm_config
 from .px4.params import DEFINITIONS
 
-MISSION_KINDS = ("hover", "grasp")
+MISSION_KINDS = ("hover", "arm-sweep", "grasp")
 AUTOPILOTS = ("px4", "standin")
 PX4_PARAM_NAME = re.compile(r"^[A-Z][A-Z0-9_]{0,15}$")
 PARAM_NAMES = {d.name for d in DEFINITIONS}

@@ -194,6 +194,9 @@ pub fn validate(cfg: &Config) -> Vec<Violation> {
     for (path, message) in crate::vision::settings::check(&cfg.vision) {
         r.fail(path, message);
     }
+    for (path, message) in crate::arm::settings::check(&cfg.arm) {
+        r.fail(&path, message);
+    }
 
     let log = &cfg.log;
     if let Err(e) = tracing_subscriber::EnvFilter::builder().parse(&log.level) {

@@ -329,6 +329,14 @@ impl HoverMission {
         }
     }
 
+    /// Ends the hold early and lands, for a mission whose hover lasts as long as its work (the
+    /// arm sweep). Outside the hover it does nothing.
+    pub fn end_hover(&mut self, now_s: f64, reason: &str) {
+        if self.finished.is_none() && self.phase == Phase::Hover {
+            self.start_landing(now_s, Some((Outcome::Success, reason.to_string())));
+        }
+    }
+
     /// Stops the mission the safe way for where the vehicle is (see `stop`).
     pub fn abort(&mut self, now_s: f64, reason: &str) {
         if self.finished.is_some() {

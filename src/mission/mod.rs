@@ -2,6 +2,7 @@
 //! async runner (`runner`) that executes those actions on the [`crate::link::Link`] and
 //! publishes phase events, and the `aerograsp mission` CLI client (`cli`).
 
+pub mod arm_sweep;
 pub mod cli;
 pub mod hover;
 pub mod runner;
@@ -63,4 +64,33 @@ impl Outcome {
 }
 
 /// The mission kinds `mission_start` accepts.
-pub const KINDS: &[&str] = &["hover"];
+pub const KINDS: &[&str] = &["hover", "arm-sweep"];
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MissionKind {
+    /// Take off, hold, land.
+    Hover,
+    /// The hover with the arm moving through workspace points (needs `[arm] enabled`).
+    ArmSweep,
+}
+
+impl MissionKind {
+    pub fn parse(kind: &str) -> Option<MissionKind> {
+        match kind {
+            "hover" => Some(MissionKind::Hover),
+            "arm-sweep" => Some(MissionKind::ArmSweep),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            MissionKind::Hover => "hover",
+            MissionKind::ArmSweep => "arm-sweep",
+        }
+    }
+
+    pub fn needs_arm(self) -> bool {
+        matches!(self, MissionKind::ArmSweep)
+    }
+}

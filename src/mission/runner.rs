@@ -3,6 +3,12 @@
 //! stalls the setpoint ramp or an abort), publishes phase events, and keeps a
 //! [`MissionState`] for `status`. On daemon shutdown it just ends: the link stops the offboard
 //! stream and PX4 applies its offboard-loss failsafe (COM_OBL_RC_ACT).
+//!
+//! The arm-sweep kind adds the arm: before anything flies the arm goes to its hold pose (a
+//! mission whose arm cannot is refused on the ground); once the hover holds, the sweep runs as
+//! its own task; its end ends the hover. An arm fault or an abort during the sweep first brings
+//! the arm back to the hold pose (with a deadline) and only then lands: an extended arm reaches
+//! below the landing gear.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -12,7 +18,8 @@ use tokio::sync::{broadcast, mpsc, watch};
 use tokio::task::JoinHandle;
 
 use super::hover::{Action, CommandKind, HoverMission, HoverParams, Snapshot};
-use super::{Outcome, Phase};
+use super::{arm_sweep, MissionKind, Outcome, Phase};
+use crate::arm::ArmHandle;
 use crate::config::Config;
 use crate::control::{wait_true, Event};
 use crate::link::{Link, Telemetry};
@@ -74,19 +81,23 @@ pub fn snapshot(t: &Telemetry, streaming_for: Duration, now: Instant) -> Snapsho
     }
 }
 
-/// Starts a hover mission as a task.
-pub fn spawn_hover(
+/// Starts a mission as a task. `arm` must be `Some` for the kinds that use it (the daemon checks).
+pub fn spawn(
+    kind: MissionKind,
     link: Link,
     cfg: Arc<Config>,
+    arm: Option<ArmHandle>,
     events: broadcast::Sender<Event>,
     shutdown: watch::Receiver<bool>,
 ) -> MissionHandle {
     let (abort_tx, abort_rx) = mpsc::channel(4);
     let (state_tx, state_rx) = watch::channel(MissionState {
-        kind: "hover".into(),
+        kind: kind.name().into(),
         ..Default::default()
     });
-    let task = tokio::spawn(run_hover(link, cfg, events, state_tx, abort_rx, shutdown));
+    let task = tokio::spawn(run(
+        kind, link, cfg, arm, events, state_tx, abort_rx, shutdown,
+    ));
     MissionHandle {
         abort: abort_tx,
         state: state_rx,
@@ -94,19 +105,65 @@ pub fn spawn_hover(
     }
 }
 
-async fn run_hover(
+/// What the arm side of a mission reports back to its loop.
+enum ArmDone {
+    /// The sweep finished (back at the hold pose) or failed (the arm was sent to hold first).
+    Sweep(Result<(), String>),
+    /// The arm is back at hold (or could not get there) after an abort; now abort the flight.
+    StowedForAbort(String, Result<(), String>),
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn run(
+    kind: MissionKind,
     link: Link,
     cfg: Arc<Config>,
+    arm: Option<ArmHandle>,
     events: broadcast::Sender<Event>,
     state: watch::Sender<MissionState>,
     mut abort: mpsc::Receiver<String>,
     mut shutdown: watch::Receiver<bool>,
 ) -> Outcome {
     let started = Instant::now();
-    let params = HoverParams::from_config(&cfg.mission, &cfg.offboard);
+    let mut params = HoverParams::from_config(&cfg.mission, &cfg.offboard);
+    let sweep_model = match (kind, &arm) {
+        (MissionKind::ArmSweep, Some(arm)) => match crate::arm::settings::model(&cfg.arm) {
+            Ok(m) => {
+                params.hover_s = arm_sweep::hover_budget_s(&m);
+                // Nothing flies with an arm that cannot reach its hold pose.
+                let deadline = arm_sweep::move_deadline(&m);
+                if let Err(e) = arm.move_to(arm.hold, 0.0, deadline).await {
+                    let reason = format!("preflight: the arm cannot reach its hold pose: {e}");
+                    finish(&events, &state, 0.0, Outcome::Failed, reason);
+                    return Outcome::Failed;
+                }
+                Some(m)
+            }
+            Err(problems) => {
+                let reason = format!("preflight: [arm] is invalid: {problems:?}");
+                finish(&events, &state, 0.0, Outcome::Failed, reason);
+                return Outcome::Failed;
+            }
+        },
+        (MissionKind::ArmSweep, None) => {
+            finish(
+                &events,
+                &state,
+                0.0,
+                Outcome::Failed,
+                "arm-sweep needs [arm] enabled".into(),
+            );
+            return Outcome::Failed;
+        }
+        (MissionKind::Hover, _) => None,
+    };
     let mut mission = HoverMission::new(params, 0.0);
     let telemetry = link.telemetry();
     let (result_tx, mut results) = mpsc::channel::<(CommandKind, Result<(), String>)>(8);
+    let (arm_tx, mut arm_done) = mpsc::channel::<ArmDone>(4);
+    let mut sweep_task: Option<JoinHandle<()>> = None;
+    let mut sweep_started = false;
+    let mut stowing = false;
     let mut tick = tokio::time::interval(TICK);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
@@ -114,7 +171,40 @@ async fn run_hover(
         tokio::select! {
             _ = tick.tick() => {}
             Some((kind, result)) = results.recv() => mission.handle_result(now_s, kind, result),
-            Some(reason) = abort.recv() => mission.abort(now_s, &reason),
+            Some(reason) = abort.recv() => {
+                let airborne = matches!(mission.phase(), Phase::Takeoff | Phase::Hover);
+                match (&arm, sweep_model.as_ref()) {
+                    (Some(arm), Some(m)) if airborne && !stowing => {
+                        // bring the arm in before the landing the abort starts
+                        if let Some(t) = sweep_task.take() {
+                            t.abort();
+                        }
+                        stowing = true;
+                        let (arm, tx, deadline) = (arm.clone(), arm_tx.clone(), arm_sweep::move_deadline(m));
+                        tokio::spawn(async move {
+                            let r = arm.move_to(arm.hold, 0.0, deadline).await.map_err(|e| e.to_string());
+                            let _ = tx.send(ArmDone::StowedForAbort(reason, r)).await;
+                        });
+                    }
+                    _ => mission.abort(now_s, &reason),
+                }
+            }
+            Some(done) = arm_done.recv() => match done {
+                ArmDone::Sweep(Ok(())) => {
+                    arm_event(&events, "sweep_end", now_s, None);
+                    mission.end_hover(now_s, "arm sweep complete");
+                }
+                ArmDone::Sweep(Err(e)) => {
+                    arm_event(&events, "sweep_failed", now_s, Some(e.clone()));
+                    mission.abort(now_s, &format!("arm: {e}"));
+                }
+                ArmDone::StowedForAbort(reason, r) => {
+                    if let Err(e) = r {
+                        tracing::error!("mission: the arm did not reach its hold pose before the landing: {e}");
+                    }
+                    mission.abort(now_s, &reason);
+                }
+            },
             _ = wait_true(&mut shutdown) => {
                 let reason = format!("daemon shutting down in phase {}; the offboard stream stops and PX4 fails safe", mission.phase());
                 link.offboard().stop();
@@ -129,6 +219,17 @@ async fn run_hover(
             Instant::now(),
         );
         mission.update(now_s, &snap);
+        if let (Some(arm), Some(m)) = (&arm, sweep_model.as_ref()) {
+            if mission.phase() == Phase::Hover && !sweep_started {
+                sweep_started = true;
+                arm_event(&events, "sweep_start", now_s, None);
+                sweep_task = Some(tokio::spawn(run_sweep(
+                    arm.clone(),
+                    m.clone(),
+                    arm_tx.clone(),
+                )));
+            }
+        }
         while let Some(action) = mission.poll_action() {
             match action {
                 Action::EnterPhase(phase) => {
@@ -188,6 +289,42 @@ async fn run_hover(
             }
         }
     }
+}
+
+/// The sweep: each step with its deadline; on a failure, back to the hold pose before saying so.
+async fn run_sweep(arm: ArmHandle, model: crate::arm::ArmModel, done: mpsc::Sender<ArmDone>) {
+    let deadline = arm_sweep::move_deadline(&model);
+    let mut result = Ok(());
+    for (i, step) in arm_sweep::steps(&model).into_iter().enumerate() {
+        tracing::info!(step = i, point = %step.point, wrist_deg = step.wrist_rad.to_degrees(), "mission: arm sweep step");
+        if let Err(e) = arm.move_to(step.point, step.wrist_rad, deadline).await {
+            result = Err(format!("sweep step {i} to {}: {e}", step.point));
+            break;
+        }
+        tokio::time::sleep(Duration::from_secs_f64(step.dwell_s)).await;
+    }
+    if result.is_err() {
+        if let Err(e) = arm.move_to(arm.hold, 0.0, deadline).await {
+            tracing::error!(
+                "mission: after the sweep failed, the arm did not reach its hold pose: {e}"
+            );
+        }
+    }
+    let _ = done.send(ArmDone::Sweep(result)).await;
+}
+
+fn arm_event(events: &broadcast::Sender<Event>, what: &str, t_s: f64, detail: Option<String>) {
+    tracing::info!(
+        what,
+        t_s,
+        detail = detail.as_deref().unwrap_or(""),
+        "mission: arm"
+    );
+    let _ = events.send(Event::Arm {
+        what: what.to_string(),
+        t_s,
+        detail,
+    });
 }
 
 fn finish(
