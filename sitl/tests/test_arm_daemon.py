@@ -190,3 +190,45 @@ def test_a_grasp_point_in_strong_flow_is_refused_at_start_up(daemon_bin, tmp_pat
     r = subprocess.run([str(daemon_bin), "check-config", str(cfg)], capture_output=True, text=True, timeout=20)
     assert r.returncode == 1
     assert "arm.grasp_point_m" in r.stderr and "strong downwash" in r.stderr, r.stderr
+
+
+def test_gy53_garbage_is_resynced_and_counted(daemon_bin, tmp_path, bench):
+    b = bench(arm_cfg={"gy53_garbage_prob": 0.3, "gy53_mode": 3})
+    cfg = write_config(tmp_path, b)
+    r = arm_cmd(daemon_bin, cfg, "move", "drop", "--settle-s", "1")
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    assert report["gy53_skipped_bytes"] > 0 and report["gy53_frames"] > 10, report
+    assert abs(b.joints()["slider"] - report["battery_target_m"]) < 0.02, report
+
+
+def _close_later(delay_s: float, close):
+    t = threading.Timer(delay_s, close)
+    t.daemon = True
+    t.start()
+    return t
+
+
+def test_a_dead_gy53_stops_the_slider_and_fails_the_move(daemon_bin, tmp_path, bench):
+    b = bench()
+    cfg = write_config(tmp_path, b)
+    # the sensor dies while the arm goes out: the slider must stop where it is, the move fail
+    _close_later(1.5, b.arm.gy53_pty.close)
+    r = arm_cmd(daemon_bin, cfg, "move", "grasp", "--timeout-s", "15")
+    assert r.returncode == 1, r.stdout
+    assert "gy53" in r.stderr, r.stderr
+    # (the MuJoCo slider settles on its last target within ~0.3 s: kv/kp of its actuator is 83 ms)
+    time.sleep(0.3)
+    s0 = b.joints()["slider"]
+    time.sleep(0.5)
+    assert abs(b.joints()["slider"] - s0) < 0.001, "the slider kept moving without its sensor"
+
+
+def test_a_vanished_servo_port_is_a_fault_not_a_crash(daemon_bin, tmp_path, bench):
+    b = bench()
+    cfg = write_config(tmp_path, b)
+    _close_later(1.0, b.arm.servo_pty.close)
+    r = arm_cmd(daemon_bin, cfg, "move", "grasp", "--timeout-s", "10")
+    assert r.returncode == 1
+    assert "panicked" not in r.stderr, r.stderr
+    assert "servo" in r.stderr, r.stderr

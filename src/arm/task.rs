@@ -40,6 +40,8 @@ pub struct ArmReport {
     pub bus_retries: u64,
     pub gy53_frames: u64,
     pub gy53_bad_frames: u64,
+    /// Bytes skipped while resyncing on the GY-53's stream (garbage, partial frames).
+    pub gy53_skipped_bytes: u64,
     /// Faults of the bus side (silent servos, a failed port), newest last, at most 8.
     pub bus_faults: Vec<ArmFault>,
 }
@@ -182,6 +184,7 @@ struct Gy53Feed {
     latest: Option<(u16, Instant)>,
     frames: u64,
     bad_frames: u64,
+    skipped_bytes: u64,
 }
 
 fn gy53_mode(m: Gy53Mode) -> RangeMode {
@@ -198,7 +201,7 @@ async fn run_gy53(
     feed: watch::Sender<Gy53Feed>,
     mut shutdown: watch::Receiver<bool>,
 ) {
-    let mut bad_before = 0;
+    let (mut bad_before, mut skipped_before) = (0, 0);
     loop {
         if *shutdown.borrow() {
             return;
@@ -230,11 +233,13 @@ async fn run_gy53(
                                     f.latest = Some((m.distance_mm, Instant::now()));
                                     f.frames += 1;
                                     f.bad_frames = bad_before + stats.decoder.errors;
+                                    f.skipped_bytes = skipped_before + stats.decoder.skipped_bytes;
                                 });
                             }
                             Err(e) => {
                                 tracing::warn!("arm: {e}; reopening {}", bus.gy53_port);
                                 bad_before += reader.stats().decoder.errors;
+                                skipped_before += reader.stats().decoder.skipped_bytes;
                                 break;
                             }
                         },
@@ -388,6 +393,7 @@ impl Arm {
             bus_retries: self.stats_before.retries + s.retries,
             gy53_frames: gy.frames,
             gy53_bad_frames: gy.bad_frames,
+            gy53_skipped_bytes: gy.skipped_bytes,
             bus_faults: self.faults.clone(),
         }
     }
