@@ -67,7 +67,7 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
            "hover_std_cm": None, "max_tilt_deg": None, "crashed": None, "ev_delay_est_ms": ev_delay_ms,
            "realtime_factor": stats.get("realtime_factor") if stats else None, "mission_rc": mission_rc,
            "hover_alt_err_cm": None, "hover_pos_err_cm": None, "hover_s": None, "ekf_err_cm": None,
-           "ekf_vs_vio_cm": None,
+           "ekf_vs_vio_cm": None, "control_err_std_cm": None,
            "ulog": stats.get("ulog") if stats else None}
     for ev in events:
         if ev.get("event") == "phase" and ev.get("phase") not in out["phases"]:
@@ -123,6 +123,16 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
         land_t = ph.get("land")
         if land_t is not None and land_t > ph["hover"]:
             out["hover_s"] = round(land_t - ph["hover"], 2)
+        if gcs is not None:
+            # the paper's figure: the control error against the onboard estimate (it had no motion
+            # capture), i.e. the spread of EKF2's position about the fixed hover setpoint; the
+            # truth's spread (hover_std_cm) also has the estimator's own error in it
+            est = np.array([r["p"] for r in gcs.get("local_positions", []) if t0 <= r["t"] <= t1])
+            if len(est) > 10:
+                est[:, :2] = est[:, :2] @ vio_to_world_xy(truth).T  # PX4's frame is the VIO's
+                sd = est.std(axis=0) * 100
+                out["control_err_std_cm"] = {"x": round(float(sd[0]), 2), "y": round(float(sd[1]), 2),
+                                             "z": round(float(sd[2]), 2)}
         if gcs is not None and "p_vio_ned" in truth[0]:
             out["ekf_err_cm"] = ekf_error_cm(truth, gcs.get("local_positions", []), t0, t1)
             out["ekf_vs_vio_cm"] = ekf_error_cm(truth, gcs.get("local_positions", []), t0, t1, "p_vio_drifted_ned")
@@ -200,6 +210,20 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
         out["outcome"] = "success"
         out["reason"] = "all checks passed"
     return out
+
+
+def vio_to_world_xy(truth) -> np.ndarray:
+    """The 2×2 rotation from the VIO's (so PX4's local) frame to the world's, fitted to the truth
+    log's two views of the same positions (``p`` and ``p_vio_ned``; Kabsch in the plane)."""
+    if not truth or "p_vio_ned" not in truth[0]:
+        return np.eye(2)
+    a = np.array([r["p_vio_ned"][:2] for r in truth])
+    b = np.array([r["p"][:2] for r in truth])
+    a, b = a - a.mean(axis=0), b - b.mean(axis=0)
+    h = a.T @ b
+    angle = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+    c, s_ = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s_], [s_, c]])
 
 
 def ekf_error_cm(truth, local_positions, t0: float, t1: float, key: str = "p_vio_ned") -> dict | None:

@@ -1,7 +1,9 @@
 """End to end: the release daemon flies real PX4 SITL firmware (scripts/build-px4) in the MuJoCo
 world: the hover scenario judged by ground truth (height, position, spread, EKF2 against the
-truth), the daemon killed mid-hover (what real PX4 does then), MAVProxy in the middle, and a PX4
-that starts in MAVLink 1. Without the daemon or PX4 build these fail, naming what is missing."""
+truth), the daemon killed mid-hover (what real PX4 does then), MAVProxy in the middle, a PX4
+that starts in MAVLink 1, the arm sweep with the DCS on the emulated servos, and an arm whose
+elbow servo is silent (the mission must stay on the ground). Without the daemon or PX4 build these
+fail, naming what is missing."""
 
 from __future__ import annotations
 
@@ -66,3 +68,29 @@ def test_hover_with_an_autopilot_that_starts_in_mavlink1(daemon_bin, px4_bin, tm
                          daemon_bin=str(daemon_bin))
     check_judged(r)
     assert r["outcome"] == "success", f"{r['reason']} (logs: {r['log_dir']})"
+
+
+def test_arm_sweep_with_the_dcs(daemon_bin, px4_bin, tmp_path):
+    """The paper's aerial arm test on real PX4: the arm sweeps four points (the wrist to 90°) while
+    the vehicle holds, the battery follows the CoG model, the arm is back at hold before landing."""
+    r = run_scenario.run(str(SCENARIOS / "arm-sweep.toml"), log_dir=str(tmp_path), daemon_bin=str(daemon_bin))
+    check_judged(r)
+    assert r["outcome"] == "success", f"{r['reason']} (logs: {r['log_dir']})"
+    sw = r["sweep"]
+    assert sw["s"] > 10.0, sw
+    assert sw["slider_range_m"][0] < -0.08, f"the battery did not move back: {sw}"
+    assert sw["cog_x_cm"]["max_abs"] < 1.0, f"the DCS left the CoG off: {sw}"
+    assert sw["wrist_max_deg"] > 85.0, sw
+    assert all(v <= 5.0 for v in r["hover_std_cm"].values()), r["hover_std_cm"]
+
+
+def test_a_silent_servo_keeps_the_arm_sweep_on_the_ground(daemon_bin, px4_bin, tmp_path):
+    scenario = tmp_path / "silent.toml"
+    scenario.write_text((SCENARIOS / "arm-sweep.toml").read_text()
+                        .replace("[arm]\nenabled = true", "[arm]\nenabled = true\nsilent_servos = [2]")
+                        .replace("timeout_s = 150.0", "timeout_s = 60.0"))
+    r = run_scenario.run(str(scenario), log_dir=str(tmp_path / "logs"), daemon_bin=str(daemon_bin))
+    assert r["outcome"] == "failed"
+    assert "hold pose" in r["reason"] and "servo 2" in r["reason"], r["reason"]
+    assert "takeoff" not in r["phases"], r["phases"]
+    assert not r["crashed"]

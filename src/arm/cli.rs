@@ -245,24 +245,30 @@ async fn move_once(
     let deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
     let result = async {
         // the arm must have read its joints (and the GY-53 its first distance) before it moves
-        while !arm.report().controller.ready {
-            if Instant::now() >= deadline {
-                return Err(format!(
-                    "no joint reading within {timeout_s} s: {:?}",
-                    arm.report().bus_faults
-                ));
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        arm.wait_ready(deadline.saturating_duration_since(Instant::now()))
+            .await
+            .map_err(|e| e.to_string())?;
         let left = deadline.saturating_duration_since(Instant::now());
         arm.move_to(target, wrist_rad, left)
             .await
             .map_err(|e| e.to_string())?;
         tokio::time::sleep(Duration::from_secs_f64(settle_s)).await;
-        Ok(())
+        Ok::<(), String>(())
     }
     .await;
     let report = arm.report();
+    // a fault while settling (the GY-53 died, a servo went silent) fails the command too
+    let result = result.and_then(|()| {
+        match report
+            .controller
+            .faults
+            .first()
+            .or(report.bus_faults.last())
+        {
+            Some(f) => Err(format!("arrived, then: {f}")),
+            None => Ok(()),
+        }
+    });
     let _ = stop_tx.send(true);
     let _ = tokio::time::timeout(Duration::from_secs(2), done.recv()).await;
     match serde_json::to_string(&report) {

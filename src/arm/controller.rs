@@ -99,8 +99,11 @@ pub struct ArmController {
     measured: Option<(ArmJoints, f64)>,
     slider: Option<(f64, f64)>,
     joint_pid: [Pid; 3],
+    /// The joint loops' last corrections (rad), held while a move runs.
+    joint_correction: [f64; 3],
     slider_pid: Pid,
     last_tick_s: Option<f64>,
+    first_tick_s: Option<f64>,
     payload_kg: f64,
     gripper_open: Option<bool>,
     gy53_stale: bool,
@@ -119,8 +122,10 @@ impl ArmController {
             measured: None,
             slider: None,
             joint_pid: [Pid::new(jg), Pid::new(jg), Pid::new(jg)],
+            joint_correction: [0.0; 3],
             slider_pid: Pid::new(sg),
             last_tick_s: None,
+            first_tick_s: None,
             payload_kg: 0.0,
             gripper_open: None,
             gy53_stale: false,
@@ -176,9 +181,6 @@ impl ArmController {
             limited_by = t.limited_by,
             "arm: planned a move"
         );
-        for pid in &mut self.joint_pid {
-            pid.reset();
-        }
         Ok(self.traj.insert(t))
     }
 
@@ -264,8 +266,10 @@ impl ArmController {
             .last_tick_s
             .map_or(self.model.period_s, |t| (now_s - t).clamp(0.0, 1.0));
         self.last_tick_s = Some(now_s);
+        self.first_tick_s.get_or_insert(now_s);
         let mut out = Vec::with_capacity(4);
         let period = self.model.period_s;
+        let moving = self.traj.as_ref().is_some_and(|t| now_s < t.end_s());
         let (reference, battery_target, battery_ff) = match &self.traj {
             // aim at where the plan will be one period on: the servo takes that period to get there
             Some(t) => {
@@ -296,13 +300,18 @@ impl ArmController {
                 (&m.wrist, r.wrist_rad, fresh.map(|j| j.wrist_rad)),
             ];
             for (i, (servo, want, got)) in joints.into_iter().enumerate() {
+                // the loop learns the servo's steady sag while the plan is at rest and holds what
+                // it learnt during a move: mid-move the servo lags the plan by design (each
+                // command is one period ahead), which is not an error to integrate
                 let correction = match got {
-                    Some(got) => self.joint_pid[i].update(want - got, dt),
+                    Some(got) if !moving => self.joint_pid[i].update(want - got, dt),
+                    Some(_) => self.joint_correction[i],
                     None => {
                         self.joint_pid[i].reset();
                         0.0
                     }
                 };
+                self.joint_correction[i] = correction;
                 // the correction may not push the command past the joint's limits
                 let (lo, hi) = servo.limits_rad;
                 let cmd = (want + correction).clamp(lo, hi);
@@ -339,15 +348,15 @@ impl ArmController {
         self.saturated = target < lo || target > hi;
         let target = target.clamp(lo, hi);
         self.battery_target_m = Some(target);
-        let Some((p, at)) = self.slider.filter(|(_, at)| now_s - at <= s.stale_after_s) else {
-            if !self.gy53_stale {
+        let Some((p, _)) = self.slider.filter(|(_, at)| now_s - at <= s.stale_after_s) else {
+            if self.slider.is_some() && !self.gy53_stale {
                 tracing::warn!("arm: GY-53 data stale; the slider holds");
             }
-            self.gy53_stale = true;
+            // no distance yet is not stale until gy53_fault's grace has passed
+            self.gy53_stale = self.slider.is_some();
             self.slider_pid.reset();
             return stop;
         };
-        let _ = at;
         self.gy53_stale = false;
         let ff = if self.saturated { 0.0 } else { ff_mps };
         let v = ff + self.slider_pid.update(target - p, dt);
@@ -368,7 +377,9 @@ impl ArmController {
         if !self.model.dcs {
             return None;
         }
-        let age_s = self.slider.map_or(f64::INFINITY, |(_, at)| now_s - at);
+        // before the first distance, the sensor gets stale_after_s from the first tick to speak
+        let since = self.slider.map(|(_, at)| at).or(self.first_tick_s);
+        let age_s = since.map_or(0.0, |at| now_s - at);
         (self.gy53_stale || age_s > self.model.slider.stale_after_s).then(|| ArmFault::Gy53Stale {
             age_ms: if age_s.is_finite() {
                 (age_s * 1000.0) as u64
@@ -396,7 +407,8 @@ impl ArmController {
             _ => None,
         };
         ArmStatus {
-            ready: self.measured.is_some(),
+            // ready to move: the joints were read, and with the DCS on, the battery's position too
+            ready: self.measured.is_some() && (!self.model.dcs || self.slider.is_some()),
             moving: matches!(self.motion(now_s), Motion::Moving),
             joints_deg: self.measured.map(|(j, _)| deg(j)),
             target_deg: self
@@ -413,5 +425,212 @@ impl ArmController {
             dcs: self.model.dcs,
             faults: self.gy53_fault(now_s).into_iter().collect(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::arm::settings::model;
+
+    fn controller(dcs: bool) -> ArmController {
+        let mut cfg = crate::config::parse(crate::config::DEFAULT_TOML)
+            .expect("default config")
+            .arm;
+        cfg.dcs = dcs;
+        ArmController::new(model(&cfg).expect("default arm"))
+    }
+
+    /// The servo units of the hold pose.
+    fn hold_units(c: &ArmController) -> [i16; 3] {
+        let m = c.model();
+        [
+            m.shoulder.units(m.hold_joints.shoulder_rad).unwrap() as i16,
+            m.elbow.units(m.hold_joints.elbow_rad).unwrap() as i16,
+            m.wrist.units(0.0).unwrap() as i16,
+        ]
+    }
+
+    fn moves(cmds: &[ServoCommand]) -> Vec<(u8, u16)> {
+        cmds.iter()
+            .filter_map(|c| match *c {
+                ServoCommand::Move { id, units, .. } => Some((id, units)),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn speed(cmds: &[ServoCommand]) -> i16 {
+        cmds.iter()
+            .find_map(|c| match *c {
+                ServoCommand::MotorSpeed { speed, .. } => Some(speed),
+                _ => None,
+            })
+            .expect("every tick commands the slider")
+    }
+
+    #[test]
+    fn nothing_moves_before_the_joints_are_read() {
+        let mut c = controller(true);
+        let cmds = c.tick(0.0);
+        assert!(moves(&cmds).is_empty(), "{cmds:?}");
+        assert_eq!(speed(&cmds), 0);
+        let target = ArmJoints {
+            shoulder_rad: 0.0,
+            elbow_rad: 1.0,
+            wrist_rad: 0.0,
+        };
+        assert!(matches!(
+            c.move_joints(target, 0.0),
+            Err(ArmError::NotReady)
+        ));
+        assert!(!c.status(0.0).ready);
+    }
+
+    #[test]
+    fn a_move_follows_its_plan_and_arrives() {
+        let mut c = controller(false);
+        let u = hold_units(&c);
+        c.on_joint_units(u, 0.0);
+        let t = c.move_to(c.model().grasp, 0.5, 0.0).unwrap().clone();
+        let target = [
+            c.model().shoulder.units(t.to.shoulder_rad).unwrap(),
+            c.model().elbow.units(t.to.elbow_rad).unwrap(),
+            c.model().wrist.units(0.5).unwrap(),
+        ];
+        let mut now = 0.0;
+        let mut last = Vec::new();
+        while now < t.end_s() + 4.0 {
+            now += 0.05;
+            last = moves(&c.tick(now));
+            // a perfect servo: where it was told to be
+            let m = c.model();
+            let to_units = |id: u8| last.iter().find(|(i, _)| *i == id).unwrap().1 as i16;
+            let measured = [
+                to_units(m.shoulder.id),
+                to_units(m.elbow.id),
+                to_units(m.wrist.id),
+            ];
+            c.on_joint_units(measured, now);
+            assert_eq!(
+                c.motion(now) == Motion::Reached,
+                now >= t.end_s(),
+                "at {now}"
+            );
+        }
+        let got: Vec<u16> = last.iter().map(|(_, u)| *u).collect();
+        assert_eq!(got, target.to_vec());
+    }
+
+    #[test]
+    fn an_impossible_target_plans_nothing() {
+        let mut c = controller(false);
+        c.on_joint_units(hold_units(&c), 0.0);
+        let before = moves(&c.tick(0.05));
+        let far = ArmPoint::new(0.6, 0.0);
+        assert!(matches!(c.move_to(far, 0.0, 0.05), Err(ArmError::Ik(_))));
+        let beyond = ArmJoints {
+            shoulder_rad: 0.0,
+            elbow_rad: 1.0,
+            wrist_rad: 2.5,
+        };
+        assert!(matches!(
+            c.move_joints(beyond, 0.05),
+            Err(ArmError::Servo(_))
+        ));
+        c.on_joint_units(hold_units(&c), 0.1);
+        assert_eq!(moves(&c.tick(0.1)), before, "the arm holds where it was");
+    }
+
+    #[test]
+    fn the_joint_loop_takes_out_a_steady_sag() {
+        let mut c = controller(false);
+        let u = hold_units(&c);
+        c.on_joint_units(u, 0.0);
+        let sag_units = 5; // the servo settles 1.2° short under the arm's weight
+        let mut now = 0.0;
+        let mut last = Vec::new();
+        for _ in 0..200 {
+            now += 0.05;
+            last = moves(&c.tick(now));
+            let cmd: Vec<i16> = last.iter().map(|(_, u)| *u as i16).collect();
+            c.on_joint_units([cmd[0] - sag_units, cmd[1] - sag_units, cmd[2]], now);
+        }
+        // the commands lead by the sag, so the measured joints sit on the target
+        assert_eq!(last[0].1 as i16, u[0] + sag_units, "{last:?}");
+        assert_eq!(last[1].1 as i16, u[1] + sag_units, "{last:?}");
+        assert_eq!(last[2].1 as i16, u[2]);
+    }
+
+    #[test]
+    fn the_slider_follows_the_target_holds_when_stale_and_never_runs_into_an_end() {
+        let mut c = controller(true);
+        c.on_joint_units(hold_units(&c), 0.0);
+        c.on_slider_distance(200, 0.0); // battery at 0
+        c.move_to(c.model().grasp, 0.0, 0.0).unwrap();
+        let mut now = 0.0;
+        let mut saw_back = false;
+        for _ in 0..20 {
+            now += 0.05;
+            c.on_joint_units(hold_units(&c), now);
+            c.on_slider_distance(200, now);
+            saw_back |= speed(&c.tick(now)) < 0;
+        }
+        assert!(
+            saw_back,
+            "the arm goes forward, so the battery must go back"
+        );
+        // no distance for longer than stale_after_s: the slider stops and it is a fault
+        now += 1.0;
+        c.on_joint_units(hold_units(&c), now);
+        assert_eq!(speed(&c.tick(now)), 0);
+        assert!(matches!(
+            c.gy53_fault(now),
+            Some(ArmFault::Gy53Stale { .. })
+        ));
+        // at the rear end with the target beyond it: no speed further back
+        c.on_slider_distance(55, now); // -0.145 m, past the -0.14 limit
+        c.on_joint_units(hold_units(&c), now + 0.05);
+        assert!(speed(&c.tick(now + 0.05)) >= 0);
+        assert!(c.gy53_fault(now + 0.05).is_none());
+    }
+
+    #[test]
+    fn no_distance_yet_is_not_stale_until_the_grace_has_passed() {
+        let mut c = controller(true);
+        c.tick(0.0);
+        assert!(c.gy53_fault(0.2).is_none());
+        assert!(c.gy53_fault(0.6).is_some());
+        let mut off = controller(false);
+        off.tick(0.0);
+        assert!(off.gy53_fault(5.0).is_none());
+        assert_eq!(speed(&off.tick(5.0)), 0);
+    }
+
+    #[test]
+    fn a_joint_that_does_not_arrive_is_named() {
+        let mut c = controller(false);
+        let u = hold_units(&c);
+        c.on_joint_units(u, 0.0);
+        let t = c.move_to(c.model().grasp, 0.0, 0.0).unwrap().clone();
+        // the elbow never leaves the hold pose
+        let mut now = 0.0;
+        while now < t.end_s() + 3.0 {
+            now += 0.05;
+            let cmds = moves(&c.tick(now));
+            c.on_joint_units([cmds[0].1 as i16, u[1], cmds[2].1 as i16], now);
+        }
+        match c.motion(now) {
+            Motion::NotReached(ArmFault::NotReached { joint, .. }) => assert_eq!(joint, "elbow"),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn the_wrist_takes_theta_or_theta_plus_pi() {
+        let mut c = controller(false);
+        c.on_joint_units(hold_units(&c), 0.0);
+        let w = c.wrist_for(170f64.to_radians()).unwrap();
+        assert!((w.to_degrees() + 10.0).abs() < 1e-9, "{}", w.to_degrees());
     }
 }

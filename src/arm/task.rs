@@ -106,6 +106,34 @@ impl ArmHandle {
         }
     }
 
+    /// Waits (up to `deadline`) until the arm has read its joints; else the faults that kept it
+    /// from doing so.
+    pub async fn wait_ready(&self, deadline: Duration) -> Result<(), ArmError> {
+        let until = tokio::time::Instant::now() + deadline;
+        let mut rx = self.report.clone();
+        loop {
+            let (ready, faults) = {
+                let r = rx.borrow_and_update();
+                (r.controller.ready, r.bus_faults.clone())
+            };
+            if ready {
+                return Ok(());
+            }
+            if tokio::time::timeout_at(until, rx.changed()).await.is_err() {
+                let why = faults
+                    .last()
+                    .map(|f| f.to_string())
+                    .unwrap_or_else(|| "no reply on the bus".into());
+                return Err(ArmError::Fault(ArmFault::Bus {
+                    detail: format!(
+                        "no joint reading within {:.1} s: {why}",
+                        deadline.as_secs_f64()
+                    ),
+                }));
+            }
+        }
+    }
+
     /// Moves the grasp point to `point` with the wrist at `wrist_rad`; returns once the joints
     /// are there, or with the fault (`deadline` bounds the whole wait).
     pub async fn move_to(

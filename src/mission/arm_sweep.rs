@@ -9,6 +9,10 @@ use std::time::Duration;
 use crate::arm::settings::ArmModel;
 use crate::arm::ArmPoint;
 
+/// The hover holds this long before the sweep starts: the paper's arm moves "after finishing the
+/// takeoff procedure", and the first seconds of a hover are still the takeoff's overshoot.
+pub const SETTLE_BEFORE_S: f64 = 3.0;
+
 /// One arm step: go to `point` with the wrist at `wrist_rad`, then stay `dwell_s`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Step {

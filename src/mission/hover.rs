@@ -680,13 +680,22 @@ mod tests {
     #[test]
     fn end_hover_lands_early_with_its_reason_and_is_ignored_elsewhere() {
         let mut sim = Sim::new();
-        let mut m = HoverMission::new(HoverParams { hover_s: 100.0, ..params() }, 0.0);
+        let mut m = HoverMission::new(
+            HoverParams {
+                hover_s: 100.0,
+                ..params()
+            },
+            0.0,
+        );
         m.end_hover(0.0, "too early");
         assert!(sim.run(&mut m, 15.0).is_none());
         assert_eq!(m.phase(), Phase::Hover);
         m.end_hover(sim.t_s, "arm sweep complete");
         let (outcome, reason) = sim.run(&mut m, 60.0).expect("did not land");
-        assert_eq!((outcome, reason.as_str()), (Outcome::Success, "arm sweep complete"));
+        assert_eq!(
+            (outcome, reason.as_str()),
+            (Outcome::Success, "arm sweep complete")
+        );
         assert!(sim.t_s < 40.0, "landed at {} s, not early", sim.t_s);
     }
 

@@ -132,7 +132,11 @@ async fn run(
                 params.hover_s = arm_sweep::hover_budget_s(&m);
                 // Nothing flies with an arm that cannot reach its hold pose.
                 let deadline = arm_sweep::move_deadline(&m);
-                if let Err(e) = arm.move_to(arm.hold, 0.0, deadline).await {
+                let ready = arm.wait_ready(Duration::from_secs(5)).await;
+                if let Err(e) = match ready {
+                    Ok(()) => arm.move_to(arm.hold, 0.0, deadline).await,
+                    Err(e) => Err(e),
+                } {
                     let reason = format!("preflight: the arm cannot reach its hold pose: {e}");
                     finish(&events, &state, 0.0, Outcome::Failed, reason);
                     return Outcome::Failed;
@@ -163,6 +167,7 @@ async fn run(
     let (arm_tx, mut arm_done) = mpsc::channel::<ArmDone>(4);
     let mut sweep_task: Option<JoinHandle<()>> = None;
     let mut sweep_started = false;
+    let mut hover_since: Option<f64> = None;
     let mut stowing = false;
     let mut tick = tokio::time::interval(TICK);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -220,7 +225,12 @@ async fn run(
         );
         mission.update(now_s, &snap);
         if let (Some(arm), Some(m)) = (&arm, sweep_model.as_ref()) {
-            if mission.phase() == Phase::Hover && !sweep_started {
+            if mission.phase() == Phase::Hover && hover_since.is_none() {
+                hover_since = Some(now_s);
+            }
+            // the sweep starts once the hover has settled (the takeoff's overshoot is not the arm's)
+            let settled = hover_since.is_some_and(|t| now_s - t >= arm_sweep::SETTLE_BEFORE_S);
+            if mission.phase() == Phase::Hover && settled && !sweep_started {
                 sweep_started = true;
                 arm_event(&events, "sweep_start", now_s, None);
                 sweep_task = Some(tokio::spawn(run_sweep(
