@@ -10,4 +10,5 @@ pub mod estimation;
 pub mod frames;
 pub mod link;
 pub mod mission;
+pub mod servo;
 pub mod vision;

@@ -26,6 +26,8 @@ enum Cmd {
     CheckConfig(aerograsp::config::check::CheckConfigArgs),
     /// Run the oriented-box detector on image files.
     Detect(aerograsp::vision::cli::DetectArgs),
+    /// Bench tools for the LX-15D bus servos: scan, read, move, set-id, load, offset.
+    Servo(aerograsp::servo::cli::ServoArgs),
     /// Benchmarks that print latency figures.
     #[command(subcommand)]
     Bench(BenchCmd),
@@ -55,6 +57,7 @@ fn main() -> ExitCode {
         Cmd::Mission(args) => aerograsp::mission::cli::run(args),
         Cmd::CheckConfig(args) => aerograsp::config::check::run(args),
         Cmd::Detect(args) => aerograsp::vision::cli::run(args),
+        Cmd::Servo(args) => aerograsp::servo::cli::run(args),
         Cmd::Bench(BenchCmd::Link(args)) => aerograsp::link::bench::run(args),
         Cmd::Bench(BenchCmd::Detect(args)) => aerograsp::vision::bench::run(args),
     }

@@ -35,7 +35,9 @@ impl Pty {
     pub fn open() -> std::io::Result<Pty> {
         unsafe {
             let m = check(
-                libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY),
+                // Close-on-exec: a child process (the CLI under test) must not inherit the
+                // master, or closing it here would no longer hang the port up.
+                libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY | libc::O_CLOEXEC),
                 "posix_openpt",
             )?;
             let master = OwnedFd::from_raw_fd(m);
@@ -48,7 +50,10 @@ impl Pty {
             )?;
             let slave_path = CStr::from_ptr(name.as_ptr()).to_string_lossy().into_owned();
             let s = check(
-                libc::open(name.as_ptr(), libc::O_RDWR | libc::O_NOCTTY),
+                libc::open(
+                    name.as_ptr(),
+                    libc::O_RDWR | libc::O_NOCTTY | libc::O_CLOEXEC,
+                ),
                 "open slave",
             )?;
             let slave = OwnedFd::from_raw_fd(s);
