@@ -3,6 +3,7 @@
 //! The `aerograsp` binary (`src/main.rs`) is a thin CLI over this library. Each module owns one
 //! concern; see `../shared/DESIGN.md` (and `docs/CONTRACTS.md`) for the wires between them.
 
+pub mod arm;
 pub mod config;
 pub mod control;
 pub mod daemon;

@@ -24,6 +24,8 @@ enum Cmd {
     Mission(aerograsp::mission::cli::MissionArgs),
     /// Check a config file and print every problem with its line.
     CheckConfig(aerograsp::config::check::CheckConfigArgs),
+    /// The arm's offline tools: the flow-aware workspace map, IK, the CoG compensation.
+    Arm(aerograsp::arm::cli::ArmArgs),
     /// Run the oriented-box detector on image files.
     Detect(aerograsp::vision::cli::DetectArgs),
     /// Bench tools for the LX-15D bus servos: scan, read, move, set-id, load, offset.
@@ -56,6 +58,7 @@ fn main() -> ExitCode {
         Cmd::Run(args) => aerograsp::daemon::run(args),
         Cmd::Mission(args) => aerograsp::mission::cli::run(args),
         Cmd::CheckConfig(args) => aerograsp::config::check::run(args),
+        Cmd::Arm(args) => aerograsp::arm::cli::run(args),
         Cmd::Detect(args) => aerograsp::vision::cli::run(args),
         Cmd::Servo(args) => aerograsp::servo::cli::run(args),
         Cmd::Bench(BenchCmd::Link(args)) => aerograsp::link::bench::run(args),
