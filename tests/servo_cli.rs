@@ -76,13 +76,22 @@ fn scan_on_every_wiring() {
     // (wire echoes, --echo)
     for (echoes, echo) in [(true, "expect"), (true, "ignore"), (false, "ignore")] {
         let emu = ServoBusEmu::start(three(), echoes);
-        let out = run(&emu, &["--echo", echo, "--json", "scan", "--ids", "0-6"]);
+        // Silent ids cost every try's timeout: shorter ones here.
+        let t = ["--timeout-ms", "60", "--tries", "2", "--echo", echo];
+        let scan = |ids: &str, json: bool| {
+            let mut a = t.to_vec();
+            if json {
+                a.push("--json");
+            }
+            servo(&emu.slave_path, &[&a[..], &["scan", "--ids", ids]].concat())
+        };
+        let out = scan("0-6", true);
         assert_eq!(
             json(&out),
             serde_json::json!({"found": [1, 2, 3]}),
             "{echo}"
         );
-        let out = run(&emu, &["--echo", echo, "scan", "--ids", "2-9"]);
+        let out = scan("2-9", false);
         assert_eq!(out.code, 0, "{}", out.stderr);
         assert_eq!(out.stdout.trim(), "found 2 servos: 2 3");
     }
@@ -293,4 +302,136 @@ fn set_id_only_with_one_servo_alone_on_the_bus() {
     assert_eq!(json(&out), serde_json::json!({"old": 3, "new": 7}));
     assert_eq!(emu.servo(7).unwrap().pos_units, -5);
     assert!(emu.servo(3).is_none());
+}
+
+/// The LX-15D emulator of `sitl/` (`python -m aerograsp_sitl.servo_bus`), written separately
+/// from the Rust codec and the Rust test emulator; killed and reaped on drop.
+struct PyServoBus {
+    child: std::process::Child,
+    link: String,
+    _dir: tempfile::TempDir,
+}
+
+impl Drop for PyServoBus {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn python() -> std::path::PathBuf {
+    if let Some(p) = std::env::var_os("AEROGRASP_PYTHON") {
+        return p.into();
+    }
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    assert!(
+        p.exists(),
+        "no {}: run scripts/setup (or set AEROGRASP_PYTHON); this test needs its Python peer",
+        p.display()
+    );
+    p
+}
+
+impl PyServoBus {
+    fn start(echo: bool) -> PyServoBus {
+        use std::io::BufRead;
+        let dir = tempfile::tempdir().unwrap();
+        let link = dir.path().join("lx").to_string_lossy().into_owned();
+        let mut cmd = Command::new(python());
+        cmd.args(["-m", "aerograsp_sitl.servo_bus", "--link", &link])
+            .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/sitl"))
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::inherit());
+        if !echo {
+            cmd.arg("--no-echo");
+        }
+        let mut child = cmd.spawn().expect("start the Python servo bus");
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                let _ = tx.send(line);
+            }
+        });
+        let bus = PyServoBus {
+            child,
+            link,
+            _dir: dir,
+        };
+        let line = rx
+            .recv_timeout(std::time::Duration::from_secs(30))
+            .expect("the Python servo bus printed no ready line");
+        let ready: Value = serde_json::from_str(&line).expect("a JSON ready line");
+        assert_eq!(ready["event"], "ready", "{line}");
+        assert_eq!(ready["echo"], echo, "{line}");
+        bus
+    }
+}
+
+#[test]
+fn against_the_python_servo_bus_emulator() {
+    for (echo, flag) in [(true, "expect"), (true, "ignore"), (false, "ignore")] {
+        let py = PyServoBus::start(echo);
+        let go = |args: &[&str]| {
+            let a = with(&[&["--echo", flag], args].concat());
+            let a: Vec<&str> = a.iter().map(String::as_str).collect();
+            servo(&py.link, &a)
+        };
+        let found = json(&go(&["--json", "scan", "--ids", "0-7"]));
+        assert_eq!(
+            found,
+            serde_json::json!({"found": [1, 2, 3, 4, 5]}),
+            "{flag}"
+        );
+        let r = json(&go(&["--json", "read", "1"]));
+        for key in [
+            "pos_units",
+            "pos_deg",
+            "vin_mv",
+            "temp_c",
+            "loaded",
+            "offset_units",
+            "limit_min_units",
+            "limit_max_units",
+            "motor_speed",
+        ] {
+            assert!(r.get(key).is_some(), "{key} in {r}");
+        }
+        assert_eq!(r["mode"], "servo");
+        assert_eq!(go(&["move", "2", "500", "--time", "0"]).code, 0);
+        // The emulated joint follows its setpoint with a lag.
+        let t0 = std::time::Instant::now();
+        loop {
+            let pos = json(&go(&["--json", "read", "2"]))["pos_units"]
+                .as_i64()
+                .unwrap();
+            if (pos - 500).abs() <= 3 {
+                break;
+            }
+            assert!(t0.elapsed().as_secs() < 10, "servo 2 stuck at {pos}");
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        let o = json(&go(&["--json", "offset", "3", "-20", "--save"]));
+        assert_eq!(
+            (o["offset_units"].as_i64(), o["saved"].as_bool()),
+            (Some(-20), Some(true))
+        );
+        let e = error_line(&go(&["read", "9"]));
+        assert!(
+            e.contains("servo 9: no reply to POS_READ after 2 tries"),
+            "{e}"
+        );
+        if flag == "expect" {
+            // Once: the check's full scan of 0-253 is slow at relaxed timing.
+            let fast = ["--echo", flag, "--timeout-ms", "25", "--tries", "1"];
+            let out = servo(&py.link, &[&fast[..], &["set-id", "1", "9"]].concat());
+            assert_eq!(out.code, 1);
+            assert!(
+                out.stderr.contains("set-id refused"),
+                "five servos on the bus: {}",
+                out.stderr
+            );
+        }
+    }
 }
