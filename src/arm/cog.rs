@@ -98,26 +98,8 @@ impl MassModel {
 mod tests {
     use super::*;
 
-    pub(crate) fn model() -> MassModel {
-        MassModel {
-            base_frd_m: Vector3::new(0.06, 0.0, 0.075),
-            l1_m: 0.23,
-            l2_m: 0.20,
-            link1: LinkMass {
-                mass_kg: 0.13,
-                cog_link_m: Vector3::new(0.152, 0.0, 0.0),
-            },
-            link2: LinkMass {
-                mass_kg: 0.244,
-                cog_link_m: Vector3::new(0.135, 0.0, 0.0),
-            },
-            battery_kg: 0.525,
-            vehicle_kg: 4.08,
-            reference: PlanarJoints {
-                shoulder_rad: 0.5,
-                elbow_rad: 2.55,
-            },
-        }
+    fn model() -> MassModel {
+        crate::arm::settings::default_model().masses
     }
 
     #[test]
@@ -128,13 +110,7 @@ mod tests {
             elbow_rad: 1.1,
         };
         let [_, _, grasp] = m.cogs_body_m(q);
-        let g = crate::arm::kinematics::ArmGeometry {
-            l1_m: 0.23,
-            l2_m: 0.20,
-            shoulder_limits_rad: (-1.0, 3.0),
-            elbow_limits_rad: (0.0, 3.0),
-        };
-        let p = g.forward(q);
+        let p = crate::arm::settings::default_model().geometry.forward(q);
         assert!((grasp.x - (0.06 + p.x_m)).abs() < 1e-12, "{grasp}");
         assert!((grasp.z - (0.075 + p.y_m)).abs() < 1e-12, "{grasp}");
         assert!(grasp.y.abs() < 1e-12);

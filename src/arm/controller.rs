@@ -431,14 +431,11 @@ impl ArmController {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::arm::settings::model;
 
     fn controller(dcs: bool) -> ArmController {
-        let mut cfg = crate::config::parse(crate::config::DEFAULT_TOML)
-            .expect("default config")
-            .arm;
-        cfg.dcs = dcs;
-        ArmController::new(model(&cfg).expect("default arm"))
+        let mut m = crate::arm::settings::default_model();
+        m.dcs = dcs;
+        ArmController::new(m)
     }
 
     /// The servo units of the hold pose.

@@ -151,12 +151,7 @@ mod tests {
     use super::*;
 
     fn geometry() -> ArmGeometry {
-        ArmGeometry {
-            l1_m: 0.23,
-            l2_m: 0.20,
-            shoulder_limits_rad: (-0.6, 2.3),
-            elbow_limits_rad: (0.0, 2.9),
-        }
+        crate::arm::settings::default_model().geometry
     }
 
     #[test]

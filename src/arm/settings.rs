@@ -450,6 +450,13 @@ pub fn model(c: &ArmConfig) -> Result<ArmModel, Vec<(String, String)>> {
     })
 }
 
+/// The default config's arm model: the one fixture the arm's tests share.
+#[cfg(test)]
+pub(crate) fn default_model() -> ArmModel {
+    let cfg = crate::config::parse(crate::config::DEFAULT_TOML).expect("default config");
+    model(&cfg.arm).expect("default arm")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

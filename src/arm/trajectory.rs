@@ -156,29 +156,10 @@ impl Trajectory {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::arm::cog::{LinkMass, MassModel};
-    use nalgebra::Vector3;
+    use crate::arm::cog::MassModel;
 
     fn masses() -> MassModel {
-        MassModel {
-            base_frd_m: Vector3::new(0.06, 0.0, 0.075),
-            l1_m: 0.23,
-            l2_m: 0.20,
-            link1: LinkMass {
-                mass_kg: 0.13,
-                cog_link_m: Vector3::new(0.152, 0.0, 0.0),
-            },
-            link2: LinkMass {
-                mass_kg: 0.244,
-                cog_link_m: Vector3::new(0.135, 0.0, 0.0),
-            },
-            battery_kg: 0.525,
-            vehicle_kg: 4.08,
-            reference: PlanarJoints {
-                shoulder_rad: 0.5,
-                elbow_rad: 2.55,
-            },
-        }
+        crate::arm::settings::default_model().masses
     }
 
     const STOW: ArmJoints = ArmJoints {
@@ -248,7 +229,8 @@ mod tests {
         let t = Trajectory::plan(STOW, OUT, 2.0, 0.0, &m, &limits(0.15));
         let a = t.at(1.0, &m);
         assert_eq!(a.joints, STOW);
-        assert!(a.battery_m.abs() < 1e-12 && a.battery_mps == 0.0 && !a.done);
+        assert!((a.battery_m - m.battery_target_m(STOW.planar(), 0.0)).abs() < 1e-12);
+        assert!(a.battery_mps == 0.0 && !a.done);
         let b = t.at(t.end_s() + 1.0, &m);
         assert_eq!(b.joints, OUT);
         assert!(b.done);

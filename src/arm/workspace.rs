@@ -305,29 +305,11 @@ mod tests {
     use super::*;
 
     fn flow() -> FlowMap {
-        FlowMap {
-            profile: FlowProfile::new(&[
-                [0.0, 0.3],
-                [0.08, 0.8],
-                [0.13, 3.5],
-                [0.21, 6.5],
-                [0.27, 4.0],
-                [0.30, 1.5],
-                [0.40, 0.5],
-            ])
-            .unwrap(),
-            strong_mps: 2.0,
-            rotor_plane_z_m: -0.03,
-        }
+        crate::arm::settings::default_model().flow
     }
 
     fn geometry() -> ArmGeometry {
-        ArmGeometry {
-            l1_m: 0.23,
-            l2_m: 0.20,
-            shoulder_limits_rad: (-0.6, 2.3),
-            elbow_limits_rad: (0.0, 2.9),
-        }
+        crate::arm::settings::default_model().geometry
     }
 
     #[test]

@@ -74,8 +74,7 @@ mod tests {
     use super::*;
 
     fn model() -> ArmModel {
-        let cfg = crate::config::parse(crate::config::DEFAULT_TOML).expect("default config");
-        crate::arm::settings::model(&cfg.arm).expect("default arm")
+        crate::arm::settings::default_model()
     }
 
     #[test]
