@@ -312,16 +312,22 @@ impl Arm {
     }
 
     fn fault(&mut self, f: ArmFault) {
-        tracing::warn!("arm: fault: {f}");
+        // a servo that stays silent fails every tick: say it once, not 20 times a second
+        let repeat = self.faults.last() == Some(&f);
+        if !repeat {
+            tracing::warn!("arm: fault: {f}");
+        }
         if let Some(p) = self.pending.take() {
             let tx = match p {
                 Pending::Move(tx) | Pending::Gripper(tx, _) => tx,
             };
             let _ = tx.send(Err(ArmError::Fault(f.clone())));
         }
-        self.faults.push(f);
-        if self.faults.len() > 8 {
-            self.faults.remove(0);
+        if !repeat {
+            self.faults.push(f);
+            if self.faults.len() > 8 {
+                self.faults.remove(0);
+            }
         }
     }
 
@@ -461,15 +467,13 @@ async fn run_arm(
         tokio::select! {
             _ = tick.tick() => {}
             Some(cmd) = rx.recv() => { handle(&mut arm, cmd); continue; }
-            _ = shutdown.changed() => {
-                if *shutdown.borrow() {
-                    // leave the battery where it is, not running
-                    let id = arm.ctl.model().slider.id;
-                    arm.send(&[ServoCommand::MotorSpeed { id, speed: 0 }]).await;
-                    tracing::info!("arm: stopped (slider halted)");
-                    return;
-                }
-                continue;
+            // true, or the sender gone (the daemon is ending either way)
+            _ = stopping(&mut shutdown) => {
+                // leave the battery where it is, not running
+                let id = arm.ctl.model().slider.id;
+                arm.send(&[ServoCommand::MotorSpeed { id, speed: 0 }]).await;
+                tracing::info!("arm: stopped (slider halted)");
+                return;
             }
         }
         arm.ensure_open(&port);
@@ -521,6 +525,11 @@ async fn run_arm(
         }
         report.send_replace(arm.report(&gy.borrow()));
     }
+}
+
+/// Until shutdown turns true or its sender is gone.
+async fn stopping(rx: &mut watch::Receiver<bool>) {
+    let _ = rx.wait_for(|stop| *stop).await;
 }
 
 fn handle(arm: &mut Arm, cmd: Cmd) {
