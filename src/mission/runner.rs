@@ -213,6 +213,7 @@ async fn run(
             _ = wait_true(&mut shutdown) => {
                 let reason = format!("daemon shutting down in phase {}; the offboard stream stops and PX4 fails safe", mission.phase());
                 link.offboard().stop();
+                stow_after(sweep_task.take(), arm.as_ref(), sweep_model.as_ref());
                 finish(&events, &state, now_s, Outcome::Aborted, reason);
                 return Outcome::Aborted;
             }
@@ -293,6 +294,7 @@ async fn run(
                 }
                 Action::StopStream => link.offboard().stop(),
                 Action::Finish { outcome, reason } => {
+                    stow_after(sweep_task.take(), arm.as_ref(), sweep_model.as_ref());
                     finish(&events, &state, now_s, outcome, reason);
                     return outcome;
                 }
@@ -321,6 +323,32 @@ async fn run_sweep(arm: ArmHandle, model: crate::arm::ArmModel, done: mpsc::Send
         }
     }
     let _ = done.send(ArmDone::Sweep(result)).await;
+}
+
+/// A mission that ends with the sweep still running (the link lost, PX4 took over, the daemon
+/// stopping) stops the sweep and sends the arm to its hold pose: whoever lands the vehicle next,
+/// an extended arm would reach the ground first.
+fn stow_after(
+    sweep: Option<JoinHandle<()>>,
+    arm: Option<&ArmHandle>,
+    model: Option<&crate::arm::ArmModel>,
+) {
+    let (Some(sweep), Some(arm), Some(model)) = (sweep, arm, model) else {
+        return;
+    };
+    if sweep.is_finished() {
+        return;
+    }
+    sweep.abort();
+    let (arm, deadline) = (arm.clone(), arm_sweep::move_deadline(model));
+    tokio::spawn(async move {
+        match arm.move_to(arm.hold, 0.0, deadline).await {
+            Ok(()) => tracing::info!("mission: ended mid-sweep; the arm is back at its hold pose"),
+            Err(e) => tracing::error!(
+                "mission: ended mid-sweep; the arm did not reach its hold pose: {e}"
+            ),
+        }
+    });
 }
 
 fn arm_event(events: &broadcast::Sender<Event>, what: &str, t_s: f64, detail: Option<String>) {
