@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from aerograsp_sitl.scenario import ScenarioError, load_scenario, parse_scenario
+from aerograsp_sitl.scenario import MISSION_KINDS, ScenarioError, load_scenario, parse_scenario
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -12,7 +12,14 @@ SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 @pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.name)
 def test_shipped_scenarios_load(path):
     s = load_scenario(path)
-    assert s.mission["kind"] in ("hover", "grasp")
+    assert s.mission["kind"] in MISSION_KINDS
+
+
+def test_the_arm_sweep_scenarios_enable_the_arm_on_both_sides():
+    for name, dcs in (("arm-sweep.toml", True), ("arm-sweep-nodcs.toml", False)):
+        s = load_scenario(SCENARIOS / name)
+        assert s.mission["kind"] == "arm-sweep" and s.arm["enabled"]
+        assert s.daemon["arm"] == {"enabled": True, "dcs": dcs}
 
 
 def test_hover_scenario_values():
