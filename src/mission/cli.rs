@@ -1,4 +1,4 @@
-//! `aerograsp mission start [--kind hover] [--watch] | abort | status`: a small blocking client of
+//! `aerograsp mission start [--kind hover|arm-sweep] [--watch] | abort | status`: a small blocking client of
 //! the control socket. It needs no runtime: one connection, one JSON line out, lines back.
 //! With `--watch` it subscribes first, then starts the mission on the same connection, prints
 //! events until `mission_end`, and exits 0 only on success.
@@ -32,7 +32,7 @@ pub struct MissionArgs {
 pub enum MissionAction {
     /// Start a mission.
     Start {
-        /// Mission kind.
+        /// Mission kind: hover, or arm-sweep (needs [arm] enabled in the daemon).
         #[arg(long, default_value = "hover")]
         kind: String,
         /// Print live events until the mission ends; exit 0 only on success.
