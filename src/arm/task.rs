@@ -17,7 +17,7 @@ use firmware_bridge::driver::{
     open_gy53_port, open_lx_port, BusConfig, BusError, BusStats, Gy53Config, Gy53Reader, LxBus,
 };
 use firmware_bridge::gy53::{Command as Gy53Command, RangeMode};
-use firmware_bridge::lx::{MotorMode, Position, Request};
+use firmware_bridge::lx::Position;
 use serde::Serialize;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_serial::SerialStream;
@@ -399,17 +399,9 @@ impl Arm {
                         continue;
                     }
                 },
-                ServoCommand::MotorSpeed { id, speed } => (
-                    id,
-                    bus.request(
-                        id,
-                        Request::MotorModeWrite {
-                            mode: MotorMode::Motor { speed },
-                        },
-                    )
-                    .await
-                    .map(|_| ()),
-                ),
+                ServoCommand::MotorSpeed { id, speed } => {
+                    (id, bus.set_motor_speed(id, speed).await)
+                }
             };
             if let Err(e) = r {
                 return self.on_error(id, e);

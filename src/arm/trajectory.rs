@@ -52,7 +52,7 @@ pub struct SpeedLimits {
 }
 
 /// Peak of d/ds of the smoothstep law, relative to a linear one.
-const SMOOTHSTEP_PEAK: f64 = 1.5;
+pub const SMOOTHSTEP_PEAK: f64 = 1.5;
 const SLIDER_SAMPLES: usize = 64;
 
 #[derive(Debug, Clone, PartialEq)]

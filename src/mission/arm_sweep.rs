@@ -7,6 +7,7 @@
 use std::time::Duration;
 
 use crate::arm::settings::ArmModel;
+use crate::arm::trajectory::SMOOTHSTEP_PEAK;
 use crate::arm::ArmPoint;
 
 /// The hover holds this long before the sweep starts: the paper's arm moves "after finishing the
@@ -44,7 +45,7 @@ pub fn steps(model: &ArmModel) -> Vec<Step> {
 /// workspace, plus the settling the controller allows.
 pub fn move_deadline(model: &ArmModel) -> Duration {
     // the longest joint travel is the full range of the widest joint; the slider's worst case is
-    // its full travel; both at the smoothstep's 1.5× peak
+    // its full travel; both at the smoothstep's peak speed
     let widest = [
         model.shoulder.limits_rad,
         model.elbow.limits_rad,
@@ -53,9 +54,10 @@ pub fn move_deadline(model: &ArmModel) -> Duration {
     .iter()
     .map(|(lo, hi)| hi - lo)
     .fold(0.0, f64::max);
-    let t_joint = 1.5 * widest / model.limits.joint_rad_s;
+    let t_joint = SMOOTHSTEP_PEAK * widest / model.limits.joint_rad_s;
     let (lo, hi) = model.slider.limits_m;
-    let t_slider = 1.5 * (hi - lo) / (model.limits.slider_mps * model.limits.slider_share);
+    let t_slider =
+        SMOOTHSTEP_PEAK * (hi - lo) / (model.limits.slider_mps * model.limits.slider_share);
     Duration::from_secs_f64(t_joint.max(t_slider) + model.settle_timeout_s + 2.0)
 }
 
