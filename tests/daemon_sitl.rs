@@ -7,7 +7,9 @@
 //! Set AEROGRASP_SITL_DIR and AEROGRASP_PYTHON to run it from elsewhere.
 //! Ports: the simulator starts PX4 instance N on free ports and says which in its ready line
 //! (PX4 sends to 14540+N, its system id is N+1); the daemon is then configured for them, so
-//! runs can go side by side.
+//! runs could go side by side. They do not: on two cores two PX4s and two MuJoCo worlds run in
+//! lockstep at about half real time each, and the flights stop meaning what they meant (a CI run
+//! failed so), so each test holds [`ONE_FLIGHT`] for its whole flight.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -19,6 +21,9 @@ use serde_json::Value;
 
 const DEFAULT: &str = include_str!("../config.toml");
 const DEADLINE: Duration = Duration::from_secs(30);
+
+/// One simulated flight at a time in this binary (the harness runs tests on parallel threads).
+static ONE_FLIGHT: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// The `sitl/` folder and a Python with mujoco and pymavlink (`$AEROGRASP_PYTHON`, else
 /// `<repo>/.venv/bin/python`).
@@ -100,10 +105,14 @@ struct Rig {
     daemon: Proc,
     _sim: Proc,
     _dir: tempfile::TempDir,
+    // Dropped last (fields drop in order), after the daemon and the simulator are gone.
+    _one_flight: std::sync::MutexGuard<'static, ()>,
 }
 
 impl Rig {
     fn start(hover_s: f64) -> Rig {
+        // A test that panicked poisons the lock; the next flight is still valid.
+        let one_flight = ONE_FLIGHT.lock().unwrap_or_else(|p| p.into_inner());
         let Some((sitl, python)) = sitl() else {
             panic!(
                 "no sitl/aerograsp_sitl/sim.py or no .venv python: run scripts/setup \
@@ -205,6 +214,7 @@ impl Rig {
             daemon,
             _sim: sim,
             _dir: dir,
+            _one_flight: one_flight,
         }
     }
 

@@ -8,7 +8,7 @@
 
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 mod common;
 
@@ -558,9 +558,10 @@ async fn malformed_bytes_counted_and_skipped() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn heartbeat_loss_and_regain() {
+async fn silence_loses_the_link_and_a_heartbeat_regains_it() {
     let cfg = LinkConfig {
         link_timeout_s: 1.5,
+        heartbeat_timeout_s: 3.5,
         ..link_cfg()
     };
     // Silence starts after the peer's second heartbeat (1 Hz from its start): with 0.5 s a peer
@@ -583,6 +584,36 @@ async fn heartbeat_loss_and_regain() {
         Some(link::LinkEvent::Regained)
     );
     assert!(r.link.telemetry().borrow().connected);
+}
+
+/// Heartbeats stop, telemetry goes on: up through a missed beat or two, lost at the heartbeat
+/// bound. With the old heartbeat-only 1.5 s this lost the link 1.5 s after the last beat.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn missed_heartbeats_with_telemetry_lose_the_link_only_at_the_heartbeat_bound() {
+    let cfg = LinkConfig {
+        link_timeout_s: 1.5,
+        heartbeat_timeout_s: 3.5,
+        ..link_cfg()
+    };
+    let Some(r) = rig_with(cfg, &["--no-heartbeat-at", "1.5", "--no-heartbeat-for", "8.0"]).await
+    else {
+        return;
+    };
+    let mut events = r.link.events();
+    let started = Instant::now();
+    assert_eq!(
+        next_link_event(&mut events).await,
+        Some(link::LinkEvent::Lost)
+    );
+    // The last heartbeat came at about 1.0 s of the peer's clock, before `started`; the link
+    // connected on the first (0 s): lost about 4.5 s after connecting (it was 2.5 s with the
+    // heartbeat-only 1.5 s bound).
+    let after = started.elapsed();
+    assert!(
+        after >= Duration::from_millis(3200),
+        "lost {after:?} after connecting: a missed heartbeat with telemetry flowing is not a lost link"
+    );
+    assert!(!r.link.telemetry().borrow().connected);
 }
 
 /// The next loss/regain event (STATUSTEXTs skipped), within 6 s. `Connected` is skipped too:

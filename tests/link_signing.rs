@@ -23,6 +23,7 @@ fn cfg_at(key_file: &str, address: &str) -> LinkConfig {
     LinkConfig {
         heartbeat_hz: 1.0,
         link_timeout_s: 2.0,
+        heartbeat_timeout_s: 3.5,
         timesync_hz: 10.0,
         signing: SigningConfig {
             enabled: true,

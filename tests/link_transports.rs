@@ -31,6 +31,7 @@ use tokio::sync::watch;
 fn cfg(address: String) -> LinkConfig {
     LinkConfig {
         link_timeout_s: 2.0,
+        heartbeat_timeout_s: 3.5,
         timesync_hz: 10.0,
         ..common::link_cfg(&address)
     }

@@ -28,6 +28,7 @@ pub struct LinkConfig {
     pub autopilot_compid: u8,
     pub heartbeat_hz: f64,
     pub link_timeout_s: f64,
+    pub heartbeat_timeout_s: f64,
     pub command_timeout_s: f64,
     pub command_attempts: u32,
     pub param_timeout_s: f64,

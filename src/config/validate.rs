@@ -5,6 +5,9 @@
 use super::address::parse_address;
 use super::Config;
 
+/// PX4 sends HEARTBEAT at 1 Hz on every MAVLink instance, whatever our own rate.
+const PX4_HEARTBEAT_PERIOD_S: f64 = 1.0;
+
 /// One failed rule: the dotted key path and what is wrong with its value.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Violation {
@@ -77,18 +80,27 @@ pub fn validate(cfg: &Config) -> Vec<Violation> {
     }
     r.positive("link.heartbeat_hz", link.heartbeat_hz);
     r.positive("link.link_timeout_s", link.link_timeout_s);
-    if link.heartbeat_hz.is_finite()
-        && link.link_timeout_s.is_finite()
-        && link.heartbeat_hz > 0.0
-        && link.link_timeout_s < 1.0 / link.heartbeat_hz
+    r.positive("link.heartbeat_timeout_s", link.heartbeat_timeout_s);
+    if link.heartbeat_timeout_s.is_finite() && link.heartbeat_timeout_s <= PX4_HEARTBEAT_PERIOD_S
     {
-        // PX4 sends its heartbeat at 1 Hz; a shorter timeout than one period flaps.
+        // PX4 sends its heartbeat at 1 Hz; a timeout within one period flaps.
+        r.fail(
+            "link.heartbeat_timeout_s",
+            format!(
+                "{} s is not longer than PX4's heartbeat period ({PX4_HEARTBEAT_PERIOD_S} s)",
+                link.heartbeat_timeout_s
+            ),
+        );
+    }
+    if link.link_timeout_s.is_finite()
+        && link.heartbeat_timeout_s.is_finite()
+        && link.link_timeout_s > link.heartbeat_timeout_s
+    {
         r.fail(
             "link.link_timeout_s",
             format!(
-                "{} s is shorter than one heartbeat period ({} s)",
-                link.link_timeout_s,
-                1.0 / link.heartbeat_hz
+                "{} s is longer than link.heartbeat_timeout_s ({} s): silence would never be the first sign",
+                link.link_timeout_s, link.heartbeat_timeout_s
             ),
         );
     }

@@ -10,6 +10,12 @@
 //! the autopilot does, i.e. what EKF2_EV_DELAY must cover when both are stamped on arrival.
 //!
 //! Time is passed in (seconds on any one monotonic clock); nothing here reads a clock.
+//!
+//! The lag is found on our clock but EKF2 reads EKF2_EV_DELAY on the autopilot's, so it is
+//! scaled by the autopilot's clock rate against ours, measured from its stamps on the reference
+//! stream. On hardware both run at real time (the rate is 1 to a few ppm); PX4 in lockstep SITL
+//! runs at the simulator's pace, and at 0.69x real time a 140 ms lag of simulated time arrives
+//! as ~200 ms of ours (measured on this 2-core VM under steal: the unscaled estimate was 211 ms).
 
 use std::collections::VecDeque;
 
@@ -58,7 +64,16 @@ pub struct DelayEstimate {
     pub confidence: f64,
     /// Grid samples that went into the correlation.
     pub samples: usize,
+    /// The autopilot's clock against ours over the window (1.0 where it sent no stamps);
+    /// `lag_ms` is already on the autopilot's clock.
+    pub autopilot_clock_rate: f64,
 }
+
+/// Fewer stamp pairs than this, or a shorter span than the estimator's `min_span_s`, and the
+/// rate is taken as 1.
+const MIN_CLOCK_PAIRS: usize = 10;
+/// A rate outside this is a broken stamp, not a clock.
+const CLOCK_RATE_RANGE: (f64, f64) = (0.05, 20.0);
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DelayError {
@@ -86,6 +101,8 @@ pub struct DelayEstimator {
     /// The VIO's own velocity (NED), when it sends one.
     vio_vel: VecDeque<(f64, Vector3<f64>)>,
     reference: VecDeque<(f64, Vector3<f64>)>,
+    /// (our time, the autopilot's time) of each reference sample, s.
+    clock: VecDeque<(f64, f64)>,
 }
 
 fn trim(q: &mut VecDeque<(f64, Vector3<f64>)>, keep_from: f64) {
@@ -129,6 +146,7 @@ impl DelayEstimator {
             vio: VecDeque::new(),
             vio_vel: VecDeque::new(),
             reference: VecDeque::new(),
+            clock: VecDeque::new(),
         }
     }
 
@@ -168,11 +186,61 @@ impl DelayEstimator {
         }
     }
 
+    /// The autopilot's own stamp (s, its clock) of a reference sample that reached us at `our_s`.
+    /// A stamp that goes backwards (the autopilot rebooted) starts the pairs afresh.
+    pub fn push_autopilot_clock(&mut self, our_s: f64, autopilot_s: f64) {
+        if !our_s.is_finite() || !autopilot_s.is_finite() {
+            return;
+        }
+        match self.clock.back() {
+            Some(&(o, a)) if autopilot_s < a || our_s < o => self.clock.clear(),
+            Some(&(o, _)) if our_s == o => return,
+            _ => {}
+        }
+        self.clock.push_back((our_s, autopilot_s));
+        let keep_from = our_s - self.cfg.window_s - self.cfg.max_lag_s.abs() - 1.0;
+        while self.clock.front().is_some_and(|(o, _)| *o < keep_from) {
+            self.clock.pop_front();
+        }
+    }
+
+    /// d(autopilot time)/d(our time): the least-squares slope of the stamp pairs.
+    pub fn autopilot_clock_rate(&self) -> f64 {
+        let n = self.clock.len();
+        let (Some(first), Some(last)) = (self.clock.front(), self.clock.back()) else {
+            return 1.0;
+        };
+        if n < MIN_CLOCK_PAIRS || last.0 - first.0 < self.cfg.min_span_s {
+            return 1.0;
+        }
+        // centred on the first pair, so the sums stay small whatever the clocks read
+        let (o0, a0) = *first;
+        let (mut so, mut sa) = (0.0, 0.0);
+        for (o, a) in &self.clock {
+            so += o - o0;
+            sa += a - a0;
+        }
+        let (mo, ma) = (so / n as f64, sa / n as f64);
+        let (mut soa, mut soo) = (0.0, 0.0);
+        for (o, a) in &self.clock {
+            let (d_o, d_a) = (o - o0 - mo, a - a0 - ma);
+            soa += d_o * d_a;
+            soo += d_o * d_o;
+        }
+        let rate = soa / soo;
+        if rate.is_finite() && rate > CLOCK_RATE_RANGE.0 && rate < CLOCK_RATE_RANGE.1 {
+            rate
+        } else {
+            1.0
+        }
+    }
+
     /// Forgets everything (after a VIO reset, the positions jump).
     pub fn clear(&mut self) {
         self.vio.clear();
         self.vio_vel.clear();
         self.reference.clear();
+        self.clock.clear();
     }
 
     /// The VIO's velocity: its own, else central differences of its positions.
@@ -292,10 +360,12 @@ impl DelayEstimator {
         } else {
             0.0
         };
+        let rate = self.autopilot_clock_rate();
         Ok(DelayEstimate {
-            lag_ms: lag_at(best as f64 + delta),
+            lag_ms: lag_at(best as f64 + delta) * rate,
             confidence: peak.clamp(0.0, 1.0),
             samples: n,
+            autopilot_clock_rate: rate,
         })
     }
 }
@@ -390,6 +460,45 @@ mod tests {
             assert!((e.lag_ms - lag_ms).abs() < 5.0, "lag {lag_ms}: got {e:?}");
             assert!(e.confidence > 0.9, "{e:?}");
         }
+    }
+
+    /// A lockstep autopilot at 0.69x real time (as PX4 SITL ran on this VM under steal): the
+    /// vehicle and the VIO's 140 ms latency live on its clock, we see both stretched. The lag is
+    /// reported on the autopilot's clock, which EKF2_EV_DELAY is read on; unscaled it was ~203 ms.
+    #[test]
+    fn the_lag_is_on_the_autopilot_clock_when_it_runs_slow() {
+        let rate = 0.69;
+        let lag_sim_s = 0.14;
+        let mut est = DelayEstimator::new(DelayEstimatorConfig::default());
+        let steps = (30.0 * 300.0) as usize;
+        for k in 0..steps {
+            let ours = 100.0 + k as f64 / 300.0;
+            let sim = 50.0 + (ours - 100.0) * rate;
+            if k % 10 == 0 {
+                est.push_reference_velocity(ours, velocity(sim) * rate);
+                // stamps in whole ms, as LOCAL_POSITION_NED's time_boot_ms
+                est.push_autopilot_clock(ours, (sim * 1000.0).floor() / 1000.0);
+            }
+            if k % 30 == 0 {
+                est.push_vio_position(ours, position(sim - lag_sim_s));
+            }
+        }
+        let e = est.estimate().unwrap();
+        assert!((e.autopilot_clock_rate - rate).abs() < 1e-3, "{e:?}");
+        assert!((e.lag_ms - 140.0).abs() < 5.0, "{e:?}");
+    }
+
+    #[test]
+    fn a_rebooted_autopilot_clock_starts_the_rate_afresh() {
+        let mut est = DelayEstimator::new(DelayEstimatorConfig::default());
+        for k in 0..100 {
+            est.push_autopilot_clock(k as f64 * 0.1, 500.0 + k as f64 * 0.05);
+        }
+        assert!((est.autopilot_clock_rate() - 0.5).abs() < 1e-9);
+        for k in 100..120 {
+            est.push_autopilot_clock(k as f64 * 0.1, (k - 100) as f64 * 0.1);
+        }
+        assert_eq!(est.autopilot_clock_rate(), 1.0, "2 s of pairs since the reboot: too short");
     }
 
     #[test]

@@ -128,6 +128,7 @@ async fn bench(samples: usize, seconds: f64) -> Result<BenchLinkReport, String> 
     let link_cfg = LinkConfig {
         address: "udpin:127.0.0.1:0".into(),
         link_timeout_s: 2.0,
+        heartbeat_timeout_s: 3.5,
         ..defaults.link
     };
     let off_cfg = defaults.offboard;

@@ -50,7 +50,7 @@ pub use timesync::TimesyncState;
 pub enum LinkEvent {
     /// The first autopilot HEARTBEAT arrived.
     Connected,
-    /// No autopilot HEARTBEAT for `link_timeout_s`.
+    /// Nothing from the autopilot for `link_timeout_s`, or no HEARTBEAT for `heartbeat_timeout_s`.
     Lost,
     /// A HEARTBEAT arrived again after [`LinkEvent::Lost`].
     Regained,
@@ -195,6 +195,9 @@ impl Inner {
 impl Dispatch for Inner {
     fn dispatch(&self, _header: MavHeader, msg: MavMessage) -> Option<MavMessage> {
         let now = Instant::now();
+        if !matches!(msg, MavMessage::HEARTBEAT(_)) {
+            lock(&self.monitor).on_message(now);
+        }
         match &msg {
             MavMessage::HEARTBEAT(_) => {
                 let ev = lock(&self.monitor).on_heartbeat(now);
@@ -362,14 +365,15 @@ impl Link {
         let (telemetry_tx, telemetry_rx) = watch::channel(Telemetry::default());
         let (events_tx, _) = broadcast::channel(256);
         let (timesync_tx, _) = watch::channel(TimesyncState::default());
-        let timeout = Duration::from_secs_f64(cfg.link_timeout_s.max(0.01));
+        let link_timeout = Duration::from_secs_f64(cfg.link_timeout_s.max(0.01));
+        let heartbeat_timeout = Duration::from_secs_f64(cfg.heartbeat_timeout_s.max(0.01));
         let inner = Arc::new(Inner {
             conn: conn.clone(),
             cfg: cfg.clone(),
             telemetry_tx,
             events_tx,
             timesync_tx,
-            monitor: Mutex::new(HeartbeatMonitor::new(timeout)),
+            monitor: Mutex::new(HeartbeatMonitor::new(link_timeout, heartbeat_timeout)),
             estimator: Mutex::new(OffsetEstimator::new()),
             acks: Mutex::new(HashMap::new()),
             param_waiters: Mutex::new(Vec::new()),

@@ -451,11 +451,14 @@ pub fn reference_time_s(
 ) -> f64 {
     match (time_boot_ms, ts.converged, ts.offset_ns) {
         (Some(ms), true, Some(offset_ns)) => (ms as i64 * 1_000_000 - offset_ns) as f64 / 1e9,
-        _ => {
-            let age_ns = arrival.elapsed().as_nanos().min(i64::MAX as u128) as i64;
-            (timesync::mono_ns() - age_ns) as f64 / 1e9
-        }
+        _ => arrival_s(arrival),
     }
+}
+
+/// An arrival instant on our monotonic clock (`timesync::mono_ns`), s.
+fn arrival_s(arrival: Instant) -> f64 {
+    let age_ns = arrival.elapsed().as_nanos().min(i64::MAX as u128) as i64;
+    (timesync::mono_ns() - age_ns) as f64 / 1e9
 }
 
 async fn monitor(
@@ -490,7 +493,11 @@ async fn monitor(
                     if last_ref != Some(at) {
                         last_ref = Some(at);
                         let t_s = reference_time_s(at, boot_ms, &timesync.borrow());
-                        lock(&shared).delay.push_reference_velocity(t_s, v);
+                        let mut s = lock(&shared);
+                        s.delay.push_reference_velocity(t_s, v);
+                        if let Some(ms) = boot_ms {
+                            s.delay.push_autopilot_clock(arrival_s(at), ms as f64 / 1000.0);
+                        }
                     }
                 }
                 continue;
@@ -531,6 +538,7 @@ async fn monitor(
                         lag_ms = d.lag_ms,
                         confidence = d.confidence,
                         samples = d.samples,
+                        autopilot_clock_rate = d.autopilot_clock_rate,
                         timesync_offset_ns = timesync.borrow().offset_ns,
                         "vio: delay estimate"
                     );

@@ -19,6 +19,7 @@ pub fn link_cfg(address: &str) -> LinkConfig {
         autopilot_compid: 1,
         heartbeat_hz: 5.0,
         link_timeout_s: 3.0,
+        heartbeat_timeout_s: 3.5,
         command_timeout_s: 0.3,
         command_attempts: 2,
         param_timeout_s: 0.3,

@@ -62,8 +62,11 @@ def main():
     ap.add_argument("--drop-first-command", action="store_true")
     ap.add_argument("--deny-arm", help="deny arming with this STATUSTEXT")
     ap.add_argument("--garbage-at", type=float, help="send malformed bytes at this time (s)")
-    ap.add_argument("--silent-at", type=float, help="stop heartbeats at this time (s)")
+    ap.add_argument("--silent-at", type=float, help="send nothing from this time (s)")
     ap.add_argument("--silent-for", type=float, default=0.0, help="... for this long (s)")
+    ap.add_argument("--no-heartbeat-at", type=float,
+                    help="stop heartbeats at this time (s), telemetry goes on")
+    ap.add_argument("--no-heartbeat-for", type=float, default=0.0, help="... for this long (s)")
     ap.add_argument("--duration", type=float, default=60.0)
     a = ap.parse_args()
 
@@ -94,8 +97,12 @@ def main():
             break
         if select.select([sys.stdin], [], [], 0)[0] and not sys.stdin.readline():
             break  # the test closed our stdin: it is done
-        silent = a.silent_at is not None and a.silent_at <= now - t0 < a.silent_at + a.silent_for
-        if now >= next_hb and not silent:
+        def within(at, length):
+            return at is not None and at <= now - t0 < at + length
+
+        silent = within(a.silent_at, a.silent_for)
+        no_heartbeat = silent or within(a.no_heartbeat_at, a.no_heartbeat_for)
+        if now >= next_hb and not no_heartbeat:
             next_hb = now + 1.0
             conn.mav.heartbeat_send(
                 mav.MAV_TYPE_HEXAROTOR,
@@ -105,8 +112,10 @@ def main():
                 mav.MAV_STATE_STANDBY,
             )
             conn.mav.local_position_ned_send(int((now - t0) * 1000), 1.0, 2.0, -3.0, 0.1, 0.0, 0.0)
-        if now >= next_ts:
+        if now >= next_ts and not silent:
             next_ts = now + 0.1
+            # Telemetry at 10 Hz as PX4 streams it, heartbeat or not.
+            conn.mav.attitude_send(int((now - t0) * 1000), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
             ts1 = time.monotonic_ns()
             sent_ts.add(ts1)
             conn.mav.timesync_send(0, ts1)
@@ -138,8 +147,8 @@ def main():
             emit(ev="garbage_sent")
 
         m = conn.recv_match(blocking=True, timeout=0.002)
-        if m is None:
-            continue
+        if m is None or silent:
+            continue  # a silent autopilot answers nothing either
         kind = m.get_type()
         src = (m.get_srcSystem(), m.get_srcComponent())
         if kind == "HEARTBEAT":
