@@ -291,12 +291,16 @@ def failsafe_summary(truth, t_kill) -> dict:
 
 
 def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = None,
-        daemon_bin: str | None = None, via_mavproxy: bool = False, sim_autopilot: str | None = None) -> dict:
+        daemon_bin: str | None = None, via_mavproxy: bool = False, sim_autopilot: str | None = None,
+        min_realtime_factor: float | None = None) -> dict:
     """Fly and judge one scenario; with via_mavproxy, MAVProxy routes between autopilot and daemon.
 
     ``autopilot`` names an external autopilot (udp:HOST:PORT, not judged); otherwise the simulator
-    flies ``sim_autopilot`` (default: the scenario's, real PX4)."""
+    flies ``sim_autopilot`` (default: the scenario's, real PX4). ``min_realtime_factor`` replaces
+    the scenario's floor (the tests judge behaviour below real time; see sitl/README.md)."""
     scenario = load_scenario(scenario_path)
+    if min_realtime_factor is not None:
+        scenario.judge["min_realtime_factor"] = float(min_realtime_factor)
     logs = Path(log_dir or tempfile.mkdtemp(prefix=f"aerograsp-{scenario.name}-"))
     logs.mkdir(parents=True, exist_ok=True)
     vio_port = harness.free_udp_port()

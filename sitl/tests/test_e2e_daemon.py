@@ -18,13 +18,32 @@ SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 pytestmark = [pytest.mark.e2e, pytest.mark.px4]
 
 
+# The tests judge behaviour (success, height, position, spread within the scenario's bounds,
+# the DCS's CoG, the failsafe), not the figures in the notes, which come from `run-scenario` at
+# the scenarios' own floor of 1.0. PX4 runs in lockstep, so below real time PX4 and the physics
+# stay consistent; what runs on the wall clock is the daemon, and it copes: its setpoints and the
+# forwarded VIO come faster in simulated time, the link counts any message (PX4's 1 Hz heartbeat
+# comes every 1.7 s at 0.6x, within heartbeat_timeout_s), the delay estimate is scaled onto
+# PX4's clock. On the 2-core CI VM steal took the simulator to 0.63-0.81x on some days.
+TEST_MIN_REALTIME_FACTOR = 0.6
+
+
+def fly(scenario, **kw):
+    """run_scenario.run at the tests' real-time floor; prints the figures for the CI log."""
+    r = run_scenario.run(str(scenario), min_realtime_factor=TEST_MIN_REALTIME_FACTOR, **kw)
+    print(f"{Path(scenario).name}: outcome {r['outcome']}, realtime factor {r['realtime_factor']}, "
+          f"hover σ {r['hover_std_cm']} cm, alt err {r['hover_alt_err_cm']} cm")
+    return r
+
+
 def check_judged(result):
     assert result["judged"], result["reason"]
-    assert result["realtime_factor"] is not None and round(result["realtime_factor"], 2) >= 1.0
+    rtf = result["realtime_factor"]
+    assert rtf is not None and round(rtf, 2) >= TEST_MIN_REALTIME_FACTOR, rtf
 
 
 def test_hover_succeeds_with_small_hover_sigma(daemon_bin, px4_bin, tmp_path):
-    r = run_scenario.run(str(SCENARIOS / "hover.toml"), log_dir=str(tmp_path), daemon_bin=str(daemon_bin))
+    r = fly((SCENARIOS / "hover.toml"), log_dir=str(tmp_path), daemon_bin=str(daemon_bin))
     check_judged(r)
     assert r["autopilot"] == "px4"
     assert r["outcome"] == "success", f"{r['reason']} (logs: {r['log_dir']})"
@@ -42,7 +61,7 @@ def test_daemon_killed_mid_hover_fails_safe(daemon_bin, px4_bin, tmp_path):
     """What real PX4 does when its companion dies (COM_OBL_RC_ACT 4, no RC): after COM_OF_LOSS_T
     (1 s) it leaves OFFBOARD straight for Land (measured 1.26 s after the kill, on the ground 3.8 s
     after it) and comes down at its landing speed; see the scenario file."""
-    r = run_scenario.run(str(SCENARIOS / "hover_daemon_kill.toml"), log_dir=str(tmp_path),
+    r = fly((SCENARIOS / "hover_daemon_kill.toml"), log_dir=str(tmp_path),
                          daemon_bin=str(daemon_bin))
     check_judged(r)
     fs = r["failsafe"]
@@ -55,7 +74,7 @@ def test_daemon_killed_mid_hover_fails_safe(daemon_bin, px4_bin, tmp_path):
 
 
 def test_hover_through_mavproxy(daemon_bin, px4_bin, tmp_path):
-    r = run_scenario.run(str(SCENARIOS / "hover.toml"), log_dir=str(tmp_path), daemon_bin=str(daemon_bin),
+    r = fly((SCENARIOS / "hover.toml"), log_dir=str(tmp_path), daemon_bin=str(daemon_bin),
                          via_mavproxy=True)
     check_judged(r)
     assert r["outcome"] == "success", f"{r['reason']} (logs: {r['log_dir']})"
@@ -64,7 +83,7 @@ def test_hover_through_mavproxy(daemon_bin, px4_bin, tmp_path):
 def test_hover_with_an_autopilot_that_starts_in_mavlink1(daemon_bin, px4_bin, tmp_path):
     """PX4 ≤ v1.16 (MAV_PROTO_VER 0) talks MAVLink 1 until it hears MAVLink 2: a daemon that only
     answered v2 partners would never connect (both sides waiting)."""
-    r = run_scenario.run(str(SCENARIOS / "hover_mavlink1.toml"), log_dir=str(tmp_path),
+    r = fly((SCENARIOS / "hover_mavlink1.toml"), log_dir=str(tmp_path),
                          daemon_bin=str(daemon_bin))
     check_judged(r)
     assert r["outcome"] == "success", f"{r['reason']} (logs: {r['log_dir']})"
@@ -73,7 +92,7 @@ def test_hover_with_an_autopilot_that_starts_in_mavlink1(daemon_bin, px4_bin, tm
 def test_arm_sweep_with_the_dcs(daemon_bin, px4_bin, tmp_path):
     """The paper's aerial arm test on real PX4: the arm sweeps four points (the wrist to 90°) while
     the vehicle holds, the battery follows the CoG model, the arm is back at hold before landing."""
-    r = run_scenario.run(str(SCENARIOS / "arm-sweep.toml"), log_dir=str(tmp_path), daemon_bin=str(daemon_bin))
+    r = fly((SCENARIOS / "arm-sweep.toml"), log_dir=str(tmp_path), daemon_bin=str(daemon_bin))
     check_judged(r)
     assert r["outcome"] == "success", f"{r['reason']} (logs: {r['log_dir']})"
     sw = r["sweep"]
@@ -89,7 +108,7 @@ def test_a_silent_servo_keeps_the_arm_sweep_on_the_ground(daemon_bin, px4_bin, t
     scenario.write_text((SCENARIOS / "arm-sweep.toml").read_text()
                         .replace("[arm]\nenabled = true", "[arm]\nenabled = true\nsilent_servos = [2]")
                         .replace("timeout_s = 150.0", "timeout_s = 60.0"))
-    r = run_scenario.run(str(scenario), log_dir=str(tmp_path / "logs"), daemon_bin=str(daemon_bin))
+    r = fly(scenario, log_dir=str(tmp_path / "logs"), daemon_bin=str(daemon_bin))
     assert r["outcome"] == "failed"
     assert "hold pose" in r["reason"] and "servo 2" in r["reason"], r["reason"]
     assert "takeoff" not in r["phases"], r["phases"]
