@@ -28,9 +28,9 @@ pytestmark = [pytest.mark.e2e, pytest.mark.px4]
 TEST_MIN_REALTIME_FACTOR = 0.6
 
 
-def fly(scenario, **kw):
+def fly(scenario, min_realtime_factor=TEST_MIN_REALTIME_FACTOR, **kw):
     """run_scenario.run at the tests' real-time floor; prints the figures for the CI log."""
-    r = run_scenario.run(str(scenario), min_realtime_factor=TEST_MIN_REALTIME_FACTOR, **kw)
+    r = run_scenario.run(str(scenario), min_realtime_factor=min_realtime_factor, **kw)
     print(f"{Path(scenario).name}: outcome {r['outcome']}, realtime factor {r['realtime_factor']}, "
           f"hover σ {r['hover_std_cm']} cm, alt err {r['hover_alt_err_cm']} cm")
     return r
@@ -108,7 +108,9 @@ def test_a_silent_servo_keeps_the_arm_sweep_on_the_ground(daemon_bin, px4_bin, t
     scenario.write_text((SCENARIOS / "arm-sweep.toml").read_text()
                         .replace("[arm]\nenabled = true", "[arm]\nenabled = true\nsilent_servos = [2]")
                         .replace("timeout_s = 150.0", "timeout_s = 60.0"))
-    r = fly(scenario, log_dir=str(tmp_path / "logs"), daemon_bin=str(daemon_bin))
+    # It never leaves the ground, so no pace matters: what is judged is the refusal and its reason
+    # (a run of seconds, mostly start-up, measured 0.51x once under steal).
+    r = fly(scenario, min_realtime_factor=0.0, log_dir=str(tmp_path / "logs"), daemon_bin=str(daemon_bin))
     assert r["outcome"] == "failed"
     assert "hold pose" in r["reason"] and "servo 2" in r["reason"], r["reason"]
     assert "takeoff" not in r["phases"], r["phases"]
