@@ -4,6 +4,8 @@
 
 pub mod arm_sweep;
 pub mod cli;
+pub mod grasp;
+pub mod grasp_geometry;
 pub mod hover;
 pub mod runner;
 

@@ -1,0 +1,881 @@
+//! The grasp task (seed: Autonomous Grasping): what the vehicle and the arm do between the
+//! take-off and the landing of a grasp mission. A sans-IO state machine like
+//! [`super::hover::HoverMission`], which flies the take-off and the landing around it: the
+//! runner feeds [`GraspTask::update`] the time, a fresh vehicle state (or `None` when it is
+//! stale) and the target track's estimate (or `None`), answers the arm and gripper actions it
+//! drains with [`GraspTask::poll_action`], and lands once [`GraspAction::Finished`] comes.
+//!
+//! search (a constant-speed carrot along the configured path) → align (faster, to the grasp
+//! setpoint of `grasp_geometry`) → settle (position error and speed small for `settle_s`; the
+//! target must then sit at the arm's grasp point, in weak downwash, or it realigns) → reach
+//! (pre-grasp point behind the grasp point, then the grasp point, the wrist at the box's θ) →
+//! close (confirmed by the gripper) → lift (arm to hold, vehicle up) → to-drop → release →
+//! return → finished. Every phase has a timeout. Target lost before the close → back to search
+//! (the arm to hold first if it was out). A grasp not confirmed → open, arm to hold, realign,
+//! up to `max_attempts`. Any failure or abort → stow (the arm to hold), then finished with the
+//! reason, and the mission lands. Every transition is an action carrying its reason, for the
+//! journal.
+
+use std::collections::VecDeque;
+
+use nalgebra::{UnitQuaternion, Vector3};
+use serde::Serialize;
+
+use super::grasp_geometry::{grasp_setpoint_ned, target_in_arm, wrist_from_theta};
+use crate::arm::workspace::{check_point, NamedPoint};
+use crate::arm::{ArmModel, ArmPoint};
+use crate::estimation::TargetEstimate;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GraspPhase {
+    Search,
+    Align,
+    Settle,
+    Reach,
+    Close,
+    Lift,
+    ToDrop,
+    Release,
+    Return,
+    Stow,
+    Finished,
+}
+
+impl GraspPhase {
+    pub fn name(self) -> &'static str {
+        match self {
+            GraspPhase::Search => "search",
+            GraspPhase::Align => "align",
+            GraspPhase::Settle => "settle",
+            GraspPhase::Reach => "reach",
+            GraspPhase::Close => "close",
+            GraspPhase::Lift => "lift",
+            GraspPhase::ToDrop => "to_drop",
+            GraspPhase::Release => "release",
+            GraspPhase::Return => "return",
+            GraspPhase::Stow => "stow",
+            GraspPhase::Finished => "finished",
+        }
+    }
+}
+
+/// Seconds each phase may take before the task gives up.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhaseTimeouts {
+    pub search_s: f64,
+    pub align_s: f64,
+    pub settle_s: f64,
+    pub reach_s: f64,
+    pub close_s: f64,
+    pub lift_s: f64,
+    pub to_drop_s: f64,
+    pub release_s: f64,
+    pub return_s: f64,
+    pub stow_s: f64,
+}
+
+impl PhaseTimeouts {
+    fn of(&self, p: GraspPhase) -> f64 {
+        match p {
+            GraspPhase::Search => self.search_s,
+            GraspPhase::Align => self.align_s,
+            GraspPhase::Settle => self.settle_s,
+            GraspPhase::Reach => self.reach_s,
+            GraspPhase::Close => self.close_s,
+            GraspPhase::Lift => self.lift_s,
+            GraspPhase::ToDrop => self.to_drop_s,
+            GraspPhase::Release => self.release_s,
+            GraspPhase::Return => self.return_s,
+            GraspPhase::Stow => self.stow_s,
+            GraspPhase::Finished => f64::INFINITY,
+        }
+    }
+}
+
+/// The numbers the grasp task flies by. Positions are NED in PX4's local frame (the caller adds
+/// home to the configured offsets).
+#[derive(Debug, Clone)]
+pub struct GraspParams {
+    pub arm: ArmModel,
+    /// The search path (NED, m), flown at `search_speed_mps`, then again from its start.
+    pub search_path_ned_m: Vec<Vector3<f64>>,
+    pub search_speed_mps: f64,
+    /// Once the target is seen, the carrot moves this fast towards the grasp setpoint.
+    pub align_speed_mps: f64,
+    /// Heading held through the task (NED, rad).
+    pub yaw_rad: f64,
+    pub settle_tol_m: f64,
+    pub settle_speed_mps: f64,
+    pub settle_s: f64,
+    /// After settling, the target must be this close to the grasp point in the arm frame.
+    pub grasp_tol_m: f64,
+    /// The pre-grasp point is this far behind the grasp point along the arm's x.
+    pub approach_back_m: f64,
+    /// Climb after the close (m).
+    pub lift_m: f64,
+    pub drop_ned_m: Vector3<f64>,
+    pub return_ned_m: Vector3<f64>,
+    pub max_attempts: u32,
+    /// No target estimate for this long (s) is a lost target.
+    pub lost_target_s: f64,
+    /// No fresh vehicle state for this long (s) fails the task.
+    pub stale_vehicle_s: f64,
+    pub timeouts: PhaseTimeouts,
+}
+
+/// The vehicle as the task needs it, fresh (the runner passes `None` when it is not).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Vehicle {
+    pub p_ned_m: Vector3<f64>,
+    pub v_ned_mps: Vector3<f64>,
+    pub q_frd_to_ned: UnitQuaternion<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum GraspAction {
+    /// Hold this position setpoint (NED) and heading.
+    Hold { p_ned_m: Vector3<f64>, yaw_rad: f64 },
+    /// Move the arm; answer with [`GraspTask::arm_done`].
+    ArmMove { point: ArmPoint, wrist_rad: f64 },
+    /// Open or close the gripper; answer with [`GraspTask::gripper_done`].
+    Gripper { open: bool },
+    /// The mass in the gripper for the CoG compensation (0 once released).
+    Payload { kg: f64 },
+    /// For the journal: a phase change and why.
+    Transition {
+        from: GraspPhase,
+        to: GraspPhase,
+        reason: String,
+    },
+    /// The task is over: `Ok` after the return, `Err(reason)` after a stow.
+    Finished(Result<(), String>),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Pending {
+    Arm,
+    Gripper,
+}
+
+/// Where in a phase with several arm steps the task is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Step {
+    First,
+    Second,
+    Done,
+}
+
+pub struct GraspTask {
+    p: GraspParams,
+    phase: GraspPhase,
+    phase_started_s: f64,
+    step: Step,
+    actions: VecDeque<GraspAction>,
+    pending: Option<Pending>,
+    last_now_s: f64,
+    /// The setpoint now held, and the goal the carrot runs to.
+    carrot_ned_m: Option<Vector3<f64>>,
+    goal_ned_m: Option<Vector3<f64>>,
+    /// Search progress along the path (m of arc length).
+    search_s_m: f64,
+    target_seen_s: Option<f64>,
+    /// The target's axis at the time the wrist was set.
+    wrist_rad: f64,
+    settled_since_s: Option<f64>,
+    attempts: u32,
+    vehicle_seen_s: f64,
+    /// Why the stow was entered (reported once it is done).
+    failure: Option<String>,
+    arm_out: bool,
+}
+
+/// Where the carrot may be after `dt_s` at `speed_mps` towards `goal`.
+fn step_towards(from: Vector3<f64>, goal: Vector3<f64>, speed_mps: f64, dt_s: f64) -> Vector3<f64> {
+    let d = goal - from;
+    let max = speed_mps * dt_s.max(0.0);
+    if d.norm() <= max {
+        goal
+    } else {
+        from + d * (max / d.norm())
+    }
+}
+
+/// The point at arc length `s_m` along a closed loop over `path` (back to its start).
+fn along_loop(path: &[Vector3<f64>], s_m: f64) -> Vector3<f64> {
+    if path.len() < 2 {
+        return path.first().copied().unwrap_or_else(Vector3::zeros);
+    }
+    let legs: Vec<(Vector3<f64>, Vector3<f64>)> = path
+        .iter()
+        .zip(path.iter().cycle().skip(1))
+        .map(|(a, b)| (*a, *b))
+        .collect();
+    let total: f64 = legs.iter().map(|(a, b)| (b - a).norm()).sum();
+    if total <= 0.0 {
+        return path[0];
+    }
+    let mut s = s_m.rem_euclid(total);
+    for (a, b) in legs {
+        let len = (b - a).norm();
+        if s <= len {
+            return if len > 0.0 { a + (b - a) * (s / len) } else { a };
+        }
+        s -= len;
+    }
+    path[0]
+}
+
+impl GraspTask {
+    pub fn new(params: GraspParams, now_s: f64) -> Self {
+        let mut t = GraspTask {
+            p: params,
+            phase: GraspPhase::Search,
+            phase_started_s: now_s,
+            step: Step::First,
+            actions: VecDeque::new(),
+            pending: None,
+            last_now_s: now_s,
+            carrot_ned_m: None,
+            goal_ned_m: None,
+            search_s_m: 0.0,
+            target_seen_s: None,
+            wrist_rad: 0.0,
+            settled_since_s: None,
+            attempts: 0,
+            vehicle_seen_s: now_s,
+            failure: None,
+            arm_out: false,
+        };
+        t.actions.push_back(GraspAction::Gripper { open: true });
+        t.pending = Some(Pending::Gripper);
+        t
+    }
+
+    pub fn phase(&self) -> GraspPhase {
+        self.phase
+    }
+
+    pub fn attempts(&self) -> u32 {
+        self.attempts
+    }
+
+    /// The goal the carrot runs to (NED), for status and the log.
+    pub fn goal_ned_m(&self) -> Option<Vector3<f64>> {
+        self.goal_ned_m
+    }
+
+    pub fn poll_action(&mut self) -> Option<GraspAction> {
+        self.actions.pop_front()
+    }
+
+    fn enter(&mut self, now_s: f64, to: GraspPhase, reason: impl Into<String>) {
+        self.actions.push_back(GraspAction::Transition {
+            from: self.phase,
+            to,
+            reason: reason.into(),
+        });
+        self.phase = to;
+        self.phase_started_s = now_s;
+        self.step = Step::First;
+        self.settled_since_s = None;
+    }
+
+    fn arm(&mut self, point: ArmPoint, wrist_rad: f64) {
+        self.actions
+            .push_back(GraspAction::ArmMove { point, wrist_rad });
+        self.pending = Some(Pending::Arm);
+        self.arm_out = point != self.p.arm.hold;
+    }
+
+    fn gripper(&mut self, open: bool) {
+        self.actions.push_back(GraspAction::Gripper { open });
+        self.pending = Some(Pending::Gripper);
+    }
+
+    /// Ends the task with a failure: the arm to hold first (unless it is there), then finished.
+    fn fail(&mut self, now_s: f64, reason: String) {
+        if matches!(self.phase, GraspPhase::Stow | GraspPhase::Finished) {
+            return;
+        }
+        self.enter(now_s, GraspPhase::Stow, reason.clone());
+        self.failure = Some(reason);
+        self.pending = None;
+        self.arm(self.p.arm.hold, 0.0);
+    }
+
+    fn finish(&mut self, now_s: f64, result: Result<(), String>) {
+        let reason = match &result {
+            Ok(()) => "back at the return point".to_string(),
+            Err(e) => e.clone(),
+        };
+        self.enter(now_s, GraspPhase::Finished, reason);
+        self.pending = None;
+        self.actions.push_back(GraspAction::Finished(result));
+    }
+
+    /// The operator or a fault: stow and finish with `reason`.
+    pub fn abort(&mut self, now_s: f64, reason: &str) {
+        self.fail(now_s, format!("aborted: {reason}"));
+    }
+
+    /// The answer to an [`GraspAction::ArmMove`].
+    pub fn arm_done(&mut self, now_s: f64, result: Result<(), String>) {
+        if self.pending != Some(Pending::Arm) {
+            return;
+        }
+        self.pending = None;
+        if let Err(e) = result {
+            if self.phase == GraspPhase::Stow {
+                let why = self.failure.take().unwrap_or_default();
+                self.finish(now_s, Err(format!("{why}; the arm did not stow: {e}")));
+            } else {
+                self.fail(now_s, format!("arm: {e}"));
+            }
+            return;
+        }
+        match (self.phase, self.step) {
+            (GraspPhase::Stow, _) => {
+                let why = self.failure.take().unwrap_or_default();
+                self.finish(now_s, Err(why));
+            }
+            (GraspPhase::Reach, Step::First) => {
+                self.step = Step::Second;
+                let g = self.p.arm.grasp;
+                self.arm(g, self.wrist_rad);
+            }
+            (GraspPhase::Reach, Step::Second) => {
+                self.enter(now_s, GraspPhase::Close, "the gripper is around the target");
+                self.gripper(false);
+            }
+            (GraspPhase::Lift, _) => self.step = Step::Done,
+            // the arm back at hold after a lost target or an unconfirmed grasp
+            (GraspPhase::Search | GraspPhase::Align, _) => {}
+            _ => {}
+        }
+    }
+
+    /// The answer to a [`GraspAction::Gripper`]: `Ok(holding)` says whether the gripper stopped
+    /// on an object (its position or load), `Err` a gripper fault.
+    pub fn gripper_done(&mut self, now_s: f64, result: Result<bool, String>) {
+        if self.pending != Some(Pending::Gripper) {
+            return;
+        }
+        self.pending = None;
+        let holding = match result {
+            Ok(h) => h,
+            Err(e) => return self.fail(now_s, format!("gripper: {e}")),
+        };
+        match self.phase {
+            GraspPhase::Close if holding => {
+                self.actions.push_back(GraspAction::Payload {
+                    kg: self.p.arm.object_kg,
+                });
+                self.enter(now_s, GraspPhase::Lift, "the grasp is confirmed");
+                let up = self.carrot_ned_m.unwrap_or_else(Vector3::zeros) - Vector3::z() * self.p.lift_m;
+                self.goal_ned_m = Some(up);
+                self.arm(self.p.arm.hold, 0.0);
+            }
+            GraspPhase::Close => {
+                self.attempts += 1;
+                if self.attempts >= self.p.max_attempts {
+                    return self.fail(
+                        now_s,
+                        format!("the grasp was not confirmed in {} attempts", self.attempts),
+                    );
+                }
+                // open again, back off with the arm, align anew
+                self.enter(
+                    now_s,
+                    GraspPhase::Align,
+                    format!("the grasp was not confirmed (attempt {}); retrying", self.attempts),
+                );
+                self.actions.push_back(GraspAction::Gripper { open: true });
+                self.arm(self.p.arm.hold, 0.0);
+            }
+            GraspPhase::Release => {
+                self.actions.push_back(GraspAction::Payload { kg: 0.0 });
+                self.enter(now_s, GraspPhase::Return, "released at the drop point");
+                self.goal_ned_m = Some(self.p.return_ned_m);
+            }
+            _ => {}
+        }
+    }
+
+    /// Call at the setpoint rate (20 Hz) and after every answer.
+    pub fn update(&mut self, now_s: f64, vehicle: Option<&Vehicle>, target: Option<&TargetEstimate>) {
+        let dt_s = (now_s - self.last_now_s).max(0.0);
+        self.last_now_s = now_s;
+        if self.phase == GraspPhase::Finished {
+            return;
+        }
+        let Some(v) = vehicle else {
+            if now_s - self.vehicle_seen_s > self.p.stale_vehicle_s {
+                self.fail(
+                    now_s,
+                    format!(
+                        "the vehicle's position is stale for {:.1} s",
+                        now_s - self.vehicle_seen_s
+                    ),
+                );
+            }
+            return;
+        };
+        self.vehicle_seen_s = now_s;
+        if self.carrot_ned_m.is_none() {
+            self.carrot_ned_m = Some(v.p_ned_m);
+        }
+        if target.is_some() {
+            self.target_seen_s = Some(now_s);
+        }
+        let elapsed = now_s - self.phase_started_s;
+        if elapsed > self.p.timeouts.of(self.phase) {
+            let what = format!(
+                "{} timed out after {:.0} s",
+                self.phase.name(),
+                self.p.timeouts.of(self.phase)
+            );
+            if self.phase == GraspPhase::Stow {
+                let why = self.failure.take().unwrap_or_default();
+                return self.finish(now_s, Err(format!("{why}; {what}")));
+            }
+            return self.fail(now_s, what);
+        }
+        let lost = self
+            .target_seen_s
+            .is_none_or(|t| now_s - t > self.p.lost_target_s);
+        match self.phase {
+            GraspPhase::Search => self.search(now_s, dt_s, target),
+            GraspPhase::Align | GraspPhase::Settle | GraspPhase::Reach if lost => {
+                self.enter(now_s, GraspPhase::Search, "the target was lost");
+                if self.arm_out {
+                    self.pending = None;
+                    self.arm(self.p.arm.hold, 0.0);
+                }
+            }
+            GraspPhase::Align => self.align(now_s, dt_s, v, target),
+            GraspPhase::Settle => self.settle(now_s, v, target),
+            GraspPhase::Lift => {
+                self.fly(dt_s, self.p.align_speed_mps);
+                if self.step == Step::Done && self.reached(v) {
+                    self.enter(now_s, GraspPhase::ToDrop, "lifted with the target");
+                    self.goal_ned_m = Some(self.p.drop_ned_m);
+                }
+            }
+            GraspPhase::ToDrop => {
+                self.fly(dt_s, self.p.align_speed_mps);
+                if self.reached(v) {
+                    self.enter(now_s, GraspPhase::Release, "over the drop point");
+                    self.gripper(true);
+                }
+            }
+            GraspPhase::Return => {
+                self.fly(dt_s, self.p.align_speed_mps);
+                if self.reached(v) {
+                    self.finish(now_s, Ok(()));
+                }
+            }
+            GraspPhase::Reach | GraspPhase::Close | GraspPhase::Release | GraspPhase::Stow => {
+                self.hold()
+            }
+            GraspPhase::Finished => {}
+        }
+    }
+
+    fn hold(&mut self) {
+        if let Some(c) = self.carrot_ned_m {
+            self.actions.push_back(GraspAction::Hold {
+                p_ned_m: c,
+                yaw_rad: self.p.yaw_rad,
+            });
+        }
+    }
+
+    /// Moves the carrot towards the goal and holds it.
+    fn fly(&mut self, dt_s: f64, speed_mps: f64) {
+        if let (Some(c), Some(g)) = (self.carrot_ned_m, self.goal_ned_m) {
+            self.carrot_ned_m = Some(step_towards(c, g, speed_mps, dt_s));
+        }
+        self.hold();
+    }
+
+    /// At the goal: the carrot on it, the vehicle within `settle_tol_m`.
+    fn reached(&self, v: &Vehicle) -> bool {
+        match (self.carrot_ned_m, self.goal_ned_m) {
+            (Some(c), Some(g)) => c == g && (v.p_ned_m - g).norm() <= self.p.settle_tol_m,
+            _ => false,
+        }
+    }
+
+    fn search(&mut self, now_s: f64, dt_s: f64, target: Option<&TargetEstimate>) {
+        if target.is_some() {
+            if self.pending.is_none() {
+                self.enter(now_s, GraspPhase::Align, "the target is detected");
+            }
+            return self.hold();
+        }
+        let path = &self.p.search_path_ned_m;
+        let goal = along_loop(path, self.search_s_m);
+        let c = self.carrot_ned_m.unwrap_or(goal);
+        // first to the path's start, then along it at the search speed
+        let next = step_towards(c, goal, self.p.search_speed_mps, dt_s);
+        if next == goal {
+            self.search_s_m += self.p.search_speed_mps * dt_s;
+        }
+        self.carrot_ned_m = Some(next);
+        self.goal_ned_m = Some(goal);
+        self.hold();
+    }
+
+    fn grasp_goal(&self, target: &TargetEstimate) -> Vector3<f64> {
+        grasp_setpoint_ned(
+            &Vector3::from(target.p_ned_m),
+            self.p.yaw_rad,
+            &self.p.arm.masses.arm_to_body(),
+            self.p.arm.grasp,
+        )
+    }
+
+    fn align(&mut self, now_s: f64, dt_s: f64, v: &Vehicle, target: Option<&TargetEstimate>) {
+        if let Some(t) = target {
+            self.goal_ned_m = Some(self.grasp_goal(t));
+        }
+        self.fly(dt_s, self.p.align_speed_mps);
+        if self.pending.is_none() && self.reached(v) {
+            self.enter(now_s, GraspPhase::Settle, "at the grasp position");
+        }
+    }
+
+    fn settle(&mut self, now_s: f64, v: &Vehicle, target: Option<&TargetEstimate>) {
+        let Some(t) = target else {
+            // a frame or two without the target: hold; `lost_target_s` decides
+            return self.hold();
+        };
+        let goal = self.grasp_goal(t);
+        if let Some(g) = self.goal_ned_m {
+            if (goal - g).norm() > self.p.settle_tol_m {
+                self.goal_ned_m = Some(goal);
+                return self.enter(now_s, GraspPhase::Align, "the target estimate moved");
+            }
+        }
+        self.hold();
+        let still = (v.p_ned_m - goal).norm() <= self.p.settle_tol_m
+            && v.v_ned_mps.norm() <= self.p.settle_speed_mps;
+        if !still {
+            self.settled_since_s = None;
+            return;
+        }
+        let since = *self.settled_since_s.get_or_insert(now_s);
+        if now_s - since < self.p.settle_s {
+            return;
+        }
+        // Where the target really is for the arm, from where the vehicle really is.
+        let (at, off) = target_in_arm(
+            &Vector3::from(t.p_ned_m),
+            &v.p_ned_m,
+            &v.q_frd_to_ned,
+            &self.p.arm.masses.arm_to_body(),
+        );
+        let miss = at.distance_m(&self.p.arm.grasp).hypot(off);
+        if miss > self.p.grasp_tol_m {
+            return self.enter(
+                now_s,
+                GraspPhase::Align,
+                format!(
+                    "the target is {:.1} cm from the grasp point; realigning",
+                    miss * 100.0
+                ),
+            );
+        }
+        let named = NamedPoint {
+            name: "target",
+            point: at,
+        };
+        if let Err(e) = check_point(
+            &self.p.arm.geometry,
+            &self.p.arm.masses.base_frd_m,
+            &self.p.arm.flow,
+            &named,
+        ) {
+            return self.enter(now_s, GraspPhase::Align, format!("{e}; realigning"));
+        }
+        self.wrist_rad = wrist_from_theta(t.theta_rad);
+        self.enter(
+            now_s,
+            GraspPhase::Reach,
+            format!(
+                "settled {:.1} cm from the grasp point; wrist {:.1}°",
+                miss * 100.0,
+                self.wrist_rad.to_degrees()
+            ),
+        );
+        let g = self.p.arm.grasp;
+        let pre = ArmPoint::new(g.x_m - self.p.approach_back_m, g.y_m);
+        self.arm(pre, self.wrist_rad);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::arm::settings::default_model;
+
+    fn params() -> GraspParams {
+        GraspParams {
+            arm: default_model(),
+            search_path_ned_m: vec![
+                Vector3::new(0.0, 0.0, -1.2),
+                Vector3::new(2.0, 0.0, -1.2),
+                Vector3::new(2.0, 2.0, -1.2),
+            ],
+            search_speed_mps: 0.2,
+            align_speed_mps: 0.5,
+            yaw_rad: 0.0,
+            settle_tol_m: 0.05,
+            settle_speed_mps: 0.05,
+            settle_s: 1.0,
+            grasp_tol_m: 0.03,
+            approach_back_m: 0.08,
+            lift_m: 0.3,
+            drop_ned_m: Vector3::new(-1.0, 1.0, -1.5),
+            return_ned_m: Vector3::new(0.0, 0.0, -1.2),
+            max_attempts: 2,
+            lost_target_s: 1.5,
+            stale_vehicle_s: 0.5,
+            timeouts: PhaseTimeouts {
+                search_s: 60.0,
+                align_s: 20.0,
+                settle_s: 15.0,
+                reach_s: 8.0,
+                close_s: 3.0,
+                lift_s: 10.0,
+                to_drop_s: 30.0,
+                release_s: 3.0,
+                return_s: 30.0,
+                stow_s: 8.0,
+            },
+        }
+    }
+
+    /// A vehicle that goes wherever the setpoint is (PX4's loops are not under test here), the arm
+    /// and gripper answering at once.
+    struct Sim {
+        task: GraspTask,
+        now_s: f64,
+        vehicle: Vehicle,
+        target: Option<[f64; 3]>,
+        theta_rad: f64,
+        holds_object: bool,
+        log: Vec<GraspAction>,
+        arm_fails: bool,
+    }
+
+    impl Sim {
+        fn new(p: GraspParams) -> Sim {
+            Sim {
+                task: GraspTask::new(p, 0.0),
+                now_s: 0.0,
+                vehicle: Vehicle {
+                    p_ned_m: Vector3::new(0.0, 0.0, -1.2),
+                    v_ned_mps: Vector3::zeros(),
+                    q_frd_to_ned: UnitQuaternion::identity(),
+                },
+                target: None,
+                theta_rad: std::f64::consts::FRAC_PI_2,
+                holds_object: true,
+                log: Vec::new(),
+                arm_fails: false,
+            }
+        }
+
+        fn estimate(&self) -> Option<TargetEstimate> {
+            self.target.map(|p| TargetEstimate {
+                p_ned_m: p,
+                theta_rad: self.theta_rad,
+                inliers: 5,
+                outliers: 0,
+                spread_m: 0.005,
+                age_s: 0.05,
+            })
+        }
+
+        fn step(&mut self) {
+            self.now_s += 0.05;
+            let est = self.estimate();
+            self.task.update(self.now_s, Some(&self.vehicle), est.as_ref());
+            while let Some(a) = self.task.poll_action() {
+                match &a {
+                    GraspAction::Hold { p_ned_m, .. } => self.vehicle.p_ned_m = *p_ned_m,
+                    GraspAction::ArmMove { .. } => {
+                        let r = if self.arm_fails {
+                            Err("servo 2 silent".to_string())
+                        } else {
+                            Ok(())
+                        };
+                        self.task.arm_done(self.now_s, r);
+                    }
+                    GraspAction::Gripper { open } => {
+                        let holding = !open && self.holds_object;
+                        self.task.gripper_done(self.now_s, Ok(holding));
+                    }
+                    _ => {}
+                }
+                self.log.push(a);
+            }
+        }
+
+        fn run_until(&mut self, max_s: f64, stop: impl Fn(&Sim) -> bool) {
+            while self.now_s < max_s && !stop(self) {
+                self.step();
+            }
+        }
+
+        fn phases(&self) -> Vec<GraspPhase> {
+            let mut out = vec![GraspPhase::Search];
+            for a in &self.log {
+                if let GraspAction::Transition { to, .. } = a {
+                    out.push(*to);
+                }
+            }
+            out
+        }
+
+        fn finished(&self) -> Option<&Result<(), String>> {
+            self.log.iter().find_map(|a| match a {
+                GraspAction::Finished(r) => Some(r),
+                _ => None,
+            })
+        }
+    }
+
+    #[test]
+    fn the_whole_sequence_to_the_drop_and_back() {
+        let mut s = Sim::new(params());
+        s.run_until(3.0, |_| false);
+        assert_eq!(s.task.phase(), GraspPhase::Search);
+        let moved = s.vehicle.p_ned_m.x;
+        assert!((moved - 0.6).abs() < 0.06, "constant search speed: {moved}");
+        s.target = Some([1.5, 0.5, -0.3]);
+        s.theta_rad = 135f64.to_radians();
+        s.run_until(120.0, |s| s.finished().is_some());
+        use GraspPhase::*;
+        assert_eq!(
+            s.phases(),
+            vec![Search, Align, Settle, Reach, Close, Lift, ToDrop, Release, Return, Finished],
+            "{:#?}",
+            s.log
+        );
+        assert_eq!(s.finished(), Some(&Ok(())));
+        // the wrist at the bottle's tilt, the payload counted then released
+        let moves: Vec<_> = s
+            .log
+            .iter()
+            .filter_map(|a| match a {
+                GraspAction::ArmMove { point, wrist_rad } => Some((*point, *wrist_rad)),
+                _ => None,
+            })
+            .collect();
+        let arm = default_model();
+        assert_eq!(moves[1].0, arm.grasp);
+        assert!((moves[1].1 - 45f64.to_radians()).abs() < 1e-9, "{moves:?}");
+        assert!(moves[0].0.x_m < arm.grasp.x_m, "pre-grasp behind the grasp point");
+        let payloads: Vec<f64> = s
+            .log
+            .iter()
+            .filter_map(|a| match a {
+                GraspAction::Payload { kg } => Some(*kg),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(payloads, vec![arm.object_kg, 0.0]);
+        assert!((s.vehicle.p_ned_m - Vector3::new(0.0, 0.0, -1.2)).norm() < 1e-9);
+    }
+
+    #[test]
+    fn a_lost_target_goes_back_to_search() {
+        let mut s = Sim::new(params());
+        s.target = Some([1.0, 0.0, -0.3]);
+        s.run_until(30.0, |s| s.task.phase() == GraspPhase::Settle);
+        s.target = None;
+        s.run_until(40.0, |s| s.task.phase() == GraspPhase::Search);
+        assert_eq!(s.task.phase(), GraspPhase::Search);
+        let reason = s.log.iter().rev().find_map(|a| match a {
+            GraspAction::Transition { reason, .. } => Some(reason.clone()),
+            _ => None,
+        });
+        assert_eq!(reason.as_deref(), Some("the target was lost"));
+    }
+
+    #[test]
+    fn an_unconfirmed_grasp_retries_then_stows_and_fails() {
+        let mut s = Sim::new(params());
+        s.target = Some([1.0, 0.0, -0.3]);
+        s.holds_object = false;
+        s.run_until(120.0, |s| s.finished().is_some());
+        let closes = s
+            .log
+            .iter()
+            .filter(|a| matches!(a, GraspAction::Gripper { open: false }))
+            .count();
+        assert_eq!(closes, 2, "max_attempts");
+        assert_eq!(
+            s.finished(),
+            Some(&Err("the grasp was not confirmed in 2 attempts".to_string()))
+        );
+        assert!(s.phases().ends_with(&[GraspPhase::Stow, GraspPhase::Finished]));
+        let last_move = s.log.iter().rev().find_map(|a| match a {
+            GraspAction::ArmMove { point, .. } => Some(*point),
+            _ => None,
+        });
+        assert_eq!(last_move, Some(default_model().hold), "stowed");
+    }
+
+    #[test]
+    fn no_target_times_the_search_out() {
+        let mut s = Sim::new(params());
+        s.run_until(70.0, |s| s.finished().is_some());
+        assert_eq!(
+            s.finished(),
+            Some(&Err("search timed out after 60 s".to_string()))
+        );
+    }
+
+    #[test]
+    fn a_stale_vehicle_fails_the_task() {
+        let mut t = GraspTask::new(params(), 0.0);
+        t.gripper_done(0.0, Ok(false));
+        t.update(0.1, None, None);
+        assert_eq!(t.phase(), GraspPhase::Search);
+        t.update(0.7, None, None);
+        assert_eq!(t.phase(), GraspPhase::Stow);
+    }
+
+    #[test]
+    fn an_abort_stows_and_reports_why() {
+        let mut s = Sim::new(params());
+        s.target = Some([1.0, 0.0, -0.3]);
+        s.run_until(30.0, |s| s.task.phase() == GraspPhase::Settle);
+        s.task.abort(s.now_s, "operator");
+        s.run_until(40.0, |s| s.finished().is_some());
+        assert_eq!(s.finished(), Some(&Err("aborted: operator".to_string())));
+    }
+
+    #[test]
+    fn an_arm_fault_while_stowing_still_finishes() {
+        let mut s = Sim::new(params());
+        s.target = Some([1.0, 0.0, -0.3]);
+        s.run_until(30.0, |s| s.task.phase() == GraspPhase::Settle);
+        s.arm_fails = true;
+        s.run_until(60.0, |s| s.finished().is_some());
+        let r = s.finished().cloned().unwrap().unwrap_err();
+        assert!(r.starts_with("arm: servo 2 silent") && r.contains("did not stow"), "{r}");
+    }
+
+    #[test]
+    fn the_search_loops_its_path() {
+        let path = [Vector3::new(0.0, 0.0, 0.0), Vector3::new(1.0, 0.0, 0.0)];
+        assert_eq!(along_loop(&path, 0.5), Vector3::new(0.5, 0.0, 0.0));
+        assert_eq!(along_loop(&path, 1.5), Vector3::new(0.5, 0.0, 0.0), "on the way back");
+        assert_eq!(along_loop(&path, 2.25), Vector3::new(0.25, 0.0, 0.0));
+    }
+}

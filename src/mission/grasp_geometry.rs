@@ -1,0 +1,254 @@
+//! The grasp geometry (seed: Object Localization, Autonomous Grasping): the camera's mount
+//! (`T_C^B`), the target from the camera into the world, the vehicle position that puts the
+//! target at the arm's grasp point, and the wrist angle from the box's θ. Plain functions.
+//!
+//! Frames: body FRD, world NED (PX4's local frame), the camera's optical frame (+x right, +y
+//! down, +z forward, as [`crate::vision::localize`] returns it), the arm frame (x forward, y
+//! down, [`crate::arm::cog::MassModel::arm_to_body`] is `T_0^B`).
+//!
+//! The paper's grasp position is `p_s = p_w + T_B^W T_C^B p_t − T_B^W T_0^B p_g` with homogeneous
+//! points, i.e. `p_s = p_w + R_B^W (T_C^B p_t − T_0^B p_g)`: one attitude for the detection and
+//! the grasp. Here the two are split ([`target_ned`] at the detection's attitude, then
+//! [`grasp_setpoint_ned`] for a level body at the hold yaw), because the vehicle is tilted
+//! while it flies towards the target and level when it holds; [`paper_grasp_position`] is the
+//! equation as printed, and a test shows the two agree for a level vehicle.
+
+use std::f64::consts::{FRAC_PI_2, PI};
+
+use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+
+use crate::arm::ArmPoint;
+
+/// Where the RGB-D camera sits on the body and how far it is pitched down from forward.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraMount {
+    /// The optical centre in the body frame (FRD, m).
+    pub pos_frd_m: Vector3<f64>,
+    /// Pitch of the optical axis below the body's forward axis (rad; 0 = straight ahead).
+    pub tilt_down_rad: f64,
+}
+
+impl CameraMount {
+    /// `T_C^B`: camera optical frame → body FRD. Unpitched, optical x (right) is body y, optical
+    /// y (down) is body z, optical z (forward) is body x; the pitch turns the axis down about
+    /// body y.
+    pub fn camera_to_body(&self) -> Isometry3<f64> {
+        let straight = Rotation3::from_basis_unchecked(&[
+            Vector3::new(0.0, 1.0, 0.0),
+            Vector3::new(0.0, 0.0, 1.0),
+            Vector3::new(1.0, 0.0, 0.0),
+        ]);
+        // about +y (right) by −tilt: forward (1, 0, 0) goes to (cos, 0, sin), i.e. down in FRD
+        let pitch = Rotation3::from_axis_angle(&Vector3::y_axis(), -self.tilt_down_rad);
+        Isometry3::from_parts(
+            Translation3::from(self.pos_frd_m),
+            UnitQuaternion::from_rotation_matrix(&(pitch * straight)),
+        )
+    }
+}
+
+/// The target in the world: `p_w + R_B^W T_C^B p_t` at the attitude the frame was taken with.
+pub fn target_ned(
+    p_body_ned_m: &Vector3<f64>,
+    q_frd_to_ned: &UnitQuaternion<f64>,
+    camera_to_body: &Isometry3<f64>,
+    p_cam_m: &Vector3<f64>,
+) -> Vector3<f64> {
+    p_body_ned_m + q_frd_to_ned * (camera_to_body * Point3::from(*p_cam_m)).coords
+}
+
+/// A level body at `yaw_rad` (NED heading).
+pub fn level_at(yaw_rad: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_rad)
+}
+
+/// The grasp point `p_g` of the arm frame, in the body frame (`T_0^B p_g`).
+pub fn grasp_point_body(arm_to_body: &Isometry3<f64>, grasp: ArmPoint) -> Vector3<f64> {
+    (arm_to_body * Point3::new(grasp.x_m, grasp.y_m, 0.0)).coords
+}
+
+/// Where the body must hold (NED) so that the grasp point is on the target, level at `yaw_rad`.
+pub fn grasp_setpoint_ned(
+    target_ned_m: &Vector3<f64>,
+    yaw_rad: f64,
+    arm_to_body: &Isometry3<f64>,
+    grasp: ArmPoint,
+) -> Vector3<f64> {
+    target_ned_m - level_at(yaw_rad) * grasp_point_body(arm_to_body, grasp)
+}
+
+/// The paper's equation as printed: one attitude `q_frd_to_ned` for detection and grasp.
+pub fn paper_grasp_position(
+    p_body_ned_m: &Vector3<f64>,
+    q_frd_to_ned: &UnitQuaternion<f64>,
+    camera_to_body: &Isometry3<f64>,
+    p_cam_m: &Vector3<f64>,
+    arm_to_body: &Isometry3<f64>,
+    grasp: ArmPoint,
+) -> Vector3<f64> {
+    let t_b_w = Isometry3::from_parts(Translation3::from(*p_body_ned_m), *q_frd_to_ned);
+    let seen = t_b_w * (camera_to_body * Point3::from(*p_cam_m));
+    let reach = t_b_w * (arm_to_body * Point3::new(grasp.x_m, grasp.y_m, 0.0));
+    p_body_ned_m + (seen - reach)
+}
+
+/// Where a world point is for the arm of a body at `p_body_ned_m`, `q_frd_to_ned`: the point in
+/// the arm's plane (x forward, y down) and its distance out of that plane (m, + = body left).
+pub fn target_in_arm(
+    target_ned_m: &Vector3<f64>,
+    p_body_ned_m: &Vector3<f64>,
+    q_frd_to_ned: &UnitQuaternion<f64>,
+    arm_to_body: &Isometry3<f64>,
+) -> (ArmPoint, f64) {
+    let in_body = q_frd_to_ned.inverse() * (target_ned_m - p_body_ned_m);
+    let in_arm = arm_to_body.inverse() * Point3::from(in_body);
+    (ArmPoint::new(in_arm.x, in_arm.y), in_arm.z)
+}
+
+/// The wrist angle for a box at `theta_rad` (the long side's angle from image +x towards +y, in
+/// [0, π), docs/CONTRACTS.md): the bottle's tilt from the image vertical, in [−π/2, π/2). An
+/// upright bottle (θ = π/2) is gripped at wrist 0. The wrist turns right-handed about link 2's
+/// outward axis, which for a forward camera is the way θ turns on the image (+x towards +y);
+/// the arm then takes this angle or the one π away, whichever its limits allow
+/// ([`crate::arm::servo_map`]).
+pub fn wrist_from_theta(theta_rad: f64) -> f64 {
+    let tilt = theta_rad - FRAC_PI_2;
+    // into [−π/2, π/2): a box's axis has no direction
+    (tilt + FRAC_PI_2).rem_euclid(PI) - FRAC_PI_2
+}
+
+/// The smallest angle between two axes (π-periodic angles), rad in [0, π/2].
+pub fn axis_angle_between(a_rad: f64, b_rad: f64) -> f64 {
+    let d = (a_rad - b_rad).rem_euclid(PI);
+    d.min(PI - d)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::arm::cog::{LinkMass, MassModel};
+    use crate::arm::kinematics::PlanarJoints;
+
+    fn close(a: &Vector3<f64>, b: &Vector3<f64>, tol: f64) -> bool {
+        (a - b).norm() < tol
+    }
+
+    /// The SITL D435 (sitl/aerograsp_sitl/assets, FLU "0.14 0 -0.01": 0.14 m ahead, 0.01 m
+    /// below, 20° down).
+    fn d435() -> CameraMount {
+        CameraMount {
+            pos_frd_m: Vector3::new(0.14, 0.0, 0.01),
+            tilt_down_rad: 20f64.to_radians(),
+        }
+    }
+
+    fn arm_mount() -> Isometry3<f64> {
+        let none = LinkMass {
+            mass_kg: 0.0,
+            cog_link_m: Vector3::zeros(),
+        };
+        MassModel {
+            base_frd_m: Vector3::new(0.06, 0.0, 0.075),
+            l1_m: 0.23,
+            l2_m: 0.20,
+            link1: none,
+            link2: none,
+            battery_kg: 0.0,
+            vehicle_kg: 1.0,
+            reference: PlanarJoints {
+                shoulder_rad: 0.0,
+                elbow_rad: 0.0,
+            },
+        }
+        .arm_to_body()
+    }
+
+    #[test]
+    fn the_optical_axis_points_forward_and_down_by_the_tilt() {
+        let t = d435().camera_to_body();
+        let axis = t.rotation * Vector3::z();
+        let s = 20f64.to_radians();
+        assert!(close(&axis, &Vector3::new(s.cos(), 0.0, s.sin()), 1e-12), "{axis}");
+        // image right is body right; image down is down and a little backwards
+        assert!(close(&(t.rotation * Vector3::x()), &Vector3::y(), 1e-12));
+        let down = t.rotation * Vector3::y();
+        assert!(close(&down, &Vector3::new(-s.sin(), 0.0, s.cos()), 1e-12), "{down}");
+        // the same axes as the MuJoCo camera's xyaxes="0 -1 0 0.3420 0 0.9397" (FLU, y up)
+        assert!((down.x + 0.3420).abs() < 1e-4 && (down.z - 0.9397).abs() < 1e-4);
+    }
+
+    /// Hand-computed: a point 1 m along the optical axis of a level vehicle at (1, 2, −1.5) NED
+    /// heading east (yaw 90°) is 0.14 + cos 20° ahead (east) and 0.01 + sin 20° below.
+    #[test]
+    fn a_point_on_the_axis_lands_ahead_and_below_in_the_world() {
+        let p = target_ned(
+            &Vector3::new(1.0, 2.0, -1.5),
+            &level_at(FRAC_PI_2),
+            &d435().camera_to_body(),
+            &Vector3::new(0.0, 0.0, 1.0),
+        );
+        let s = 20f64.to_radians();
+        let want = Vector3::new(1.0, 2.0 + 0.14 + s.cos(), -1.5 + 0.01 + s.sin());
+        assert!(close(&p, &want, 1e-12), "{p} vs {want}");
+    }
+
+    /// The grasp setpoint puts the arm's grasp point on the target: round trip through
+    /// `target_in_arm`, and by hand for yaw 0.
+    #[test]
+    fn holding_at_the_setpoint_puts_the_grasp_point_on_the_target() {
+        let grasp = ArmPoint::new(0.32, 0.18);
+        let target = Vector3::new(3.0, -1.0, -0.3);
+        for yaw in [0.0, 0.7, -2.5, PI] {
+            let sp = grasp_setpoint_ned(&target, yaw, &arm_mount(), grasp);
+            let (at, off) = target_in_arm(&target, &sp, &level_at(yaw), &arm_mount());
+            assert!(at.distance_m(&grasp) < 1e-12 && off.abs() < 1e-12, "{yaw}: {at:?} {off}");
+        }
+        // yaw 0: the grasp point is 0.06 + 0.32 ahead and 0.075 + 0.18 below the body
+        let sp = grasp_setpoint_ned(&target, 0.0, &arm_mount(), grasp);
+        assert!(close(&sp, &Vector3::new(3.0 - 0.38, -1.0, -0.3 - 0.255), 1e-12), "{sp}");
+    }
+
+    #[test]
+    fn the_paper_equation_is_the_same_for_a_level_vehicle() {
+        let (p_w, p_t, grasp) = (
+            Vector3::new(0.5, -0.2, -1.2),
+            Vector3::new(0.05, 0.3, 0.9),
+            ArmPoint::new(0.32, 0.18),
+        );
+        let yaw = 0.4;
+        let q = level_at(yaw);
+        let cam = d435().camera_to_body();
+        let paper = paper_grasp_position(&p_w, &q, &cam, &p_t, &arm_mount(), grasp);
+        let split = grasp_setpoint_ned(&target_ned(&p_w, &q, &cam, &p_t), yaw, &arm_mount(), grasp);
+        assert!(close(&paper, &split, 1e-12), "{paper} vs {split}");
+        // tilted (flying towards it): the printed form keeps the tilt in the arm offset; the split
+        // form levels it, which is where the vehicle will hold
+        let tilted = q * UnitQuaternion::from_euler_angles(0.0, -0.15, 0.0);
+        let paper = paper_grasp_position(&p_w, &tilted, &cam, &p_t, &arm_mount(), grasp);
+        let split =
+            grasp_setpoint_ned(&target_ned(&p_w, &tilted, &cam, &p_t), yaw, &arm_mount(), grasp);
+        assert!((paper - split).norm() > 0.02, "a 8.6° pitch moves the arm offset by cm");
+    }
+
+    #[test]
+    fn wrist_follows_the_bottle_axis() {
+        let deg = |d: f64| d.to_radians();
+        assert!(wrist_from_theta(deg(90.0)).abs() < 1e-12, "upright");
+        assert!((wrist_from_theta(deg(135.0)) - deg(45.0)).abs() < 1e-12);
+        assert!((wrist_from_theta(deg(45.0)) + deg(45.0)).abs() < 1e-12);
+        // lying along image x: ±90°, one end of the range
+        assert!((wrist_from_theta(0.0) + deg(90.0)).abs() < 1e-12);
+        for t in [0.0, 0.3, 1.2, 2.9, 3.1] {
+            let w = wrist_from_theta(t);
+            assert!((-FRAC_PI_2..FRAC_PI_2).contains(&w), "{t} -> {w}");
+            assert!(axis_angle_between(w + FRAC_PI_2, t) < 1e-12);
+        }
+    }
+
+    #[test]
+    fn axis_angles_wrap_at_pi() {
+        assert!((axis_angle_between(0.05, PI - 0.05) - 0.1).abs() < 1e-12);
+        assert!((axis_angle_between(1.0, 1.0 + PI) - 0.0).abs() < 1e-12);
+        assert!((axis_angle_between(0.0, FRAC_PI_2) - FRAC_PI_2).abs() < 1e-12);
+    }
+}
