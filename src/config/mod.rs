@@ -325,6 +325,29 @@ mod tests {
     }
 
     #[test]
+    fn grasp_problems_name_their_keys() {
+        let src = DEFAULT_TOML
+            .replace("settle_s = 1.5", "settle_s = 25.0")
+            .replace(
+                "search_path_m = [[0.0, 0.0], [1.5, 0.0], [1.5, 1.0], [0.0, 1.0]]",
+                "search_path_m = []",
+            )
+            .replace("track_max_age_s = 0.5", "track_max_age_s = 3.0")
+            .replace("heartbeat_timeout_s = 3.5", "heartbeat_timeout_s = 0.8");
+        let problems = parse(&src).unwrap_err();
+        let fields: Vec<_> = problems.iter().filter_map(|p| p.field.as_deref()).collect();
+        for want in [
+            "grasp.settle_s",
+            "grasp.search_path_m",
+            "grasp.track_max_age_s",
+            "link.heartbeat_timeout_s",
+            "link.link_timeout_s",
+        ] {
+            assert!(fields.contains(&want), "{want} not in {problems:?}");
+        }
+    }
+
+    #[test]
     fn reports_every_problem_with_line_and_field() {
         let src = DEFAULT_TOML
             .replace("compid = 191", "compid = 1")

@@ -15,6 +15,7 @@ pub struct Config {
     pub control: ControlConfig,
     pub vision: VisionConfig,
     pub arm: ArmConfig,
+    pub grasp: GraspConfig,
     pub log: LogConfig,
 }
 
@@ -108,6 +109,49 @@ pub struct MissionConfig {
     pub hover_s: f64,
     pub position_tolerance_m: f64,
     pub phase_timeout_s: f64,
+}
+
+/// `[grasp]`: the grasp mission (mission start --kind grasp); see src/mission/grasp.rs.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GraspConfig {
+    pub camera_pos_frd_m: [f64; 3],
+    pub camera_tilt_down_deg: f64,
+    pub search_alt_m: f64,
+    pub search_path_m: Vec<[f64; 2]>,
+    pub search_speed_mps: f64,
+    pub align_speed_mps: f64,
+    pub settle_tol_m: f64,
+    pub settle_speed_mps: f64,
+    pub settle_s: f64,
+    pub grasp_tol_m: f64,
+    pub approach_back_m: f64,
+    pub lift_m: f64,
+    pub drop_m: [f64; 2],
+    pub drop_alt_m: f64,
+    pub max_attempts: u32,
+    pub lost_target_s: f64,
+    pub stale_vehicle_s: f64,
+    pub track_window_s: f64,
+    pub track_min_observations: usize,
+    pub track_gate_m: f64,
+    pub track_max_age_s: f64,
+    pub timeouts: GraspTimeoutsConfig,
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GraspTimeoutsConfig {
+    pub search_s: f64,
+    pub align_s: f64,
+    pub settle_s: f64,
+    pub reach_s: f64,
+    pub close_s: f64,
+    pub lift_s: f64,
+    pub to_drop_s: f64,
+    pub release_s: f64,
+    pub return_s: f64,
+    pub stow_s: f64,
 }
 
 #[derive(Debug, Clone, Deserialize, PartialEq)]

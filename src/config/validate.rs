@@ -189,6 +189,90 @@ pub fn validate(cfg: &Config) -> Vec<Violation> {
     r.positive("mission.position_tolerance_m", m.position_tolerance_m);
     r.positive("mission.phase_timeout_s", m.phase_timeout_s);
 
+    let g = &cfg.grasp;
+    for (i, v) in g.camera_pos_frd_m.iter().enumerate() {
+        if !v.is_finite() {
+            r.fail(&format!("grasp.camera_pos_frd_m[{i}]"), format!("must be finite, got {v}"));
+        }
+    }
+    if !(g.camera_tilt_down_deg.is_finite() && (-90.0..=90.0).contains(&g.camera_tilt_down_deg)) {
+        r.fail(
+            "grasp.camera_tilt_down_deg",
+            format!("must be within -90..=90, got {}", g.camera_tilt_down_deg),
+        );
+    }
+    r.positive("grasp.search_alt_m", g.search_alt_m);
+    r.positive("grasp.drop_alt_m", g.drop_alt_m);
+    if g.search_path_m.is_empty() {
+        r.fail("grasp.search_path_m", "needs at least one point");
+    }
+    for (i, p) in g.search_path_m.iter().enumerate() {
+        if !p.iter().all(|v| v.is_finite()) {
+            r.fail(&format!("grasp.search_path_m[{i}]"), format!("must be finite, got {p:?}"));
+        }
+    }
+    if !g.drop_m.iter().all(|v| v.is_finite()) {
+        r.fail("grasp.drop_m", format!("must be finite, got {:?}", g.drop_m));
+    }
+    for (key, v) in [
+        ("search_speed_mps", g.search_speed_mps),
+        ("align_speed_mps", g.align_speed_mps),
+        ("settle_tol_m", g.settle_tol_m),
+        ("settle_speed_mps", g.settle_speed_mps),
+        ("grasp_tol_m", g.grasp_tol_m),
+        ("lost_target_s", g.lost_target_s),
+        ("stale_vehicle_s", g.stale_vehicle_s),
+        ("track_window_s", g.track_window_s),
+        ("track_gate_m", g.track_gate_m),
+        ("track_max_age_s", g.track_max_age_s),
+    ] {
+        r.positive(&format!("grasp.{key}"), v);
+    }
+    for (key, v) in [
+        ("settle_s", g.settle_s),
+        ("approach_back_m", g.approach_back_m),
+        ("lift_m", g.lift_m),
+    ] {
+        r.non_negative(&format!("grasp.{key}"), v);
+    }
+    r.at_least_one("grasp.max_attempts", g.max_attempts);
+    if g.track_min_observations < 1 {
+        r.fail("grasp.track_min_observations", "must be at least 1, got 0");
+    }
+    if g.track_max_age_s.is_finite() && g.track_max_age_s > g.track_window_s {
+        r.fail(
+            "grasp.track_max_age_s",
+            format!(
+                "{} s is longer than grasp.track_window_s ({} s): the window forgets first",
+                g.track_max_age_s, g.track_window_s
+            ),
+        );
+    }
+    let t = &g.timeouts;
+    for (key, v) in [
+        ("search_s", t.search_s),
+        ("align_s", t.align_s),
+        ("settle_s", t.settle_s),
+        ("reach_s", t.reach_s),
+        ("close_s", t.close_s),
+        ("lift_s", t.lift_s),
+        ("to_drop_s", t.to_drop_s),
+        ("release_s", t.release_s),
+        ("return_s", t.return_s),
+        ("stow_s", t.stow_s),
+    ] {
+        r.positive(&format!("grasp.timeouts.{key}"), v);
+    }
+    if g.settle_s.is_finite() && t.settle_s.is_finite() && g.settle_s >= t.settle_s {
+        r.fail(
+            "grasp.settle_s",
+            format!(
+                "{} s is not shorter than grasp.timeouts.settle_s ({} s): it could never settle",
+                g.settle_s, t.settle_s
+            ),
+        );
+    }
+
     let c = &cfg.control;
     if c.max_line_bytes < 64 {
         r.fail(

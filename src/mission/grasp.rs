@@ -24,7 +24,8 @@ use serde::Serialize;
 use super::grasp_geometry::{grasp_setpoint_ned, target_in_arm, wrist_from_theta};
 use crate::arm::workspace::{check_point, NamedPoint};
 use crate::arm::{ArmModel, ArmPoint};
-use crate::estimation::TargetEstimate;
+use crate::config::GraspConfig;
+use crate::estimation::{TargetEstimate, TrackConfig};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -122,6 +123,55 @@ pub struct GraspParams {
     /// No fresh vehicle state for this long (s) fails the task.
     pub stale_vehicle_s: f64,
     pub timeouts: PhaseTimeouts,
+}
+
+impl GraspParams {
+    /// From `[grasp]`, with the places made absolute: the search and drop points are offsets
+    /// from `home_ned_m` at their heights above it (NED: up is −z).
+    pub fn from_config(g: &GraspConfig, arm: ArmModel, home_ned_m: Vector3<f64>, yaw_rad: f64) -> Self {
+        let at = |xy: [f64; 2], alt_m: f64| home_ned_m + Vector3::new(xy[0], xy[1], -alt_m);
+        let t = &g.timeouts;
+        GraspParams {
+            arm,
+            search_path_ned_m: g.search_path_m.iter().map(|p| at(*p, g.search_alt_m)).collect(),
+            search_speed_mps: g.search_speed_mps,
+            align_speed_mps: g.align_speed_mps,
+            yaw_rad,
+            settle_tol_m: g.settle_tol_m,
+            settle_speed_mps: g.settle_speed_mps,
+            settle_s: g.settle_s,
+            grasp_tol_m: g.grasp_tol_m,
+            approach_back_m: g.approach_back_m,
+            lift_m: g.lift_m,
+            drop_ned_m: at(g.drop_m, g.drop_alt_m),
+            return_ned_m: at([0.0, 0.0], g.search_alt_m),
+            max_attempts: g.max_attempts,
+            lost_target_s: g.lost_target_s,
+            stale_vehicle_s: g.stale_vehicle_s,
+            timeouts: PhaseTimeouts {
+                search_s: t.search_s,
+                align_s: t.align_s,
+                settle_s: t.settle_s,
+                reach_s: t.reach_s,
+                close_s: t.close_s,
+                lift_s: t.lift_s,
+                to_drop_s: t.to_drop_s,
+                release_s: t.release_s,
+                return_s: t.return_s,
+                stow_s: t.stow_s,
+            },
+        }
+    }
+}
+
+/// The target track's settings from `[grasp]`.
+pub fn track_config(g: &GraspConfig) -> TrackConfig {
+    TrackConfig {
+        window_s: g.track_window_s,
+        min_observations: g.track_min_observations,
+        gate_m: g.track_gate_m,
+        max_age_s: g.track_max_age_s,
+    }
 }
 
 /// The vehicle as the task needs it, fresh (the runner passes `None` when it is not).
@@ -869,6 +919,24 @@ mod tests {
         s.run_until(60.0, |s| s.finished().is_some());
         let r = s.finished().cloned().unwrap().unwrap_err();
         assert!(r.starts_with("arm: servo 2 silent") && r.contains("did not stow"), "{r}");
+    }
+
+    /// The shipped `[grasp]` flies the whole sequence too, from a home that is not the origin.
+    #[test]
+    fn the_shipped_config_flies_the_sequence() {
+        let cfg = crate::config::parse(crate::config::DEFAULT_TOML).unwrap();
+        let home = Vector3::new(2.0, -1.0, -0.1);
+        let p = GraspParams::from_config(&cfg.grasp, default_model(), home, 0.0);
+        assert_eq!(p.search_path_ned_m[0], home + Vector3::new(0.0, 0.0, -cfg.grasp.search_alt_m));
+        let mut s = Sim::new(p);
+        s.vehicle.p_ned_m = home + Vector3::new(0.0, 0.0, -1.2);
+        s.run_until(5.0, |_| false);
+        s.target = Some([3.0, -0.8, -0.35]);
+        s.run_until(200.0, |s| s.finished().is_some());
+        assert_eq!(s.finished(), Some(&Ok(())), "{:#?}", s.phases());
+        assert!((s.vehicle.p_ned_m - (home - Vector3::z() * cfg.grasp.search_alt_m)).norm() < 1e-9);
+        let tc = track_config(&cfg.grasp);
+        assert!(tc.max_age_s <= tc.window_s);
     }
 
     #[test]

@@ -29,6 +29,13 @@ pub struct CameraMount {
 }
 
 impl CameraMount {
+    pub fn from_config(g: &crate::config::GraspConfig) -> Self {
+        CameraMount {
+            pos_frd_m: Vector3::from(g.camera_pos_frd_m),
+            tilt_down_rad: g.camera_tilt_down_deg.to_radians(),
+        }
+    }
+
     /// `T_C^B`: camera optical frame → body FRD. Unpitched, optical x (right) is body y, optical
     /// y (down) is body z, optical z (forward) is body x; the pitch turns the axis down about
     /// body y.
