@@ -169,6 +169,8 @@ class Px4Sim:
             rec["arm"] = [round(j["shoulder"], 4), round(j["elbow"], 4), round(j["wrist"], 4)]
             rec["slider_m"] = round(j["slider"], 4)
             rec["cog_x_cm"] = round(float(self.world.cog_frd_m()[0]) * 100, 3)
+        # the bottle and the gripper (world.grasp_state): what the grasp mission is judged by
+        rec["grasp"] = self.world.grasp_state()
         self.truth_log.write(json.dumps(rec) + "\n")
 
     # ---- the loop ------------------------------------------------------------------------------

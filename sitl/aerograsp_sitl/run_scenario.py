@@ -7,7 +7,8 @@ object. Its keys are a contract, documented in sitl/README.md:
 
     outcome "success" | "failed", reason, judged, scenario, phases {name: sim time s},
     hover_std_cm {x, y, z}, max_tilt_deg, crashed, ev_delay_est_ms, realtime_factor,
-    mission_rc, failsafe {...} (fault scenarios), log_dir
+    mission_rc, failsafe {...} (fault scenarios), log_dir; for [mission] kind = "grasp" also
+    grasped, dropped_in_zone, theta_err_deg, target_pos_err_cm, mission_time_s (grasp_figures)
 
 Exit status: 0 success, 1 failed, 2 the run could not be set up (bad scenario, no daemon binary).
 """
@@ -29,6 +30,12 @@ from . import harness
 from .px4.link import parse_udp_address
 from .scenario import ScenarioError, load_scenario
 
+GRIP_CLOSED_BELOW = 0.5  # the gripper's commanded opening (0 closed .. 1 open) under this is a close
+HELD_GAP_S = 0.1  # a held bottle may lose a finger's contact this long (a contact flicker) and still be held
+HELD_MIN_S = 0.5  # held at least this long (from leaving its support to the release) to count as grasped
+REST_WINDOW_S = 0.5  # the bottle is at rest at the end: moved under REST_TOL_M over this window
+REST_TOL_M = 0.01
+GRASP_KEYS = ("grasped", "dropped_in_zone", "theta_err_deg", "target_pos_err_cm", "mission_time_s")
 HOVER_SETTLE_S = 1.0  # the first second of the hover phase is the settling of the takeoff
 END_WAIT_S = 30.0  # after the mission (or the daemon's death): time to land and disarm
 
@@ -69,6 +76,8 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
            "hover_alt_err_cm": None, "hover_pos_err_cm": None, "hover_s": None, "ekf_err_cm": None,
            "ekf_vs_vio_cm": None, "control_err_std_cm": None,
            "ulog": stats.get("ulog") if stats else None}
+    if scenario.mission["kind"] == "grasp":
+        out.update(dict.fromkeys(GRASP_KEYS))
     for ev in events:
         if ev.get("event") == "phase" and ev.get("phase") not in out["phases"]:
             out["phases"][ev["phase"]] = wall_to_sim(truth, ev["_wall"])
@@ -136,6 +145,10 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
         if gcs is not None and "p_vio_ned" in truth[0]:
             out["ekf_err_cm"] = ekf_error_cm(truth, gcs.get("local_positions", []), t0, t1)
             out["ekf_vs_vio_cm"] = ekf_error_cm(truth, gcs.get("local_positions", []), t0, t1, "p_vio_drifted_ned")
+    grasp = scenario.mission["kind"] == "grasp"
+    if grasp:
+        zone = scenario.drop_zone
+        out.update(grasp_figures(truth, events, zone[0] if zone else None, zone[1] if zone else 0.3))
     last = truth[-1]
     landed_disarmed = last["on_ground"] and not last["armed"]
     rtf = out["realtime_factor"]
@@ -180,6 +193,11 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
                 problems.append("the arm sweep never started (no sweep_start event)")
             elif sw["end_s"] is None:
                 problems.append(f"the arm sweep did not complete: {sw['failed'] or 'no sweep_end event'}")
+        if grasp:
+            if not out["grasped"]:
+                problems.append("the bottle was not grasped (held from its support until the release)")
+            if out["dropped_in_zone"] is False:
+                problems.append("the bottle is not at rest in the drop zone")
         if scenario.mission["kind"] in ("hover", "arm-sweep"):
             sd = out["hover_std_cm"]
             if sd is None:
@@ -209,6 +227,135 @@ def judge(scenario, truth, events, mission_rc, stats, killed_at_wall, ev_delay_m
     else:
         out["outcome"] = "success"
         out["reason"] = "all checks passed"
+    return out
+
+
+# ---- the grasp mission's figures ----------------------------------------------------------------
+
+def axis_error_deg(bottle_axis, grip_approach, grip_axis) -> float | None:
+    """The wrist's error against the bottle (deg, 0-90; an axis has no direction, so the angle is
+    π-periodic): the angle, about the gripper's approach axis, between the bottle's axis and the
+    gripper's axis (the line in the fingers' plane across the approach, world.gripper_axes_ned).
+    It is how far the wrist must turn to put the bottle's axis in the fingers' plane: a bottle
+    along the fingers is gripped whatever its angle within that plane."""
+    a, x, z = (np.asarray(v, float) for v in (bottle_axis, grip_approach, grip_axis))
+    na, nx, nz = np.linalg.norm(a), np.linalg.norm(x), np.linalg.norm(z)
+    if min(na, nx, nz) < 1e-9:
+        return None
+    a, x, z = a / na, x / nx, z / nz
+    ap = a - float(a @ x) * x  # the bottle's axis seen along the approach
+    if np.linalg.norm(ap) < 1e-6:
+        return 90.0  # the bottle points along the approach: no wrist angle puts it across the fingers
+    y = np.cross(z, x)
+    return round(math.degrees(math.atan2(abs(float(ap @ y)), abs(float(ap @ z)))), 2)
+
+
+def _close_times_from_truth(rows) -> list[float]:
+    """Times the gripper's command went from open to closed (truth rows with "grasp")."""
+    out = []
+    prev = None
+    for r in rows:
+        closed = r["grasp"]["grip_cmd"] < GRIP_CLOSED_BELOW
+        if closed and prev is False:
+            out.append(r["t"])
+        prev = closed
+    return out
+
+
+def _row_at(rows, t: float):
+    """The first row at or after t (the last row if t is past the end)."""
+    tt = [r["t"] for r in rows]
+    i = int(np.searchsorted(tt, t - 1e-9))
+    return rows[min(i, len(rows) - 1)]
+
+
+def vio_to_world_ned(truth_row, target_local_ned, rot_xy: np.ndarray) -> np.ndarray:
+    """A point in PX4's local frame (the VIO's: EKF2 fuses the VIO in it; the daemon's setpoints
+    and target estimates are in it) into the world's NED, by the vehicle's two positions in the
+    truth row (``p`` world, ``p_vio_ned`` the same point in the VIO's frame) and the frame's yaw."""
+    t = np.asarray(target_local_ned, float)
+    if "p_vio_ned" not in truth_row:
+        return t  # no VIO frame in the log (the stand-in's log): the frames are taken as equal
+    p, pv = np.asarray(truth_row["p"], float), np.asarray(truth_row["p_vio_ned"], float)
+    out = p + (t - pv)
+    out[:2] = p[:2] + rot_xy @ (t[:2] - pv[:2])
+    return out
+
+
+def grasp_figures(truth, events, drop_zone_ned_m=None, drop_zone_radius_m: float = 0.3) -> dict:
+    """The grasp mission's figures from the truth log (rows with "grasp", world.grasp_state) and
+    the daemon's events (each with "_wall"):
+
+    grasped: the bottle left its support with the gripper (held: both fingers on it, off the cube
+      and the floor) and stayed held (finger gaps up to HELD_GAP_S) until the gripper was
+      commanded open, for at least HELD_MIN_S. None without grasp rows.
+    dropped_in_zone: at the end the bottle is at rest (moved < REST_TOL_M over REST_WINDOW_S), not
+      touched by a finger and within drop_zone_radius_m of drop_zone_ned_m horizontally (None
+      without a drop zone).
+    theta_err_deg: axis_error_deg at the moment of the close: the daemon's {"event": "grasp",
+      "what": "close"} if it sent one, else the truth's command going closed; of several closes
+      (retries), the last one before the bottle was first held, or the last one of all.
+    target_pos_err_cm: that close event's "target_ned_m" (PX4's local frame) against the bottle's
+      centre (the middle of its axis) at the close, cm; None without such an event.
+    mission_time_s: the first daemon event to mission_end (simulated s)."""
+    out = dict.fromkeys(GRASP_KEYS)
+    if truth and events:
+        t_start = wall_to_sim(truth, events[0]["_wall"])
+        end = [e for e in events if e.get("event") == "mission_end"]
+        if end and t_start is not None:
+            out["mission_time_s"] = round(wall_to_sim(truth, end[-1]["_wall"]) - t_start, 2)
+    rows = [r for r in truth or [] if "grasp" in r]
+    if not rows:
+        return out
+    # held from leaving the support to the release (the command going open again)
+    i0 = next((i for i, r in enumerate(rows) if r["grasp"]["held"]), None)
+    if i0 is None:
+        out["grasped"] = False
+    else:
+        t_held = rows[i0]["t"]
+        j = next((k for k in range(i0 + 1, len(rows)) if rows[k]["grasp"]["grip_cmd"] >= GRIP_CLOSED_BELOW),
+                 len(rows))
+        ok, gap_from = True, None
+        for r in rows[i0:j]:
+            g = r["grasp"]
+            if g["on_floor"] or g["on_cube"] or g["taped"]:
+                ok = False  # back on a support before the release: dropped or put down
+                break
+            if g["held"]:
+                gap_from = None
+            elif gap_from is None:
+                gap_from = r["t"]
+            elif r["t"] - gap_from > HELD_GAP_S:
+                ok = False  # slipped out of the fingers
+                break
+        t_release = rows[j]["t"] if j < len(rows) else rows[-1]["t"]
+        out["grasped"] = ok and t_release - t_held >= HELD_MIN_S
+    # the moment of the close
+    close_evs = [(wall_to_sim(truth, e["_wall"]), e) for e in events or []
+                 if e.get("event") == "grasp" and e.get("what") == "close"]
+    closes = close_evs or [(t, None) for t in _close_times_from_truth(rows)]
+    if closes:
+        t_first_held = rows[i0]["t"] if i0 is not None else math.inf
+        before = [c for c in closes if c[0] is not None and c[0] <= t_first_held]
+        t_close, ev = (before or closes)[-1]
+        if t_close is not None:
+            row = _row_at(rows, t_close)
+            g = row["grasp"]
+            out["theta_err_deg"] = axis_error_deg(g["bottle_axis"], g["grip_approach"], g["grip_axis"])
+            tgt = ev.get("target_ned_m") if ev else None
+            if (isinstance(tgt, list) and len(tgt) == 3
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in tgt)):
+                world = vio_to_world_ned(row, tgt, vio_to_world_xy(truth))
+                out["target_pos_err_cm"] = round(float(np.linalg.norm(world - np.asarray(g["bottle_p"]))) * 100, 2)
+    # at rest in the zone at the end
+    if drop_zone_ned_m is not None:
+        last = rows[-1]
+        win = [r for r in rows if r["t"] >= last["t"] - REST_WINDOW_S]
+        ps = np.array([r["grasp"]["bottle_p"] for r in win])
+        at_rest = len(win) >= 2 and float(np.linalg.norm(ps.max(axis=0) - ps.min(axis=0))) < REST_TOL_M
+        d = math.hypot(last["grasp"]["bottle_p"][0] - drop_zone_ned_m[0],
+                       last["grasp"]["bottle_p"][1] - drop_zone_ned_m[1])
+        out["dropped_in_zone"] = bool(at_rest and last["grasp"]["fingers"] == 0 and d <= drop_zone_radius_m)
     return out
 
 
@@ -397,11 +544,14 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
     if not sim_ctx:
         end = [e for e in events if e.get("event") == "mission_end"]
         ok = rc == 0 and bool(end) and end[-1].get("outcome") == "success"
-        return {"outcome": "success" if ok else "failed", "judged": False,
-                "reason": "external autopilot: judged by the mission result only, no ground truth",
-                "scenario": scenario.name, "phases": {}, "hover_std_cm": None, "max_tilt_deg": None,
-                "crashed": None, "ev_delay_est_ms": ev_delay, "realtime_factor": None, "mission_rc": rc,
-                "log_dir": str(logs)}
+        out = {"outcome": "success" if ok else "failed", "judged": False,
+               "reason": "external autopilot: judged by the mission result only, no ground truth",
+               "scenario": scenario.name, "phases": {}, "hover_std_cm": None, "max_tilt_deg": None,
+               "crashed": None, "ev_delay_est_ms": ev_delay, "realtime_factor": None, "mission_rc": rc,
+               "log_dir": str(logs)}
+        if scenario.mission["kind"] == "grasp":
+            out.update(dict.fromkeys(GRASP_KEYS))
+        return out
     gcs_data = None
     if gcs is not None:
         gcs_data = {"heartbeats": gcs.heartbeats(), "local_positions": gcs.local_positions()}

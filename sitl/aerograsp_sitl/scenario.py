@@ -7,7 +7,12 @@ Layout (every table optional except `mission`; unknown keys are errors):
     autopilot = "px4" (real PX4 SITL firmware, the default) | "standin" (the Python look-alike)
     [mission]  kind = "hover" | "arm-sweep" | "grasp", takeoff_alt_m, hover_s, timeout_s, start_after_s (simulated
                seconds after boot before the mission is started: the vehicle sits on the ground)
-    [vehicle]  passed to World as is (the vehicle author's keys)
+    [vehicle]  passed to World as is (the vehicle author's keys); the target's and the grasp's are
+               checked here too: target_pos_m [x, y(, z)], target_yaw_deg, bottle_tilt_deg (-80..80),
+               tape_peel_n (> 0, N: the pull-off that peels a tilted bottle's tape, world.py),
+               drop_zone_ned_m [x, y] and drop_zone_radius_m (> 0, default 0.3): where the grasp
+               mission is to leave the bottle at rest (required for kind "grasp"; the judge's
+               dropped_in_zone)
     [controller]  PX4 controller parameters by name (MPC_XY_P = ...)
     [params]   PX4 parameters at boot on top of the airframe (sitl/px4/airframes/; real PX4 gets them
                as PX4_PARAM_<NAME> and any PX4 name is taken; the stand-in knows its own list)
@@ -92,6 +97,14 @@ class Scenario:
     daemon: dict = field(default_factory=dict)
 
     @property
+    def drop_zone(self) -> tuple[list[float], float] | None:
+        """([x, y] world NED, radius m) of the grasp mission's drop zone, or None."""
+        c = self.vehicle.get("drop_zone_ned_m")
+        if c is None:
+            return None
+        return [float(x) for x in c], float(self.vehicle.get("drop_zone_radius_m", 0.3))
+
+    @property
     def camera_rate_hz(self) -> float:
         return self.camera["rate_hz"]
 
@@ -113,6 +126,33 @@ def _check(where: str, key: str, value, typ):
     if not isinstance(value, typ):
         raise ScenarioError(f"{where}: key '{key}' must be a {typ.__name__}, got {value!r}")
     return value
+
+
+def _numbers(where: str, key: str, value, n_min: int, n_max: int) -> list[float]:
+    if (not isinstance(value, list) or not n_min <= len(value) <= n_max
+            or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) for x in value)):
+        want = f"{n_min}" if n_min == n_max else f"{n_min} or {n_max}"
+        raise ScenarioError(f"{where}: key '{key}' must be {want} numbers, got {value!r}")
+    return [float(x) for x in value]
+
+
+def _check_vehicle_target(where: str, vehicle: dict, kind: str) -> None:
+    """The target's and the grasp's [vehicle] keys, checked before anything starts (World checks
+    them again, with the rest of its keys)."""
+    if "target_pos_m" in vehicle:
+        _numbers(where, "vehicle.target_pos_m", vehicle["target_pos_m"], 2, 3)
+    if "drop_zone_ned_m" in vehicle:
+        _numbers(where, "vehicle.drop_zone_ned_m", vehicle["drop_zone_ned_m"], 2, 2)
+    elif kind == "grasp":
+        raise ScenarioError(f"{where}: missing key 'vehicle.drop_zone_ned_m' ([x, y] NED, m: where the grasp "
+                            f"mission is to leave the bottle; the judge's dropped_in_zone)")
+    for key, lo, hi, open_lo in (("target_yaw_deg", -360.0, 360.0, False), ("bottle_tilt_deg", -80.0, 80.0, False),
+                                 ("tape_peel_n", 0.0, 1000.0, True), ("drop_zone_radius_m", 0.0, 100.0, True)):
+        if key in vehicle:
+            v = _check(where, f"vehicle.{key}", vehicle[key], float)
+            if not (lo < v <= hi if open_lo else lo <= v <= hi):
+                raise ScenarioError(f"{where}: key 'vehicle.{key}' must be in {'(' if open_lo else '['}{lo}, {hi}], "
+                                    f"got {vehicle[key]!r}")
 
 
 def parse_scenario(data: dict, path: str = "<scenario>") -> Scenario:
@@ -201,6 +241,7 @@ def parse_scenario(data: dict, path: str = "<scenario>") -> Scenario:
         num = _check(path, f"params.{key}", value, float)
         # an integer stays an integer: PX4 types its INT32 parameters
         params[key] = value if isinstance(value, int) else num
+    _check_vehicle_target(path, free["vehicle"], m["kind"])
     for key, value in free["controller"].items():
         _check(path, f"controller.{key}", value, float)
     for key, value in free["daemon"].items():

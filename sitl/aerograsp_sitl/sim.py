@@ -162,6 +162,8 @@ class Sim:
             "crashed": bool(truth.crashed), "armed": armed, "mode": [main, sub],
             "failsafe": c.failsafe, "landed": c.landed, "xy_valid": self.ap.ekf.xy_valid(t),
         }
+        # the bottle and the gripper (world.grasp_state): what the grasp mission is judged by
+        rec["grasp"] = self.world.grasp_state()
         self.truth_log.write(json.dumps(rec) + "\n")
 
     # ---- MAVLink I/O ----------------------------------------------------------------------------

@@ -35,17 +35,43 @@ towards down, the paper's downward-elbow convention), L1 = 0.23 m, L2 = 0.20 m t
 0 closed .. 1 open = 10 cm), the battery slides ±0.14 m along body x. All are position servos
 (``set_arm_targets``; ``arm_joint_positions`` reads back what the servos would report). ``STOW``
 folds the arm under the hub, out of the camera's view, with the CoG at the geometric centre
-(``cog_frd_m``). A tilted bottle is taped to the cube (a weld) until both fingers hold it.
+(``cog_frd_m``).
+
+Grasp physics (honest: the bottle is held by contact and friction only). The fingers are PLA
+(friction 0.4 against the PET, plastic on plastic, set by the fingers' geom priority; condim 4),
+each pushed by an 8 N position servo: closed on the 6.5 cm bottle the servo is at its force limit
+(16 N of normal force measured), so friction can carry 6.4 N against the bottle's 0.2 N (33x).
+A bottle whose axis is out of the fingers' plane is wider across the jaw than its 10 cm opening;
+measured (tests/test_grasp_physics.py, approach along link 2): up to ~38° off, the squeeze turns
+the bottle into the jaw and lifts it crooked (a parallel jaw self-aligns a light cylinder); at 45°
+off an upright bottle squirts out and falls over, and the fingers slip off a taped one on the
+lift; at 60° the fingertips knock an upright bottle over on the way in. A tilted bottle is
+taped to the cube, as in the paper's oblique test: a weld that peels only under a real pull,
+when its tension (MuJoCo's ``efc_force`` of the weld's translational rows along the cube's top
+normal, ``tape_pull_n()``) stays over ``tape_peel_n`` for ``TAPE_PEEL_HOLD_S`` (50 ms: a peel
+front needs time to run). Measured (bottle at 45°): at rest the tape is in compression (-0.2 N),
+fingers closing on it keep it there (-0.3 to -0.5 N, with 0.4 N of shear and 0.07 N m of moment
+while an off-centre grip centres the bottle), a gripper lifting it pulls 1.1-1.4 N (the cube's
+weight hanging on it) and peels it within 60 ms. So finger contact alone never peels it; only a
+pull-off does, and ``tape_peel_n`` (0.8 N) must stay below the cube's weight (1.18 N), or the
+cube comes up with the bottle. An upright bottle just stands on the cube (no weld). Queries for
+the judge: ``bottle_held()`` (both fingers touch it and it touches neither the cube nor the
+floor), ``bottle_axis_ned()``, ``bottle_centre_ned()``, ``gripper_axes_ned()``,
+``gripper_open_cmd()``, ``grasp_state()`` (all of them, for the truth log).
 
 Beyond the contract: ``reset()``, ``cog_frd_m()``, ``arm_joint_positions()``, ``cube_pose()``,
-``tape_active`` / ``tape_release()``, ``intrinsics()``, ``camera_pose_ned()``, ``snapshot()``
-(for rendering on another thread, see ``RgbdRenderer``), ``thrust_n``, ``motor_w``,
+``tape_active`` / ``tape_release()`` / ``tape_pull_n()`` / ``tape_peak_n`` / ``tape_peeled_at_s``,
+the grasp queries above, ``intrinsics()``, ``camera_pose_ned()``, ``snapshot()`` (for rendering
+on another thread, see ``RgbdRenderer``), ``thrust_n``, ``motor_w``,
 ``crash_reason``, ``total_mass_kg``, ``hover_w``.
 
 Scenario keys (all optional): ``start_pos_ned_m`` [x, y] (on the ground), ``start_yaw_deg``,
 ``target_pos_m`` [x, y] or [x, y, z] NED of the cube's bottom centre on the ground (default
 [2, 0]: 2 m ahead of the vehicle, which starts facing north), ``target_yaw_deg``,
-``bottle_tilt_deg`` (tilted about the cube's x axis and held by a tape weld), ``camera_pitch_deg``
+``bottle_tilt_deg`` (tilted about the cube's x axis and held by a tape weld), ``tape_peel_n``
+(0.8 N: the pull-off tension that peels the tape; below the cube's 1.18 N weight, see above),
+``drop_zone_ned_m`` [x, y] and ``drop_zone_radius_m`` (0.3; where the grasp mission is to leave
+the bottle: only the judge reads them, World validates them with the rest), ``camera_pitch_deg``
 (down, default 20), ``camera_width``/``camera_height`` (424×240), ``camera_shadows`` (False:
 shadows double a software-rendered frame's cost), ``wind_gust_std_mps`` (0) and
 ``wind_gust_tau_s`` (2 s): Gauss–Markov gusts on the mean wind, ``depth_noise`` (True:
@@ -93,6 +119,15 @@ SLIDER_RANGE_M = (-0.14, 0.14)
 CAMERA_POS_FRD_M = np.array([0.14, 0.0, 0.01])
 RANGEFINDER_POS_FRD_M = np.array([-0.06, -0.06, 0.025])
 GRIPPER_MAX_HALF_GAP_M = 0.05
+# The tape: the default pull-off force (N). It must stay below the cube's weight (0.12 kg, 1.18 N):
+# a stronger tape lifts the cube with the bottle (it does in the simulation, and would for real).
+TAPE_PEEL_N = 0.8
+# ... and how long the tension must stay over it (s): a peel front takes time to run along the
+# tape; a knock is not a peel.
+TAPE_PEEL_HOLD_S = 0.05
+# The bottle: 20 cm tall, its base centre is its body origin, its axis body +z; the centre of
+# the axis (10 cm up) is the point the judge compares the daemon's target estimate with.
+BOTTLE_HEIGHT_M = 0.20
 # The stow pose: the arm folded under the hub (shoulder, elbow, wrist rad; gripper open 0..1;
 # slider m), which puts the CoG at the geometric centre (the paper's symmetric placement).
 STOW = (0.5, 2.55, 0.0, 1.0, 0.0)
@@ -201,7 +236,9 @@ SCENARIO_KEYS = frozenset((
     "wind_ned_mps", "wind_gust_std_mps", "wind_gust_tau_s",
     "motor_tau_s", "rotor_thrust_max_n", "downwash", "ground_effect", "imu_gyro_noise_rad_s",
     "imu_accel_noise_mps2", "imu_gyro_bias_rad_s", "range_noise_m", "range_latency_s",
-    "crash_tilt_deg", "crash_impact_mps",
+    "crash_tilt_deg", "crash_impact_mps", "tape_peel_n",
+    # read by the judge (run_scenario.grasp_figures): the drop zone of the grasp mission
+    "drop_zone_ned_m", "drop_zone_radius_m",
     # read by hil.HilSensors (the accelerometer bias PX4's EKF2 estimates), not by World
     "imu_accel_bias_mps2"))
 
@@ -251,6 +288,10 @@ class World:
         self.gyro_bias_frd = _vec(cfg, "imu_gyro_bias_rad_s", 3, 3, [0.0, 0.0, 0.0])
         self.crash_tilt_rad = math.radians(_num(cfg, "crash_tilt_deg", 60.0, 1.0, 180.0))
         self.crash_impact_mps = _num(cfg, "crash_impact_mps", 2.5, 0.1, 100.0)
+        self.tape_peel_n = _num(cfg, "tape_peel_n", TAPE_PEEL_N, 0.05, 1000.0)
+        self.drop_zone_ned_m = (_vec(cfg, "drop_zone_ned_m", 2, 2, [0.0, 0.0])
+                                if "drop_zone_ned_m" in cfg else None)
+        self.drop_zone_radius_m = _num(cfg, "drop_zone_radius_m", 0.3, 0.01, 100.0)
         self.cam_width = int(_num(cfg, "camera_width", 424, 16, m.vis.global_.offwidth))
         self.cam_height = int(_num(cfg, "camera_height", 240, 16, m.vis.global_.offheight))
         self.camera_shadows = bool(cfg.get("camera_shadows", False))
@@ -280,6 +321,14 @@ class World:
         self._finger_geoms = {m.geom("finger_l").id: 1, m.geom("finger_r").id: 2}
         self._bottle_geoms = frozenset(i for i in range(m.ngeom) if m.geom_bodyid[i] == self._bottle)
         self._tape = m.equality("tape").id
+        self._cube_geoms = frozenset(i for i in range(m.ngeom) if m.geom_bodyid[i] == self._cube)
+        self._floor_geom = m.geom("floor").id
+        self._gripper = m.body("gripper").id
+        self._act_finger = (self._act["finger_l"], self._act["finger_r"])
+        self._cnstr_equality = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+        self._tape_over = 0
+        self.tape_peeled_at_s: Optional[float] = None
+        self.tape_peak_n = 0.0
         self._wind_enu_t = tuple(float(v) for v in self.wind_enu)
         self._motor_alpha = 1.0 - math.exp(-self.dt_s / self.motor_tau_s)
         self._w_mean = 0.0
@@ -352,6 +401,9 @@ class World:
         self.thrust_n = np.zeros(6)
         self.crashed = False
         self.crash_reason = ""
+        self._tape_over = 0
+        self.tape_peeled_at_s = None
+        self.tape_peak_n = 0.0
         self._feet_down = self._feet_in_contact()
         self.on_ground = self._feet_down
         self._steps = 0
@@ -413,6 +465,8 @@ class World:
         self._steps = k + 1
         if k % 2 == 0:
             self._contacts(v_down_before)
+            if d.eq_active[self._tape]:
+                self._tape_check()
         if k % 5 == 0:
             self._range_latest = self.rangefinder.update(self.time_s, self._ray_down)
 
@@ -475,20 +529,14 @@ class World:
             d.xfrc_applied[body, 0:3] = R @ f_body
 
     def _contact_kinds(self) -> tuple[bool, bool]:
-        """(a foot or leg touches the scene, the airframe touches the scene); also peels the tape
-        off a tilted bottle once both fingers hold it (the gripper has it)."""
+        """(a foot or leg touches the scene, the airframe touches the scene)."""
         d = self.data
         n = d.ncon
         if n == 0:
             return False, False
         feet = frame = False
         scene, foot, frm = self._scene_set, self._foot_set, self._frame_set
-        fingers = 0
         for g1, g2 in d.contact.geom[:n].tolist():
-            if g1 in self._finger_geoms and g2 in self._bottle_geoms:
-                fingers |= self._finger_geoms[g1]
-            elif g2 in self._finger_geoms and g1 in self._bottle_geoms:
-                fingers |= self._finger_geoms[g2]
             if g1 in scene:
                 other = g2
             elif g2 in scene:
@@ -499,9 +547,34 @@ class World:
                 feet = True
             elif other in frm:
                 frame = True
-        if fingers == 3 and d.eq_active[self._tape]:
-            d.eq_active[self._tape] = 0
         return feet, frame
+
+    def tape_pull_n(self) -> float:
+        """The tape's tension now (N): the weld's force pulling the bottle back onto the cube's top
+        face, along the face's normal, from its constraint rows of the last step; 0 when the
+        tape is off or in compression (a bottle resting on it, fingers squeezing it: -0.2 to
+        -0.5 N measured). Shear and moment are not counted: tape peels under tension."""
+        d = self.data
+        if not d.eq_active[self._tape] or d.nefc == 0:
+            return 0.0
+        ne = int(d.ne)  # equality rows come first in MuJoCo's constraint order
+        rows = np.flatnonzero((d.efc_type[:ne] == self._cnstr_equality) & (d.efc_id[:ne] == self._tape))
+        if rows.size < 3:
+            return 0.0
+        f = d.efc_force[rows[:3]]  # world frame (ENU); + along the cube's up = pulled off it
+        up = d.xmat[self._cube].reshape(3, 3)[:, 2]
+        return max(0.0, float(up[0] * f[0] + up[1] * f[1] + up[2] * f[2]))
+
+    def _tape_check(self) -> None:
+        """Peel the tape when its load stays over tape_peel_n for TAPE_PEEL_HOLD_S (called every
+        second step, after the step that computed the constraint forces)."""
+        pull = self.tape_pull_n()
+        if pull > self.tape_peak_n:
+            self.tape_peak_n = pull
+        self._tape_over = self._tape_over + 1 if pull > self.tape_peel_n else 0
+        if self._tape_over * 2 * self.dt_s >= TAPE_PEEL_HOLD_S - 1e-9:
+            self.data.eq_active[self._tape] = 0
+            self.tape_peeled_at_s = self.time_s
 
     def _feet_in_contact(self) -> bool:
         return self._contact_kinds()[0]
@@ -623,12 +696,80 @@ class World:
 
     @property
     def tape_active(self) -> bool:
-        """A tilted bottle is taped to the cube until both fingers hold it."""
+        """A tilted bottle is taped to the cube until a pull over tape_peel_n peels it."""
         return bool(self.data.eq_active[self._tape])
 
     def tape_release(self) -> None:
         """Release the tape holding a tilted bottle now."""
         self.data.eq_active[self._tape] = 0
+
+    # ----------------------------------------------------------------------------- grasp queries
+
+    def bottle_contacts(self) -> tuple[int, bool, bool]:
+        """(finger mask: 1 left, 2 right, 3 both touch the bottle; the bottle touches the cube;
+        the bottle touches the floor), from the contacts of the last step."""
+        d = self.data
+        fingers, on_cube, on_floor = 0, False, False
+        bottle, cube, floor, fg = self._bottle_geoms, self._cube_geoms, self._floor_geom, self._finger_geoms
+        for g1, g2 in d.contact.geom[:d.ncon].tolist():
+            if g2 in bottle:
+                g1, g2 = g2, g1
+            if g1 not in bottle:
+                continue
+            if g2 in fg:
+                fingers |= fg[g2]
+            elif g2 in cube:
+                on_cube = True
+            elif g2 == floor:
+                on_floor = True
+        return fingers, on_cube, on_floor
+
+    def bottle_held(self) -> bool:
+        """The gripper holds the bottle: both fingers touch it, and it is off the cube (and not
+        taped to it) and off the floor, so nothing but the fingers carries it."""
+        fingers, on_cube, on_floor = self.bottle_contacts()
+        return fingers == 3 and not on_cube and not on_floor and not self.tape_active
+
+    def bottle_axis_ned(self) -> np.ndarray:
+        """Unit vector along the bottle from its base to its cap (world NED)."""
+        return enu_to_ned(self.data.xmat[self._bottle].reshape(3, 3)[:, 2])
+
+    def bottle_centre_ned(self) -> np.ndarray:
+        """The middle of the bottle's axis (10 cm from the base; world NED, m)."""
+        d = self.data
+        R = d.xmat[self._bottle].reshape(3, 3)
+        return enu_to_ned(d.xpos[self._bottle] + R[:, 2] * (0.5 * BOTTLE_HEIGHT_M))
+
+    def gripper_axes_ned(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The gripper's axes in world NED: (approach: along link 2 out through the fingers;
+        close: the fingers' closing direction; axis: the third, the line in the fingers' plane
+        across the approach, where a grasped bottle's axis lies at wrist error 0 — at wrist 0
+        with the arm level it is the body's up). The wrist turns the gripper about the approach."""
+        R = self.data.xmat[self._gripper].reshape(3, 3)
+        return enu_to_ned(R[:, 0]), enu_to_ned(R[:, 1]), enu_to_ned(R[:, 2])
+
+    def gripper_open_cmd(self) -> float:
+        """The gripper's commanded opening now (0 closed .. 1 open), what the servo is told."""
+        d = self.data
+        return 0.5 * float(d.ctrl[self._act_finger[0]] + d.ctrl[self._act_finger[1]]) / GRIPPER_MAX_HALF_GAP_M
+
+    def grasp_state(self) -> dict:
+        """Everything the judge needs about the grasp at this moment (JSON-ready, for the truth
+        log): the bottle's centre and axis (NED), held, the finger mask, its support contacts,
+        the tape, the gripper's approach and axis (NED) and its commanded and measured opening."""
+        fingers, on_cube, on_floor = self.bottle_contacts()
+        approach, _, axis = self.gripper_axes_ned()
+        j = self.arm_joint_positions()
+
+        def r(v, n=4):
+            return [round(float(x), n) for x in v]
+
+        return {"bottle_p": r(self.bottle_centre_ned()), "bottle_axis": r(self.bottle_axis_ned()),
+                "held": fingers == 3 and not on_cube and not on_floor and not self.tape_active,
+                "fingers": fingers, "on_cube": on_cube, "on_floor": on_floor, "taped": self.tape_active,
+                "grip_approach": r(approach), "grip_axis": r(axis),
+                "grip_cmd": round(self.gripper_open_cmd(), 3),
+                "grip_open": round(0.5 * (j["finger_l"] + j["finger_r"]) / GRIPPER_MAX_HALF_GAP_M, 3)}
 
     # ----------------------------------------------------------------------------- rendering
 

@@ -22,6 +22,20 @@ def test_the_arm_sweep_scenarios_enable_the_arm_on_both_sides():
         assert s.daemon["arm"] == {"enabled": True, "dcs": dcs}
 
 
+def test_the_grasp_scenarios_load_and_build_their_world():
+    """Loaded and validated only, not flown: the daemon's side of kind "grasp" is pending (being
+    written in src/mission/grasp.rs); once the daemon accepts it, test_e2e_daemon.py flies them."""
+    from aerograsp_sitl.world import World
+
+    for name, tilt in (("grasp-vertical.toml", 0.0), ("grasp-45.toml", 45.0)):
+        s = load_scenario(SCENARIOS / name)
+        assert s.mission["kind"] == "grasp" and s.arm["enabled"] and s.daemon["arm"]["enabled"]
+        assert s.vehicle["bottle_tilt_deg"] == tilt and s.drop_zone == ([-0.8, 0.5], 0.3)
+        w = World(s.vehicle, s.seed)
+        assert w.tape_active == (tilt != 0.0)
+        w.close()
+
+
 def test_hover_scenario_values():
     s = load_scenario(SCENARIOS / "hover.toml")
     assert s.mission["takeoff_alt_m"] == 1.5 and s.mission["hover_s"] == 20.0

@@ -61,7 +61,8 @@ def test_gripper_holds_the_bottle_by_friction_while_climbing():
 
 def test_tilted_bottle_is_grasped_with_the_wrist_turned_and_the_tape_peels():
     """The paper's oblique test: the bottle taped at 30° (about the line of sight); the wrist
-    turned by the same angle closes across it, which peels the tape, and the bottle comes up."""
+    turned by the same angle closes across it; the tape holds through the close (finger contact
+    never peels it) and peels under the lift's pull, and the bottle comes up in the fingers."""
     w = World({"target_pos_m": [2.0, 0.0], "bottle_tilt_deg": 30.0}, seed=0)
     fly = _flyer(w)
     shoulder, wrist = 0.6, math.radians(30.0)
@@ -81,8 +82,10 @@ def test_tilted_bottle_is_grasped_with_the_wrist_turned_and_the_tape_peels():
     fly(centre[0] - reach_x, z_grasp, 4.0, y=centre[1])
     w.set_arm_targets(shoulder, 0.0, wrist, 0.0, slider)
     fly(centre[0] - reach_x, z_grasp, 1.5, y=centre[1])
-    assert not w.tape_active
+    assert w.tape_active
     fly(centre[0] - reach_x, z_grasp - 0.6, 4.0, y=centre[1])
+    assert not w.tape_active
     p, _ = w.bottle_pose()
     assert p[2] < -0.5, p
+    assert w.bottle_held()
     w.close()

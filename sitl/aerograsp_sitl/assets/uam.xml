@@ -48,8 +48,12 @@
       <default class="visual">
         <geom contype="0" conaffinity="0" mass="0"/>
       </default>
+      <!-- PLA fingers on the PET bottle: plastic on plastic, mu 0.4 (MuJoCo takes the larger of
+           the two geoms' values; the bottle's is 0.8 against the cube and floor, so the finger
+           sets it by priority). condim 4 adds torsional friction: a pinched bottle does not spin
+           about the fingers' normal. -->
       <default class="finger">
-        <geom material="pla" friction="1.5 0.02 0.001" condim="4" solref="0.004 1"/>
+        <geom material="pla" friction="0.4 0.02 0.001" condim="4" solref="0.004 1" priority="1"/>
       </default>
       <default class="servo_hinge">
         <joint type="hinge" axis="0 1 0" armature="0.004" damping="0.08" frictionloss="0.01"/>
@@ -186,7 +190,8 @@
     </body>
   </worldbody>
 
-  <!-- the tape that holds a tilted bottle on the cube (activated by world.py when tilted) -->
+  <!-- the tape that holds a tilted bottle on the cube (activated by world.py when tilted; it
+       peels only when its tension stays over the scenario's tape_peel_n, world.py) -->
   <equality>
     <weld name="tape" body1="cube" body2="bottle" active="false" solref="0.005 1"/>
   </equality>

@@ -1,0 +1,393 @@
+"""Grasp physics on truth, and the judge's grasp figures: the MuJoCo world stepped from Python with
+the stand-in's controller flying the vehicle (no PX4, no daemon).
+
+What it guards (world.py's module doc has the model): the bottle is held only by the contact and
+friction of the closed fingers; a tilted bottle's tape peels only under a pull-off, never on finger
+contact; a misaligned or early close knocks the bottle instead of holding it; an open gripper
+drops it. And ``run_scenario.grasp_figures`` (grasped, theta_err_deg, target_pos_err_cm,
+dropped_in_zone, mission_time_s) on a synthetic truth log.
+
+Each flight: 0.8 m north at 1.2 m, the arm out at shoulder 0.6 rad (link 2 pitched 34° down), the
+DCS slider compensating, then the open gripper is flown in along its approach axis (link 2), so a
+bottle whose axis lies in the fingers' plane enters between the fingers without touching them
+(flying in along body x instead sweeps the fingers sideways across a tilted bottle), then close,
+lift 0.6 m. About 15 simulated seconds, 3-6 s of wall time on the CI machine.
+"""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from aerograsp_sitl.controller import ControlState, MulticopterController, TrajectorySetpoint
+from aerograsp_sitl.run_scenario import axis_error_deg, grasp_figures, judge
+from aerograsp_sitl.scenario import ScenarioError, parse_scenario
+from aerograsp_sitl.world import TAPE_PEEL_N, World, enu_to_ned
+from vehicle_helpers import dcs_slider_for
+
+SHOULDER_RAD = 0.6
+BACK_M = 0.15  # the pre-grasp point: this far back along the approach axis
+LIFT_M = 0.6
+CLOSE_S = 0.256  # the gripper servo's 400 units (96°) at 375 °/s
+
+
+class Flight:
+    """The world, the controller and the arm pose of one grasp flight."""
+
+    def __init__(self, tilt_deg: float, seed: int = 0):
+        self.w = World({"target_pos_m": [2.0, 0.0], "bottle_tilt_deg": tilt_deg}, seed=seed)
+        self.ctrl = MulticopterController()
+        self.cmd = np.zeros(6)
+        self.slider = dcs_slider_for(self.w, SHOULDER_RAD, 0.0)
+
+    def fly(self, p_ned, seconds: float) -> None:
+        w = self.w
+        sp = TrajectorySetpoint(pos_ned=np.asarray(p_ned, float), yaw_rad=0.0)
+        for k in range(int(round(seconds / w.dt_s))):
+            if k % 2 == 0:
+                t = w.truth()
+                self.cmd = self.ctrl.update(0.004, ControlState(t.p_ned, t.v_ned, t.q_body_to_ned, t.omega_frd),
+                                            sp, True, False)
+            w.step(self.cmd)
+            assert not w.crashed, w.crash_reason
+
+    def arm(self, wrist_rad: float, gripper_open: float) -> None:
+        self.w.set_arm_targets(SHOULDER_RAD, 0.0, wrist_rad, gripper_open, self.slider)
+
+    def close(self, wrist_rad: float, hold_at) -> None:
+        """Close the gripper as the servo bus does: the target runs at the LX-15D's 375 °/s over
+        the gripper's 400 units (96°), so open to closed takes CLOSE_S."""
+        n = 25
+        for i in range(1, n + 1):
+            self.arm(wrist_rad, 1.0 - i / n)
+            self.fly(hold_at, CLOSE_S / n)
+
+    def theta_err_deg(self) -> float:
+        g = self.w.grasp_state()
+        return axis_error_deg(g["bottle_axis"], g["grip_approach"], g["grip_axis"])
+
+
+def aligned_wrist_rad(w: World) -> float:
+    """The wrist angle that puts the bottle's axis in the fingers' plane at the flight's arm pose
+    (link 2 pitched down, so for a tilted bottle it is not the tilt itself), found on a scratch
+    copy of the world's state."""
+    m = w.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = w.data.qpos
+    adr = {n: m.jnt_qposadr[m.joint(n).id] for n in ("shoulder", "elbow", "wrist")}
+    d.qpos[adr["shoulder"]], d.qpos[adr["elbow"]] = SHOULDER_RAD, 0.0
+    grip = m.body("gripper").id
+    axis = w.bottle_axis_ned()
+    best = None
+    for wr in np.radians(np.arange(-89.0, 89.01, 0.25)):
+        d.qpos[adr["wrist"]] = wr
+        mujoco.mj_kinematics(m, d)
+        R = d.xmat[grip].reshape(3, 3)
+        err = axis_error_deg(axis, enu_to_ned(R[:, 0]), enu_to_ned(R[:, 2]))
+        if best is None or err < best[0]:
+            best = (err, float(wr))
+    return best[1]
+
+
+def grasp_flight(tilt_deg: float, wrist_off_deg: float = 0.0, early: bool = False, lift: bool = True,
+                 hold_s: float = 1.5) -> tuple[Flight, dict]:
+    """Fly one grasp; returns the flight and its figures (at the close, after the hold, after the lift)."""
+    f = Flight(tilt_deg)
+    w = f.w
+    wrist = aligned_wrist_rad(w) + math.radians(wrist_off_deg)
+    f.fly([0.8, 0.0, -1.2], 3.0)
+    f.arm(wrist, 1.0)
+    if early:
+        f.close(wrist, [0.8, 0.0, -1.2])
+    f.fly([0.8, 0.0, -1.2], 3.0)
+    centre = w.bottle_centre_ned()
+    grasp_offset = enu_to_ned(w.data.site_xpos[w.model.site("grasp").id]) - w.truth().p_ned
+    approach = w.gripper_axes_ned()[0]
+    at = centre - grasp_offset  # the vehicle position that puts the grasp point on the bottle's centre
+    f.fly(at - BACK_M * approach - [0.25, 0.0, 0.0], 3.0)
+    f.fly(at - BACK_M * approach, 2.0)
+    n = 40
+    for i in range(1, n + 1):  # in along the approach axis at 7.5 cm/s
+        f.fly(at - BACK_M * (1.0 - i / n) * approach, 2.0 / n)
+    f.fly(at, 1.0)
+    out = {"theta_err_deg": f.theta_err_deg(), "taped_before_close": w.tape_active}
+    f.close(wrist, at)
+    f.fly(at, hold_s)
+    g = w.grasp_state()
+    out.update(closed_fingers=g["fingers"], taped_after_close=w.tape_active, tape_peak_n=w.tape_peak_n,
+               open_after_close=g["grip_open"])
+    if lift:
+        f.fly(at - [0.0, 0.0, LIFT_M], 3.5)
+        out.update(held=w.bottle_held(), bottle_z=float(w.bottle_centre_ned()[2]),
+                   cube_z=float(w.cube_pose()[0][2]), peeled_at_s=w.tape_peeled_at_s, at=at)
+    return f, out
+
+
+def finger_normal_forces_n(w: World) -> float:
+    """Sum of the fingers' normal contact forces on the bottle (N)."""
+    m, d = w.model, w.data
+    fingers = {m.geom("finger_l").id, m.geom("finger_r").id}
+    bottle = m.body("bottle").id
+    total = 0.0
+    f6 = np.zeros(6)
+    for i in range(d.ncon):
+        c = d.contact[i]
+        g1, g2 = int(c.geom[0]), int(c.geom[1])
+        if ({g1, g2} & fingers) and bottle in (m.geom_bodyid[g1], m.geom_bodyid[g2]):
+            mujoco.mj_contactForce(m, d, i, f6)
+            total += abs(f6[0])
+    return total
+
+
+# --------------------------------------------------------------------------------------- physics
+
+def test_an_aligned_close_lifts_the_upright_bottle_by_friction_alone():
+    f, r = grasp_flight(0.0)
+    w = f.w
+    assert r["theta_err_deg"] < 2.0
+    assert not r["taped_before_close"]  # an upright bottle just stands on the cube
+    assert r["closed_fingers"] == 3 and 0.55 < r["open_after_close"] < 0.66  # stopped by the 6.5 cm bottle
+    assert r["held"], w.grasp_state()
+    assert r["bottle_z"] < -0.7  # from 0.2 m up to 0.8 m: lifted with the vehicle
+    assert abs(r["cube_z"] + 0.05) < 0.01  # the cube stayed
+    # the hold's margin: friction the squeeze can give against the bottle's weight
+    mu = 0.4  # PLA fingers on PET, uam.xml
+    n = finger_normal_forces_n(w)
+    weight = 0.02 * 9.80665
+    print(f"\nupright: theta_err {r['theta_err_deg']:.1f} deg, finger normal force {n:.1f} N, "
+          f"friction {mu * n:.1f} N against {weight:.2f} N of weight ({mu * n / weight:.0f}x)")
+    assert mu * n > 10 * weight
+
+
+def test_an_aligned_close_lifts_the_45_deg_bottle_and_the_lift_peels_the_tape():
+    f, r = grasp_flight(45.0)
+    w = f.w
+    assert r["theta_err_deg"] < 2.0
+    assert r["taped_before_close"] and r["taped_after_close"]  # closing on it did not peel it
+    assert r["closed_fingers"] == 3
+    assert r["peeled_at_s"] is not None and not w.tape_active
+    assert r["held"], w.grasp_state()
+    assert r["bottle_z"] < -0.6
+    assert abs(r["cube_z"] + 0.05) < 0.01  # the tape let go of the cube: it stayed
+    print(f"\n45 deg: theta_err {r['theta_err_deg']:.1f} deg, tape peak {w.tape_peak_n:.2f} N, "
+          f"peeled at {r['peeled_at_s']:.2f} s")
+
+
+def test_finger_contact_alone_does_not_peel_the_tape():
+    """Closed on the taped 45° bottle and squeezing it for 3 s under the rotors' downwash: the
+    tape holds (its tension stays under the peel force)."""
+    f, r = grasp_flight(45.0, lift=False, hold_s=3.0)
+    assert r["closed_fingers"] == 3
+    assert r["taped_after_close"] and f.w.tape_active
+    assert r["tape_peak_n"] < TAPE_PEEL_N
+    assert f.w.bottle_contacts()[0] == 3 and not f.w.bottle_held()  # touched, but the tape has it
+
+
+@pytest.mark.parametrize("tilt_deg, wrist_off_deg", [(0.0, 45.0), (0.0, -45.0), (45.0, -45.0)],
+                         ids=["upright+45", "upright-45", "taped45-45"])
+def test_a_45_deg_misaligned_close_does_not_hold_the_bottle(tilt_deg, wrist_off_deg):
+    """The wrist 45° off the bottle's axis: the bottle is wider across the jaw (13 cm within the
+    fingers' 4 cm) than its 10 cm opening, so the open fingers already touch it at their edges.
+    Closing, they pinch it at points: the free upright bottle squirts out and falls over, the
+    taped one keeps its angle and the fingers slip off it on the lift. (Up to ~38° off, measured,
+    the squeeze turns the bottle into the jaw and lifts it crooked: sitl/README.md.)"""
+    f, r = grasp_flight(tilt_deg, wrist_off_deg=wrist_off_deg)
+    g = f.w.grasp_state()
+    print(f"\nmisaligned {wrist_off_deg:+.0f} deg on the {tilt_deg:.0f} deg bottle: theta_err "
+          f"{r['theta_err_deg']:.1f} deg; after the lift fingers {g['fingers']}, bottle centre z "
+          f"{r['bottle_z']:.3f} m, axis {g['bottle_axis']}, taped {g['taped']}")
+    assert r["theta_err_deg"] > 40.0
+    assert not r["held"] and g["fingers"] == 0
+    assert r["bottle_z"] > -0.3  # not lifted: on the cube or the floor
+
+
+def test_an_early_close_does_not_hold_the_bottle():
+    """Closed at the pre-grasp point (fingers short of the bottle), then flown in and lifted: the
+    closed fingers push the bottle off the cube, and nothing comes up."""
+    f, r = grasp_flight(0.0, early=True)
+    g = f.w.grasp_state()
+    assert not r["held"] and g["fingers"] == 0
+    assert r["bottle_z"] > -0.1 and abs(g["bottle_axis"][2]) < 0.7  # knocked over, off the cube
+
+
+def test_opening_the_gripper_drops_the_bottle():
+    f, r = grasp_flight(0.0)
+    w = f.w
+    assert r["held"]
+    f.arm(aligned_wrist_rad(w), 1.0)
+    f.fly(r["at"] - [0.0, 0.0, LIFT_M], 2.0)
+    g = w.grasp_state()
+    assert not w.bottle_held() and g["fingers"] == 0
+    assert g["on_floor"] or g["on_cube"]
+    assert w.bottle_centre_ned()[2] > -0.25  # fell from 0.8 m
+
+
+# ----------------------------------------------------------------------------------------- judge
+
+def _row(t, held, grip_cmd, fingers=None, bottle_p=(2.0, 0.0, -0.9), axis=(0.0, 0.0, -1.0),
+         on_cube=False, on_floor=False, taped=False, approach=(1.0, 0.0, 0.0), grip_axis=(0.0, 0.0, -1.0),
+         p=(0.0, 0.0, -1.0), p_vio=None):
+    r = {"t": round(t, 3), "wall": 1000.0 + t, "p": list(p), "on_ground": False, "armed": True,
+         "crashed": False, "tilt_deg": 1.0,
+         "grasp": {"bottle_p": list(bottle_p), "bottle_axis": list(axis), "held": held,
+                   "fingers": (3 if held else 0) if fingers is None else fingers, "on_cube": on_cube,
+                   "on_floor": on_floor, "taped": taped, "grip_approach": list(approach),
+                   "grip_axis": list(grip_axis), "grip_cmd": grip_cmd, "grip_open": grip_cmd}}
+    if p_vio is not None:
+        r["p_vio_ned"] = list(p_vio)
+    return r
+
+
+def _synthetic(slip_at=None, rest_at=(-0.8, 0.5, -0.03), tilt_deg=30.0):
+    """A truth log at 50 Hz: open on the cube until 2 s, closed at 2 s (the gripper 10° off the
+    bottle's axis about the approach), lifted (held) from 2.5 s, released at 6 s, at rest at
+    rest_at from 7 s to 9 s. slip_at: the fingers lose it from then on (before the release)."""
+    rows = []
+    tilt = math.radians(tilt_deg)
+    axis_on_cube = (0.0, math.sin(tilt), -math.cos(tilt))
+    off = math.radians(tilt_deg + 10.0)
+    grip_axis = (0.0, math.sin(off), -math.cos(off))
+    for k in range(451):
+        t = k * 0.02
+        kw = {"grip_axis": grip_axis}
+        if t < 2.0:
+            rows.append(_row(t, False, 1.0, bottle_p=(2.0, 0.0, -0.2), axis=axis_on_cube, on_cube=True, **kw))
+        elif t < 2.5:
+            rows.append(_row(t, False, 0.0, fingers=3, bottle_p=(2.0, 0.0, -0.2), axis=axis_on_cube,
+                             on_cube=True, **kw))
+        elif t < 6.0:
+            slipped = slip_at is not None and t >= slip_at
+            rows.append(_row(t, not slipped, 0.0, fingers=0 if slipped else 3, axis=axis_on_cube, **kw))
+        elif t < 7.0:
+            rows.append(_row(t, False, 1.0, fingers=0, bottle_p=(-0.8, 0.5, -0.5 + 0.4 * (t - 6.0)), **kw))
+        else:
+            rows.append(_row(t, False, 1.0, fingers=0, bottle_p=rest_at, on_floor=True, **kw))
+    return rows
+
+
+def test_axis_error_is_pi_periodic_and_about_the_approach():
+    x, z = (1.0, 0.0, 0.0), (0.0, 0.0, -1.0)
+    a30 = (0.0, math.sin(math.radians(30)), -math.cos(math.radians(30)))
+    assert axis_error_deg(a30, x, z) == pytest.approx(30.0, abs=0.01)
+    assert axis_error_deg([-v for v in a30], x, z) == pytest.approx(30.0, abs=0.01)  # an axis has no sign
+    assert axis_error_deg(a30, x, [-v for v in z]) == pytest.approx(30.0, abs=0.01)
+    assert axis_error_deg((0.0, 1.0, 0.0), x, z) == pytest.approx(90.0, abs=0.01)
+    # a bottle leaning along the approach is still in the fingers' plane: no wrist error
+    lean = (math.sin(math.radians(40)), 0.0, -math.cos(math.radians(40)))
+    assert axis_error_deg(lean, x, z) == pytest.approx(0.0, abs=0.01)
+
+
+def test_the_judge_reads_a_grasp_from_the_truth_log():
+    truth = _synthetic()
+    # the daemon's close at 2.0 s with its target in PX4's (the VIO's) frame: here the same as the world's
+    events = [{"event": "phase", "phase": "takeoff", "_wall": 1000.0 + 0.5},
+              {"event": "grasp", "what": "close", "target_ned_m": [2.03, 0.0, -0.24], "_wall": 1000.0 + 2.0},
+              {"event": "mission_end", "outcome": "success", "_wall": 1000.0 + 8.5}]
+    g = grasp_figures(truth, events, [-0.8, 0.5], 0.3)
+    assert g["grasped"] is True
+    assert g["theta_err_deg"] == pytest.approx(10.0, abs=0.05)
+    assert g["target_pos_err_cm"] == pytest.approx(5.0, abs=0.01)
+    assert g["dropped_in_zone"] is True
+    assert g["mission_time_s"] == pytest.approx(8.0, abs=0.03)
+    # without the daemon's event the close is the truth's command going closed; no target figure
+    g2 = grasp_figures(truth, [], [-0.8, 0.5], 0.3)
+    assert g2["theta_err_deg"] == pytest.approx(10.0, abs=0.05) and g2["target_pos_err_cm"] is None
+
+
+def test_the_judge_does_not_call_a_slip_or_a_miss_a_grasp():
+    assert grasp_figures(_synthetic(slip_at=4.0), [], [-0.8, 0.5], 0.3)["grasped"] is False  # slipped out
+    never = [dict(r, grasp=dict(r["grasp"], held=False, fingers=0, on_cube=True)) for r in _synthetic()]
+    assert grasp_figures(never, [], [-0.8, 0.5], 0.3)["grasped"] is False  # never left the cube
+    out = grasp_figures(_synthetic(rest_at=(-0.3, 0.5, -0.03)), [], [-0.8, 0.5], 0.3)
+    assert out["grasped"] is True and out["dropped_in_zone"] is False  # 0.5 m from the zone's centre
+
+
+def test_the_target_error_is_taken_in_px4s_frame():
+    """The daemon's target is in PX4's local frame (the VIO's: 30° yaw and an offset from the
+    world); the judge maps it through the truth log's two views of the vehicle's position."""
+    yaw = math.radians(30.0)
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[c, -s], [s, c]])  # VIO -> world
+    org = np.array([2.0, 0.5])
+
+    def to_vio(p):
+        xy = rot.T @ (np.asarray(p[:2]) - org)
+        return [float(xy[0]), float(xy[1]), p[2]]
+
+    truth = []
+    for r in _synthetic():
+        p = [0.5 + r["t"] * 0.1, -0.2 * r["t"], -1.0]  # the vehicle moves: the fit needs a spread
+        r = dict(r, p=p, p_vio_ned=to_vio(p))
+        truth.append(r)
+    bottle = truth[100]["grasp"]["bottle_p"]  # at the close (2.0 s)
+    target = to_vio([bottle[0] + 0.03, bottle[1] - 0.04, bottle[2]])
+    ev = [{"event": "grasp", "what": "close", "target_ned_m": target, "_wall": 1000.0 + 2.0}]
+    assert grasp_figures(truth, ev, None)["target_pos_err_cm"] == pytest.approx(5.0, abs=0.05)
+
+
+def test_judge_adds_the_grasp_keys_only_for_a_grasp_scenario():
+    truth = _synthetic()
+    truth[-1] = dict(truth[-1], on_ground=True, armed=False)
+    events = [{"event": "mission_end", "outcome": "success", "_wall": 1000.0 + 8.5}]
+    grasp = parse_scenario({"mission": {"kind": "grasp"}, "vehicle": {"drop_zone_ned_m": [-0.8, 0.5]}}, "g.toml")
+    out = judge(grasp, truth, events, 0, {"realtime_factor": 1.0}, None, None)
+    assert out["grasped"] is True and out["dropped_in_zone"] is True
+    assert {"outcome", "reason", "phases", "hover_std_cm", "max_tilt_deg", "crashed"} <= set(out)
+    assert out["outcome"] == "success", out["reason"]
+    hover = parse_scenario({"mission": {"kind": "hover"}}, "h.toml")
+    assert "grasped" not in judge(hover, truth, events, 0, {"realtime_factor": 1.0}, None, None)
+
+
+@pytest.mark.parametrize("vehicle, needle", [
+    ({}, "vehicle.drop_zone_ned_m"),
+    ({"drop_zone_ned_m": [1.0]}, "vehicle.drop_zone_ned_m"),
+    ({"drop_zone_ned_m": [1.0, 0.0], "drop_zone_radius_m": 0}, "vehicle.drop_zone_radius_m"),
+    ({"drop_zone_ned_m": [1.0, 0.0], "tape_peel_n": "strong"}, "vehicle.tape_peel_n"),
+    ({"drop_zone_ned_m": [1.0, 0.0], "bottle_tilt_deg": 95}, "vehicle.bottle_tilt_deg"),
+    ({"drop_zone_ned_m": [1.0, 0.0], "target_pos_m": [1, 2, 3, 4]}, "vehicle.target_pos_m"),
+])
+def test_bad_grasp_keys_are_named(vehicle, needle):
+    with pytest.raises(ScenarioError, match=needle.replace(".", r"\.")):
+        parse_scenario({"mission": {"kind": "grasp"}, "vehicle": vehicle}, "g.toml")
+
+
+# ------------------------------------------------------------------------------------- truth log
+
+GRASP_LOG_KEYS = {"bottle_p", "bottle_axis", "held", "fingers", "on_cube", "on_floor", "taped",
+                  "grip_approach", "grip_axis", "grip_cmd", "grip_open"}
+
+
+def test_both_simulators_log_the_grasp_state(tmp_path):
+    """The stand-in's and real PX4's simulators write world.grasp_state() into every truth row
+    (Px4Sim's writer is called on a stand-in object: starting it needs a PX4 build)."""
+    import io
+    import json
+    from types import SimpleNamespace
+
+    from aerograsp_sitl.hil_sim import Px4Sim
+    from aerograsp_sitl.scenario import default_scenario
+    from aerograsp_sitl.sensors import VioStandIn
+    from aerograsp_sitl.sim import Sim
+
+    sim = Sim(default_scenario(), ("127.0.0.1", 0), ("127.0.0.1", 9), ("127.0.0.1", 9), camera_port=None,
+              truth_log=str(tmp_path / "truth.jsonl"))
+    try:
+        for _ in range(50):  # settle onto the cube: contacts come from a step
+            sim.world.step(np.zeros(6))
+        sim._log(0.1, sim.world.truth(), False)
+    finally:
+        sim.close()
+    row = json.loads((tmp_path / "truth.jsonl").read_text().splitlines()[0])
+    assert set(row["grasp"]) == GRASP_LOG_KEYS
+    assert row["grasp"]["on_cube"] and not row["grasp"]["held"] and row["grasp"]["grip_cmd"] == 1.0
+
+    w = World({"bottle_tilt_deg": 45.0}, seed=0)
+    buf = io.StringIO()
+    fake = SimpleNamespace(world=w, vio=VioStandIn(seed=0), truth_log=buf, armed=False,
+                           motor_cmd=np.zeros(6), arm=None)
+    Px4Sim._log(fake, 0.0, w.truth())
+    row = json.loads(buf.getvalue())
+    assert set(row["grasp"]) == GRASP_LOG_KEYS and row["grasp"]["taped"]
+    assert row["grasp"]["bottle_axis"] == pytest.approx([0.0, 0.7071, -0.7071], abs=1e-3)
+    w.close()
