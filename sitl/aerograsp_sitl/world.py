@@ -558,12 +558,16 @@ class World:
         if not d.eq_active[self._tape] or d.nefc == 0:
             return 0.0
         ne = int(d.ne)  # equality rows come first in MuJoCo's constraint order
-        rows = np.flatnonzero((d.efc_type[:ne] == self._cnstr_equality) & (d.efc_id[:ne] == self._tape))
-        if rows.size < 3:
-            return 0.0
-        f = d.efc_force[rows[:3]]  # world frame (ENU); + along the cube's up = pulled off it
-        up = d.xmat[self._cube].reshape(3, 3)[:, 2]
-        return max(0.0, float(up[0] * f[0] + up[1] * f[1] + up[2] * f[2]))
+        if ne >= 3 and d.efc_type[0] == self._cnstr_equality and d.efc_id[0] == self._tape:
+            first = 0  # the tape is the model's only equality: its rows lead (the fast path, 250 Hz)
+        else:
+            rows = np.flatnonzero((d.efc_type[:ne] == self._cnstr_equality) & (d.efc_id[:ne] == self._tape))
+            if rows.size < 3:
+                return 0.0
+            first = int(rows[0])
+        fx, fy, fz = d.efc_force[first:first + 3].tolist()  # world (ENU); + along the cube's up = pulled off
+        m = d.xmat[self._cube]
+        return max(0.0, m[2] * fx + m[5] * fy + m[8] * fz)
 
     def _tape_check(self) -> None:
         """Peel the tape when its load stays over tape_peel_n for TAPE_PEEL_HOLD_S (called every
