@@ -69,6 +69,14 @@ pub enum Event {
         t_s: f64,
         detail: Option<String>,
     },
+    /// A grasp event: `start`, `close` (the gripper closes; with the target estimate), or the
+    /// phase the task entered (`search` ... `finished`) with its reason.
+    Grasp {
+        what: String,
+        t_s: f64,
+        reason: Option<String>,
+        target_ned_m: Option<[f64; 3]>,
+    },
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -466,6 +466,11 @@ impl Core {
                 "mission: {kind} needs the arm: set [arm] enabled = true with bus_port and gy53_port"
             ));
         }
+        if mission_kind.needs_vision() && self.vision.is_none() {
+            return Err(format!(
+                "mission: {kind} needs the detector: set [vision] enabled = true with its source"
+            ));
+        }
         if let Some(m) = &self.mission {
             if m.is_running() {
                 let phase = m.state().phase.map(|p| p.name()).unwrap_or("starting");
@@ -486,6 +491,7 @@ impl Core {
             self.link.clone(),
             self.cfg.clone(),
             self.arm.clone(),
+            self.vision.as_ref().map(|v| v.latest.clone()),
             self.events.clone(),
             self.shutdown.clone(),
         );

@@ -292,6 +292,12 @@ fn a_second_daemon_is_refused_and_no_link_means_no_mission() {
     }
     let (ok, _, stderr) = first.cli(&["mission", "start"], Duration::from_secs(10));
     assert!(!ok && stderr.contains("no autopilot heartbeat"), "{stderr}");
+    // the grasp needs the arm and the detector, which the default config leaves off
+    let (ok, _, stderr) = first.cli(
+        &["mission", "start", "--kind", "grasp"],
+        Duration::from_secs(10),
+    );
+    assert!(!ok && stderr.contains("grasp needs the arm"), "{stderr}");
 
     // A second daemon on the same socket path.
     let other = tempfile::tempdir().unwrap();

@@ -595,7 +595,11 @@ async fn missed_heartbeats_with_telemetry_lose_the_link_only_at_the_heartbeat_bo
         heartbeat_timeout_s: 3.5,
         ..link_cfg()
     };
-    let Some(r) = rig_with(cfg, &["--no-heartbeat-at", "1.5", "--no-heartbeat-for", "8.0"]).await
+    let Some(r) = rig_with(
+        cfg,
+        &["--no-heartbeat-at", "1.5", "--no-heartbeat-for", "8.0"],
+    )
+    .await
     else {
         return;
     };

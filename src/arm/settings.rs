@@ -22,6 +22,18 @@ pub struct GripperServo {
     pub open_units: u16,
     pub closed_units: u16,
     pub move_ms: u16,
+    pub hold_margin_units: u16,
+}
+
+impl GripperServo {
+    /// After a close: the fingers stopped at `units`, at least `hold_margin_units` short of closed
+    /// (towards open), so an object is between them. A servo read past closed (the wrong side)
+    /// holds nothing.
+    pub fn holds(&self, units: i16) -> bool {
+        let (open, closed) = (i32::from(self.open_units), i32::from(self.closed_units));
+        let toward_open = (i32::from(units) - closed) * (open - closed).signum();
+        toward_open >= i32::from(self.hold_margin_units)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -267,6 +279,16 @@ pub fn model(c: &ArmConfig) -> Result<ArmModel, Vec<(String, String)>> {
     p.non_negative("joint_max_correction_deg", c.joint_max_correction_deg);
     p.units("gripper_open_units", c.gripper_open_units);
     p.units("gripper_closed_units", c.gripper_closed_units);
+    let travel = c.gripper_open_units.abs_diff(c.gripper_closed_units);
+    if c.gripper_hold_margin_units == 0 || c.gripper_hold_margin_units >= travel {
+        p.fail(
+            "gripper_hold_margin_units",
+            format!(
+                "must be within 1..{travel} (the gripper's travel), got {}",
+                c.gripper_hold_margin_units
+            ),
+        );
+    }
     p.positive("link1_mass_kg", c.link1_mass_kg);
     p.positive("link2_mass_kg", c.link2_mass_kg);
     p.finite("link1_cog_m", &c.link1_cog_m);
@@ -400,6 +422,7 @@ pub fn model(c: &ArmConfig) -> Result<ArmModel, Vec<(String, String)>> {
             open_units: c.gripper_open_units,
             closed_units: c.gripper_closed_units,
             move_ms: c.gripper_move_ms,
+            hold_margin_units: c.gripper_hold_margin_units,
         },
         slider: SliderParams {
             id: c.slider_id,
@@ -455,6 +478,29 @@ pub fn model(c: &ArmConfig) -> Result<ArmModel, Vec<(String, String)>> {
 pub(crate) fn default_model() -> ArmModel {
     let cfg = crate::config::parse(crate::config::DEFAULT_TOML).expect("default config");
     model(&cfg.arm).expect("default arm")
+}
+
+#[cfg(test)]
+mod gripper_tests {
+    use super::GripperServo;
+
+    #[test]
+    fn the_grasp_is_confirmed_by_where_the_fingers_stopped() {
+        let mut g = GripperServo {
+            id: 5,
+            open_units: 700,
+            closed_units: 300,
+            move_ms: 400,
+            hold_margin_units: 30,
+        };
+        assert!(!g.holds(300), "fully closed: empty");
+        assert!(!g.holds(320));
+        assert!(g.holds(330) && g.holds(450));
+        assert!(!g.holds(250), "past closed");
+        // a gripper that closes towards higher units
+        (g.open_units, g.closed_units) = (300, 700);
+        assert!(g.holds(650) && !g.holds(690) && !g.holds(720));
+    }
 }
 
 #[cfg(test)]

@@ -58,7 +58,7 @@ enum Cmd {
     },
     Gripper {
         open: bool,
-        reply: oneshot::Sender<Result<(), ArmError>>,
+        reply: oneshot::Sender<Result<i16, ArmError>>,
     },
     Payload {
         kg: f64,
@@ -164,7 +164,9 @@ impl ArmHandle {
         .await
     }
 
-    pub async fn gripper(&self, open: bool, deadline: Duration) -> Result<(), ArmError> {
+    /// Opens or closes the gripper; after its move time, where its servo stopped (LX units):
+    /// see [`GripperServo::holds`](crate::arm::settings::GripperServo::holds).
+    pub async fn gripper(&self, open: bool, deadline: Duration) -> Result<i16, ArmError> {
         self.ask(
             |reply| Cmd::Gripper { open, reply },
             deadline,
@@ -286,7 +288,8 @@ async fn run_gy53(
 /// A command waiting for the arm to arrive.
 enum Pending {
     Move(oneshot::Sender<Result<(), ArmError>>),
-    Gripper(oneshot::Sender<Result<(), ArmError>>, Instant),
+    /// Answered with the gripper servo's position once its move time is over.
+    Gripper(oneshot::Sender<Result<i16, ArmError>>, Instant),
 }
 
 struct Arm {
@@ -317,11 +320,14 @@ impl Arm {
         if !repeat {
             tracing::warn!("arm: fault: {f}");
         }
-        if let Some(p) = self.pending.take() {
-            let tx = match p {
-                Pending::Move(tx) | Pending::Gripper(tx, _) => tx,
-            };
-            let _ = tx.send(Err(ArmError::Fault(f.clone())));
+        match self.pending.take() {
+            Some(Pending::Move(tx)) => {
+                let _ = tx.send(Err(ArmError::Fault(f.clone())));
+            }
+            Some(Pending::Gripper(tx, _)) => {
+                let _ = tx.send(Err(ArmError::Fault(f.clone())));
+            }
+            None => {}
         }
         if !repeat {
             self.faults.push(f);
@@ -508,7 +514,23 @@ async fn run_arm(
             },
             Some(Pending::Gripper(tx, until)) => {
                 if Instant::now() >= until {
-                    let _ = tx.send(Ok(()));
+                    // where the fingers stopped: short of closed means something is between them
+                    let id = arm.ctl.model().gripper.id;
+                    let read = match arm.bus.as_mut() {
+                        Some(bus) => Some(bus.read_position(id).await),
+                        None => None,
+                    };
+                    match read {
+                        Some(Ok(units)) => {
+                            let _ = tx.send(Ok(units));
+                        }
+                        Some(Err(e)) => {
+                            arm.pending = Some(Pending::Gripper(tx, until));
+                            arm.on_error(id, e);
+                        }
+                        // the bus is down: wait for it to reopen (the caller has a deadline)
+                        None => arm.pending = Some(Pending::Gripper(tx, until)),
+                    }
                 } else {
                     arm.pending = Some(Pending::Gripper(tx, until));
                 }
@@ -528,10 +550,19 @@ fn handle(arm: &mut Arm, cmd: Cmd) {
     let now = arm.now_s();
     // a new command replaces one still waiting: its caller is told
     let supersede = |arm: &mut Arm| {
-        if let Some(Pending::Move(tx) | Pending::Gripper(tx, _)) = arm.pending.take() {
-            let _ = tx.send(Err(ArmError::Fault(ArmFault::Bus {
+        let superseded = || {
+            ArmError::Fault(ArmFault::Bus {
                 detail: "superseded by a newer arm command".into(),
-            })));
+            })
+        };
+        match arm.pending.take() {
+            Some(Pending::Move(tx)) => {
+                let _ = tx.send(Err(superseded()));
+            }
+            Some(Pending::Gripper(tx, _)) => {
+                let _ = tx.send(Err(superseded()));
+            }
+            None => {}
         }
     };
     match cmd {

@@ -228,6 +228,7 @@ pub struct ArmConfig {
     pub gripper_open_units: u16,
     pub gripper_closed_units: u16,
     pub gripper_move_ms: u16,
+    pub gripper_hold_margin_units: u16,
     pub link1_mass_kg: f64,
     pub link1_cog_m: [f64; 3],
     pub link2_mass_kg: f64,

@@ -81,8 +81,7 @@ pub fn validate(cfg: &Config) -> Vec<Violation> {
     r.positive("link.heartbeat_hz", link.heartbeat_hz);
     r.positive("link.link_timeout_s", link.link_timeout_s);
     r.positive("link.heartbeat_timeout_s", link.heartbeat_timeout_s);
-    if link.heartbeat_timeout_s.is_finite() && link.heartbeat_timeout_s <= PX4_HEARTBEAT_PERIOD_S
-    {
+    if link.heartbeat_timeout_s.is_finite() && link.heartbeat_timeout_s <= PX4_HEARTBEAT_PERIOD_S {
         // PX4 sends its heartbeat at 1 Hz; a timeout within one period flaps.
         r.fail(
             "link.heartbeat_timeout_s",
@@ -192,7 +191,10 @@ pub fn validate(cfg: &Config) -> Vec<Violation> {
     let g = &cfg.grasp;
     for (i, v) in g.camera_pos_frd_m.iter().enumerate() {
         if !v.is_finite() {
-            r.fail(&format!("grasp.camera_pos_frd_m[{i}]"), format!("must be finite, got {v}"));
+            r.fail(
+                &format!("grasp.camera_pos_frd_m[{i}]"),
+                format!("must be finite, got {v}"),
+            );
         }
     }
     if !(g.camera_tilt_down_deg.is_finite() && (-90.0..=90.0).contains(&g.camera_tilt_down_deg)) {
@@ -208,11 +210,17 @@ pub fn validate(cfg: &Config) -> Vec<Violation> {
     }
     for (i, p) in g.search_path_m.iter().enumerate() {
         if !p.iter().all(|v| v.is_finite()) {
-            r.fail(&format!("grasp.search_path_m[{i}]"), format!("must be finite, got {p:?}"));
+            r.fail(
+                &format!("grasp.search_path_m[{i}]"),
+                format!("must be finite, got {p:?}"),
+            );
         }
     }
     if !g.drop_m.iter().all(|v| v.is_finite()) {
-        r.fail("grasp.drop_m", format!("must be finite, got {:?}", g.drop_m));
+        r.fail(
+            "grasp.drop_m",
+            format!("must be finite, got {:?}", g.drop_m),
+        );
     }
     for (key, v) in [
         ("search_speed_mps", g.search_speed_mps),

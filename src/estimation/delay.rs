@@ -498,7 +498,11 @@ mod tests {
         for k in 100..120 {
             est.push_autopilot_clock(k as f64 * 0.1, (k - 100) as f64 * 0.1);
         }
-        assert_eq!(est.autopilot_clock_rate(), 1.0, "2 s of pairs since the reboot: too short");
+        assert_eq!(
+            est.autopilot_clock_rate(),
+            1.0,
+            "2 s of pairs since the reboot: too short"
+        );
     }
 
     #[test]

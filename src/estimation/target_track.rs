@@ -75,9 +75,8 @@ impl TargetTrack {
 
     /// Adds an observation. Non-finite or out-of-order ones are dropped (false).
     pub fn push(&mut self, o: TargetObservation) -> bool {
-        let finite = o.t_s.is_finite()
-            && o.theta_rad.is_finite()
-            && o.p_ned_m.iter().all(|x| x.is_finite());
+        let finite =
+            o.t_s.is_finite() && o.theta_rad.is_finite() && o.p_ned_m.iter().all(|x| x.is_finite());
         if !finite || self.obs.back().is_some_and(|last| o.t_s < last.t_s) {
             return false;
         }

@@ -152,9 +152,18 @@ mod tests {
         assert_eq!(m.on_heartbeat(t0), Some(LinkEvent::Connected));
         for i in 1..=34 {
             m.on_message(t0 + ms(100 * i));
-            assert_eq!(m.poll(t0 + ms(100 * i + 50)), None, "at {} ms", 100 * i + 50);
+            assert_eq!(
+                m.poll(t0 + ms(100 * i + 50)),
+                None,
+                "at {} ms",
+                100 * i + 50
+            );
         }
-        assert_eq!(m.poll(t0 + ms(3600)), Some(LinkEvent::Lost), "heartbeat 3.6 s overdue");
+        assert_eq!(
+            m.poll(t0 + ms(3600)),
+            Some(LinkEvent::Lost),
+            "heartbeat 3.6 s overdue"
+        );
     }
 
     #[test]

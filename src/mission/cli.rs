@@ -1,4 +1,4 @@
-//! `aerograsp mission start [--kind hover|arm-sweep] [--watch] | abort | status`: a small blocking client of
+//! `aerograsp mission start [--kind hover|arm-sweep|grasp] [--watch] | abort | status`: a small blocking client of
 //! the control socket. It needs no runtime: one connection, one JSON line out, lines back.
 //! With `--watch` it subscribes first, then starts the mission on the same connection, prints
 //! events until `mission_end`, and exits 0 only on success.
@@ -32,7 +32,8 @@ pub struct MissionArgs {
 pub enum MissionAction {
     /// Start a mission.
     Start {
-        /// Mission kind: hover, or arm-sweep (needs [arm] enabled in the daemon).
+        /// Mission kind: hover, arm-sweep (needs [arm] enabled in the daemon), or grasp (needs
+        /// [arm] and [vision] enabled).
         #[arg(long, default_value = "hover")]
         kind: String,
         /// Print live events until the mission ends; exit 0 only on success.
@@ -240,6 +241,26 @@ fn print_event(v: &Value, json_out: bool) {
         Some("phase") => {
             let t = v.get("t_s").and_then(Value::as_f64).unwrap_or(0.0);
             println!("{t:7.2} s  phase {}", s("phase"));
+        }
+        Some("grasp") => {
+            let t = v.get("t_s").and_then(Value::as_f64).unwrap_or(0.0);
+            let target = v
+                .get("target_ned_m")
+                .and_then(Value::as_array)
+                .map(|p| {
+                    let c: Vec<String> = p
+                        .iter()
+                        .map(|x| format!("{:.2}", x.as_f64().unwrap_or(f64::NAN)))
+                        .collect();
+                    format!("  target [{}] m NED", c.join(", "))
+                })
+                .unwrap_or_default();
+            let why = v
+                .get("reason")
+                .and_then(Value::as_str)
+                .map(|r| format!(": {r}"))
+                .unwrap_or_default();
+            println!("{t:7.2} s  grasp {}{why}{target}", s("what"));
         }
         Some("mission_end") => println!("mission {}: {}", s("outcome"), s("reason")),
         Some("link") => println!("link {}", s("state")),

@@ -128,12 +128,21 @@ pub struct GraspParams {
 impl GraspParams {
     /// From `[grasp]`, with the places made absolute: the search and drop points are offsets
     /// from `home_ned_m` at their heights above it (NED: up is −z).
-    pub fn from_config(g: &GraspConfig, arm: ArmModel, home_ned_m: Vector3<f64>, yaw_rad: f64) -> Self {
+    pub fn from_config(
+        g: &GraspConfig,
+        arm: ArmModel,
+        home_ned_m: Vector3<f64>,
+        yaw_rad: f64,
+    ) -> Self {
         let at = |xy: [f64; 2], alt_m: f64| home_ned_m + Vector3::new(xy[0], xy[1], -alt_m);
         let t = &g.timeouts;
         GraspParams {
             arm,
-            search_path_ned_m: g.search_path_m.iter().map(|p| at(*p, g.search_alt_m)).collect(),
+            search_path_ned_m: g
+                .search_path_m
+                .iter()
+                .map(|p| at(*p, g.search_alt_m))
+                .collect(),
             search_speed_mps: g.search_speed_mps,
             align_speed_mps: g.align_speed_mps,
             yaw_rad,
@@ -269,7 +278,11 @@ fn along_loop(path: &[Vector3<f64>], s_m: f64) -> Vector3<f64> {
     for (a, b) in legs {
         let len = (b - a).norm();
         if s <= len {
-            return if len > 0.0 { a + (b - a) * (s / len) } else { a };
+            return if len > 0.0 {
+                a + (b - a) * (s / len)
+            } else {
+                a
+            };
         }
         s -= len;
     }
@@ -422,7 +435,8 @@ impl GraspTask {
                     kg: self.p.arm.object_kg,
                 });
                 self.enter(now_s, GraspPhase::Lift, "the grasp is confirmed");
-                let up = self.carrot_ned_m.unwrap_or_else(Vector3::zeros) - Vector3::z() * self.p.lift_m;
+                let up =
+                    self.carrot_ned_m.unwrap_or_else(Vector3::zeros) - Vector3::z() * self.p.lift_m;
                 self.goal_ned_m = Some(up);
                 self.arm(self.p.arm.hold, 0.0);
             }
@@ -438,7 +452,10 @@ impl GraspTask {
                 self.enter(
                     now_s,
                     GraspPhase::Align,
-                    format!("the grasp was not confirmed (attempt {}); retrying", self.attempts),
+                    format!(
+                        "the grasp was not confirmed (attempt {}); retrying",
+                        self.attempts
+                    ),
                 );
                 self.actions.push_back(GraspAction::Gripper { open: true });
                 self.arm(self.p.arm.hold, 0.0);
@@ -453,7 +470,12 @@ impl GraspTask {
     }
 
     /// Call at the setpoint rate (20 Hz) and after every answer.
-    pub fn update(&mut self, now_s: f64, vehicle: Option<&Vehicle>, target: Option<&TargetEstimate>) {
+    pub fn update(
+        &mut self,
+        now_s: f64,
+        vehicle: Option<&Vehicle>,
+        target: Option<&TargetEstimate>,
+    ) {
         let dt_s = (now_s - self.last_now_s).max(0.0);
         self.last_now_s = now_s;
         if self.phase == GraspPhase::Finished {
@@ -752,7 +774,8 @@ mod tests {
         fn step(&mut self) {
             self.now_s += 0.05;
             let est = self.estimate();
-            self.task.update(self.now_s, Some(&self.vehicle), est.as_ref());
+            self.task
+                .update(self.now_s, Some(&self.vehicle), est.as_ref());
             while let Some(a) = self.task.poll_action() {
                 match &a {
                     GraspAction::Hold { p_ned_m, .. } => self.vehicle.p_ned_m = *p_ned_m,
@@ -828,7 +851,10 @@ mod tests {
         let arm = default_model();
         assert_eq!(moves[1].0, arm.grasp);
         assert!((moves[1].1 - 45f64.to_radians()).abs() < 1e-9, "{moves:?}");
-        assert!(moves[0].0.x_m < arm.grasp.x_m, "pre-grasp behind the grasp point");
+        assert!(
+            moves[0].0.x_m < arm.grasp.x_m,
+            "pre-grasp behind the grasp point"
+        );
         let payloads: Vec<f64> = s
             .log
             .iter()
@@ -872,7 +898,9 @@ mod tests {
             s.finished(),
             Some(&Err("the grasp was not confirmed in 2 attempts".to_string()))
         );
-        assert!(s.phases().ends_with(&[GraspPhase::Stow, GraspPhase::Finished]));
+        assert!(s
+            .phases()
+            .ends_with(&[GraspPhase::Stow, GraspPhase::Finished]));
         let last_move = s.log.iter().rev().find_map(|a| match a {
             GraspAction::ArmMove { point, .. } => Some(*point),
             _ => None,
@@ -918,7 +946,10 @@ mod tests {
         s.arm_fails = true;
         s.run_until(60.0, |s| s.finished().is_some());
         let r = s.finished().cloned().unwrap().unwrap_err();
-        assert!(r.starts_with("arm: servo 2 silent") && r.contains("did not stow"), "{r}");
+        assert!(
+            r.starts_with("arm: servo 2 silent") && r.contains("did not stow"),
+            "{r}"
+        );
     }
 
     /// The shipped `[grasp]` flies the whole sequence too, from a home that is not the origin.
@@ -927,7 +958,10 @@ mod tests {
         let cfg = crate::config::parse(crate::config::DEFAULT_TOML).unwrap();
         let home = Vector3::new(2.0, -1.0, -0.1);
         let p = GraspParams::from_config(&cfg.grasp, default_model(), home, 0.0);
-        assert_eq!(p.search_path_ned_m[0], home + Vector3::new(0.0, 0.0, -cfg.grasp.search_alt_m));
+        assert_eq!(
+            p.search_path_ned_m[0],
+            home + Vector3::new(0.0, 0.0, -cfg.grasp.search_alt_m)
+        );
         let mut s = Sim::new(p);
         s.vehicle.p_ned_m = home + Vector3::new(0.0, 0.0, -1.2);
         s.run_until(5.0, |_| false);
@@ -943,7 +977,11 @@ mod tests {
     fn the_search_loops_its_path() {
         let path = [Vector3::new(0.0, 0.0, 0.0), Vector3::new(1.0, 0.0, 0.0)];
         assert_eq!(along_loop(&path, 0.5), Vector3::new(0.5, 0.0, 0.0));
-        assert_eq!(along_loop(&path, 1.5), Vector3::new(0.5, 0.0, 0.0), "on the way back");
+        assert_eq!(
+            along_loop(&path, 1.5),
+            Vector3::new(0.5, 0.0, 0.0),
+            "on the way back"
+        );
         assert_eq!(along_loop(&path, 2.25), Vector3::new(0.25, 0.0, 0.0));
     }
 }

@@ -175,11 +175,17 @@ mod tests {
         let t = d435().camera_to_body();
         let axis = t.rotation * Vector3::z();
         let s = 20f64.to_radians();
-        assert!(close(&axis, &Vector3::new(s.cos(), 0.0, s.sin()), 1e-12), "{axis}");
+        assert!(
+            close(&axis, &Vector3::new(s.cos(), 0.0, s.sin()), 1e-12),
+            "{axis}"
+        );
         // image right is body right; image down is down and a little backwards
         assert!(close(&(t.rotation * Vector3::x()), &Vector3::y(), 1e-12));
         let down = t.rotation * Vector3::y();
-        assert!(close(&down, &Vector3::new(-s.sin(), 0.0, s.cos()), 1e-12), "{down}");
+        assert!(
+            close(&down, &Vector3::new(-s.sin(), 0.0, s.cos()), 1e-12),
+            "{down}"
+        );
         // the same axes as the MuJoCo camera's xyaxes="0 -1 0 0.3420 0 0.9397" (FLU, y up)
         assert!((down.x + 0.3420).abs() < 1e-4 && (down.z - 0.9397).abs() < 1e-4);
     }
@@ -208,11 +214,17 @@ mod tests {
         for yaw in [0.0, 0.7, -2.5, PI] {
             let sp = grasp_setpoint_ned(&target, yaw, &arm_mount(), grasp);
             let (at, off) = target_in_arm(&target, &sp, &level_at(yaw), &arm_mount());
-            assert!(at.distance_m(&grasp) < 1e-12 && off.abs() < 1e-12, "{yaw}: {at:?} {off}");
+            assert!(
+                at.distance_m(&grasp) < 1e-12 && off.abs() < 1e-12,
+                "{yaw}: {at:?} {off}"
+            );
         }
         // yaw 0: the grasp point is 0.06 + 0.32 ahead and 0.075 + 0.18 below the body
         let sp = grasp_setpoint_ned(&target, 0.0, &arm_mount(), grasp);
-        assert!(close(&sp, &Vector3::new(3.0 - 0.38, -1.0, -0.3 - 0.255), 1e-12), "{sp}");
+        assert!(
+            close(&sp, &Vector3::new(3.0 - 0.38, -1.0, -0.3 - 0.255), 1e-12),
+            "{sp}"
+        );
     }
 
     #[test]
@@ -232,9 +244,16 @@ mod tests {
         // form levels it, which is where the vehicle will hold
         let tilted = q * UnitQuaternion::from_euler_angles(0.0, -0.15, 0.0);
         let paper = paper_grasp_position(&p_w, &tilted, &cam, &p_t, &arm_mount(), grasp);
-        let split =
-            grasp_setpoint_ned(&target_ned(&p_w, &tilted, &cam, &p_t), yaw, &arm_mount(), grasp);
-        assert!((paper - split).norm() > 0.02, "a 8.6° pitch moves the arm offset by cm");
+        let split = grasp_setpoint_ned(
+            &target_ned(&p_w, &tilted, &cam, &p_t),
+            yaw,
+            &arm_mount(),
+            grasp,
+        );
+        assert!(
+            (paper - split).norm() > 0.02,
+            "a 8.6° pitch moves the arm offset by cm"
+        );
     }
 
     #[test]

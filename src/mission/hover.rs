@@ -329,11 +329,37 @@ impl HoverMission {
         }
     }
 
+    /// The heading the mission holds (NED, rad), taken at the preflight.
+    pub fn yaw_rad(&self) -> f64 {
+        self.yaw_rad
+    }
+
+    /// Moves the hold point, for a mission whose hover does work (the grasp flies its search and
+    /// its approach through this). Outside the hover it does nothing: the take-off and the landing
+    /// stay the hover mission's.
+    pub fn move_hold(&mut self, p_ned_m: Vector3<f64>, yaw_rad: f64) {
+        if self.finished.is_none() && self.phase == Phase::Hover {
+            self.actions
+                .push_back(Action::SetSetpoint(Setpoint::CompanionPosition {
+                    p_ned_m,
+                    yaw_rad,
+                }));
+        }
+    }
+
     /// Ends the hold early and lands, for a mission whose hover lasts as long as its work (the
     /// arm sweep). Outside the hover it does nothing.
     pub fn end_hover(&mut self, now_s: f64, reason: &str) {
         if self.finished.is_none() && self.phase == Phase::Hover {
             self.start_landing(now_s, Some((Outcome::Success, reason.to_string())));
+        }
+    }
+
+    /// A failure of the work done in the hover (the grasp task's): ends the mission `failed` in
+    /// the safe way for where the vehicle is (see `stop`).
+    pub fn fail(&mut self, now_s: f64, reason: &str) {
+        if self.finished.is_none() {
+            self.stop(now_s, Outcome::Failed, reason.to_string());
         }
     }
 
@@ -697,6 +723,40 @@ mod tests {
             (Outcome::Success, "arm sweep complete")
         );
         assert!(sim.t_s < 40.0, "landed at {} s, not early", sim.t_s);
+    }
+
+    #[test]
+    fn move_hold_sets_the_hover_setpoint_only_while_hovering() {
+        let mut sim = Sim::new();
+        let mut m = HoverMission::new(
+            HoverParams {
+                hover_s: 100.0,
+                ..params()
+            },
+            0.0,
+        );
+        let there = Vector3::new(1.0, 2.0, -1.0);
+        m.move_hold(there, 0.3);
+        let early: Vec<Action> = std::iter::from_fn(|| m.poll_action()).collect();
+        assert_eq!(
+            early,
+            vec![Action::EnterPhase(Phase::Preflight)],
+            "not before the hover"
+        );
+        assert!(sim.run(&mut m, 15.0).is_none());
+        assert_eq!(m.phase(), Phase::Hover);
+        m.move_hold(there, 0.3);
+        assert_eq!(
+            m.poll_action(),
+            Some(Action::SetSetpoint(Setpoint::CompanionPosition {
+                p_ned_m: there,
+                yaw_rad: 0.3
+            }))
+        );
+        m.end_hover(sim.t_s, "done");
+        while m.poll_action().is_some() {}
+        m.move_hold(there, 0.3);
+        assert_eq!(m.poll_action(), None, "not once landing");
     }
 
     #[test]

@@ -1,4 +1,5 @@
-//! Missions: sans-IO state machines (`hover`) that turn telemetry and time into actions, a thin
+//! Missions: sans-IO state machines (`hover`, the `grasp` task over it, with its geometry in
+//! `grasp_geometry`) that turn telemetry and time into actions, a thin
 //! async runner (`runner`) that executes those actions on the [`crate::link::Link`] and
 //! publishes phase events, and the `aerograsp mission` CLI client (`cli`).
 
@@ -6,6 +7,7 @@ pub mod arm_sweep;
 pub mod cli;
 pub mod grasp;
 pub mod grasp_geometry;
+pub mod grasp_shell;
 pub mod hover;
 pub mod runner;
 
@@ -66,7 +68,7 @@ impl Outcome {
 }
 
 /// The mission kinds `mission_start` accepts.
-pub const KINDS: &[&str] = &["hover", "arm-sweep"];
+pub const KINDS: &[&str] = &["hover", "arm-sweep", "grasp"];
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MissionKind {
@@ -74,6 +76,9 @@ pub enum MissionKind {
     Hover,
     /// The hover with the arm moving through workspace points (needs `[arm] enabled`).
     ArmSweep,
+    /// Find the bottle, grasp it with the wrist at its angle, drop it, land (needs `[arm]` and
+    /// `[vision]` enabled).
+    Grasp,
 }
 
 impl MissionKind {
@@ -81,6 +86,7 @@ impl MissionKind {
         match kind {
             "hover" => Some(MissionKind::Hover),
             "arm-sweep" => Some(MissionKind::ArmSweep),
+            "grasp" => Some(MissionKind::Grasp),
             _ => None,
         }
     }
@@ -89,10 +95,15 @@ impl MissionKind {
         match self {
             MissionKind::Hover => "hover",
             MissionKind::ArmSweep => "arm-sweep",
+            MissionKind::Grasp => "grasp",
         }
     }
 
     pub fn needs_arm(self) -> bool {
-        matches!(self, MissionKind::ArmSweep)
+        matches!(self, MissionKind::ArmSweep | MissionKind::Grasp)
+    }
+
+    pub fn needs_vision(self) -> bool {
+        matches!(self, MissionKind::Grasp)
     }
 }

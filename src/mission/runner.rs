@@ -9,6 +9,10 @@
 //! its own task; its end ends the hover. An arm fault or an abort during the sweep first brings
 //! the arm back to the hold pose (with a deadline) and only then lands: an extended arm reaches
 //! below the landing gear.
+//!
+//! The grasp kind runs the same way with its [`GraspShell`] stepped on each tick once the hover
+//! holds (the grasp task moves the hold point, the arm and the gripper, and ends the hover); an
+//! abort goes to the task, which stows the arm before the landing.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -17,12 +21,14 @@ use serde::Serialize;
 use tokio::sync::{broadcast, mpsc, watch};
 use tokio::task::JoinHandle;
 
+use super::grasp_shell::{self, GraspShell};
 use super::hover::{Action, CommandKind, HoverMission, HoverParams, Snapshot};
 use super::{arm_sweep, MissionKind, Outcome, Phase};
 use crate::arm::ArmHandle;
 use crate::config::Config;
 use crate::control::{wait_true, Event};
 use crate::link::{Link, Telemetry};
+use crate::vision::pipeline::VisionOutput;
 
 /// How often the machine is stepped (setpoint ramp resolution).
 const TICK: Duration = Duration::from_millis(50);
@@ -37,6 +43,9 @@ pub struct MissionState {
     pub t_s: f64,
     pub outcome: Option<Outcome>,
     pub reason: Option<String>,
+    /// The grasp task's phase (grasp missions, once the hover holds).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub grasp_phase: Option<super::grasp::GraspPhase>,
 }
 
 /// Handle to a running mission task.
@@ -87,6 +96,7 @@ pub fn spawn(
     link: Link,
     cfg: Arc<Config>,
     arm: Option<ArmHandle>,
+    vision: Option<watch::Receiver<Option<VisionOutput>>>,
     events: broadcast::Sender<Event>,
     shutdown: watch::Receiver<bool>,
 ) -> MissionHandle {
@@ -96,7 +106,7 @@ pub fn spawn(
         ..Default::default()
     });
     let task = tokio::spawn(run(
-        kind, link, cfg, arm, events, state_tx, abort_rx, shutdown,
+        kind, link, cfg, arm, vision, events, state_tx, abort_rx, shutdown,
     ));
     MissionHandle {
         abort: abort_tx,
@@ -119,6 +129,7 @@ async fn run(
     link: Link,
     cfg: Arc<Config>,
     arm: Option<ArmHandle>,
+    vision: Option<watch::Receiver<Option<VisionOutput>>>,
     events: broadcast::Sender<Event>,
     state: watch::Sender<MissionState>,
     mut abort: mpsc::Receiver<String>,
@@ -127,40 +138,57 @@ async fn run(
     let started = Instant::now();
     let mut params = HoverParams::from_config(&cfg.mission, &cfg.offboard);
     let sweep_model = match (kind, &arm) {
-        (MissionKind::ArmSweep, Some(arm)) => match crate::arm::settings::model(&cfg.arm) {
-            Ok(m) => {
-                params.hover_s = arm_sweep::hover_budget_s(&m);
-                // Nothing flies with an arm that cannot reach its hold pose.
-                let deadline = arm_sweep::move_deadline(&m);
-                let ready = arm.wait_ready(Duration::from_secs(5)).await;
-                if let Err(e) = match ready {
-                    Ok(()) => arm.move_to(arm.hold, 0.0, deadline).await,
-                    Err(e) => Err(e),
-                } {
-                    let reason = format!("preflight: the arm cannot reach its hold pose: {e}");
+        (MissionKind::ArmSweep | MissionKind::Grasp, Some(arm)) => {
+            match crate::arm::settings::model(&cfg.arm) {
+                Ok(m) => {
+                    params.hover_s = match kind {
+                        MissionKind::Grasp => grasp_shell::hover_budget_s(&cfg.grasp),
+                        _ => arm_sweep::hover_budget_s(&m),
+                    };
+                    // Nothing flies with an arm that cannot reach its hold pose.
+                    let deadline = arm_sweep::move_deadline(&m);
+                    let ready = arm.wait_ready(Duration::from_secs(5)).await;
+                    if let Err(e) = match ready {
+                        Ok(()) => arm.move_to(arm.hold, 0.0, deadline).await,
+                        Err(e) => Err(e),
+                    } {
+                        let reason = format!("preflight: the arm cannot reach its hold pose: {e}");
+                        finish(&events, &state, 0.0, Outcome::Failed, reason);
+                        return Outcome::Failed;
+                    }
+                    Some(m)
+                }
+                Err(problems) => {
+                    let reason = format!("preflight: [arm] is invalid: {problems:?}");
                     finish(&events, &state, 0.0, Outcome::Failed, reason);
                     return Outcome::Failed;
                 }
-                Some(m)
             }
-            Err(problems) => {
-                let reason = format!("preflight: [arm] is invalid: {problems:?}");
-                finish(&events, &state, 0.0, Outcome::Failed, reason);
-                return Outcome::Failed;
-            }
-        },
-        (MissionKind::ArmSweep, None) => {
-            finish(
-                &events,
-                &state,
-                0.0,
-                Outcome::Failed,
-                "arm-sweep needs [arm] enabled".into(),
-            );
+        }
+        (MissionKind::ArmSweep | MissionKind::Grasp, None) => {
+            let reason = format!("{} needs [arm] enabled", kind.name());
+            finish(&events, &state, 0.0, Outcome::Failed, reason);
             return Outcome::Failed;
         }
         (MissionKind::Hover, _) => None,
     };
+    let mut grasp = match (kind, &arm, &sweep_model, vision) {
+        (MissionKind::Grasp, Some(arm), Some(m), Some(vision)) => Some(GraspShell::new(
+            cfg.grasp.clone(),
+            m.clone(),
+            arm.clone(),
+            vision,
+            events.clone(),
+        )),
+        (MissionKind::Grasp, ..) => {
+            let reason = "grasp needs [vision] enabled (the detector)".to_string();
+            finish(&events, &state, 0.0, Outcome::Failed, reason);
+            return Outcome::Failed;
+        }
+        _ => None,
+    };
+    // the grasp task drives the arm itself; the sweep's own stow paths are the arm-sweep's
+    let sweep_model = if grasp.is_some() { None } else { sweep_model };
     let mut mission = HoverMission::new(params, 0.0);
     let telemetry = link.telemetry();
     let (result_tx, mut results) = mpsc::channel::<(CommandKind, Result<(), String>)>(8);
@@ -177,6 +205,10 @@ async fn run(
             _ = tick.tick() => {}
             Some((kind, result)) = results.recv() => mission.handle_result(now_s, kind, result),
             Some(reason) = abort.recv() => {
+                // a running grasp task stows its arm first and then ends the hover itself
+                if grasp.as_mut().is_some_and(|g| g.abort(now_s, &reason)) {
+                    continue;
+                }
                 let airborne = matches!(mission.phase(), Phase::Takeoff | Phase::Hover);
                 match (&arm, sweep_model.as_ref()) {
                     (Some(arm), Some(m)) if airborne && !stowing => {
@@ -225,6 +257,11 @@ async fn run(
             Instant::now(),
         );
         mission.update(now_s, &snap);
+        if let Some(g) = grasp.as_mut() {
+            let t = telemetry.borrow().clone();
+            g.tick(now_s, &mut mission, &t);
+            state.send_modify(|s| s.grasp_phase = g.phase());
+        }
         if let (Some(arm), Some(m)) = (&arm, sweep_model.as_ref()) {
             if mission.phase() == Phase::Hover && hover_since.is_none() {
                 hover_since = Some(now_s);
@@ -295,6 +332,9 @@ async fn run(
                 Action::StopStream => link.offboard().stop(),
                 Action::Finish { outcome, reason } => {
                     stow_after(sweep_task.take(), arm.as_ref(), sweep_model.as_ref());
+                    if let (Some(g), Some(arm)) = (grasp.as_ref(), arm.as_ref()) {
+                        g.stow_if_out(arm);
+                    }
                     finish(&events, &state, now_s, outcome, reason);
                     return outcome;
                 }

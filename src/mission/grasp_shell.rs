@@ -1,0 +1,284 @@
+//! The grasp kind's async side, stepped by the runner at its 20 Hz tick while the hover mission
+//! holds: detections from the vision task into the target track (camera → world at the
+//! vehicle's current pose), the vehicle and the track's estimate into [`GraspTask`], and the
+//! task's actions out: hold points to the hover mission, arm and gripper moves as their own
+//! tasks (their answers come back on a channel and are fed in on the next tick), the task's
+//! end to the hover mission's landing.
+//!
+//! Known approximation: a detection is placed with the pose the vehicle has when its result
+//! arrives, not the pose at the frame's exposure (25-50 ms earlier; at the 0.4 m/s align speed
+//! that is 1-2 cm along the track, which the settle phase, at rest, does not have).
+
+use std::time::{Duration, Instant};
+
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+use tokio::sync::{broadcast, mpsc, watch};
+
+use super::grasp::{track_config, GraspAction, GraspParams, GraspPhase, GraspTask, Vehicle};
+use super::grasp_geometry::{target_ned, CameraMount};
+use super::hover::HoverMission;
+use super::{arm_sweep, Phase};
+use crate::arm::{ArmHandle, ArmModel};
+use crate::config::GraspConfig;
+use crate::control::Event;
+use crate::estimation::{TargetObservation, TargetTrack};
+use crate::link::Telemetry;
+use crate::vision::pipeline::VisionOutput;
+
+/// Telemetry older than this is no vehicle state for the task.
+const VEHICLE_STALE: Duration = Duration::from_millis(300);
+
+enum Answer {
+    Arm(Result<(), String>),
+    Gripper(Result<bool, String>),
+}
+
+pub struct GraspShell {
+    cfg: GraspConfig,
+    model: ArmModel,
+    arm: ArmHandle,
+    vision: watch::Receiver<Option<VisionOutput>>,
+    camera_to_body: Isometry3<f64>,
+    track: TargetTrack,
+    task: Option<GraspTask>,
+    hover_since_s: Option<f64>,
+    answers_tx: mpsc::Sender<Answer>,
+    answers: mpsc::Receiver<Answer>,
+    events: broadcast::Sender<Event>,
+    /// The task is over and its end was handed to the hover mission.
+    done: bool,
+    /// The operator asked for the end (the mission ends `aborted`, not `failed`).
+    aborted: bool,
+}
+
+/// The most seconds a grasp may hover: every phase at its timeout (each wait has a deadline; the
+/// hover mission's own `hover_s` is this).
+pub fn hover_budget_s(cfg: &GraspConfig) -> f64 {
+    let t = &cfg.timeouts;
+    arm_sweep::SETTLE_BEFORE_S
+        + t.search_s
+        + t.align_s
+        + t.settle_s
+        + t.reach_s
+        + t.close_s
+        + t.lift_s
+        + t.to_drop_s
+        + t.release_s
+        + t.return_s
+        + t.stow_s
+}
+
+/// The vehicle from telemetry, `None` unless its position, velocity and attitude are fresh.
+pub fn vehicle_of(t: &Telemetry, now: Instant) -> Option<Vehicle> {
+    let fresh = t
+        .position_received_at
+        .is_some_and(|at| now.saturating_duration_since(at) <= VEHICLE_STALE);
+    if !fresh {
+        return None;
+    }
+    let rpy = t.attitude_rpy_rad?;
+    Some(Vehicle {
+        p_ned_m: t.p_ned_m?,
+        v_ned_mps: t.v_ned_mps?,
+        q_frd_to_ned: UnitQuaternion::from_euler_angles(rpy.x, rpy.y, rpy.z),
+    })
+}
+
+impl GraspShell {
+    pub fn new(
+        cfg: GraspConfig,
+        model: ArmModel,
+        arm: ArmHandle,
+        vision: watch::Receiver<Option<VisionOutput>>,
+        events: broadcast::Sender<Event>,
+    ) -> Self {
+        let (answers_tx, answers) = mpsc::channel(8);
+        GraspShell {
+            camera_to_body: CameraMount::from_config(&cfg).camera_to_body(),
+            track: TargetTrack::new(track_config(&cfg)),
+            cfg,
+            model,
+            arm,
+            vision,
+            task: None,
+            hover_since_s: None,
+            answers_tx,
+            answers,
+            events,
+            done: false,
+            aborted: false,
+        }
+    }
+
+    pub fn phase(&self) -> Option<GraspPhase> {
+        self.task.as_ref().map(GraspTask::phase)
+    }
+
+    /// The operator's abort while the task runs: the task stows the arm, then ends, and the hover
+    /// mission lands. False when there is no task to take it (the runner aborts the flight).
+    pub fn abort(&mut self, now_s: f64, reason: &str) -> bool {
+        match self.task.as_mut() {
+            Some(t) if !self.done => {
+                t.abort(now_s, reason);
+                self.aborted = true;
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// The mission ended with the task still running (link lost, PX4 took over, a landing for
+    /// another reason): the arm goes to hold, since whoever lands next meets the arm first.
+    pub fn stow_if_out(&self, arm: &ArmHandle) {
+        if self.done || self.task.is_none() {
+            return;
+        }
+        let (arm, deadline) = (arm.clone(), arm_sweep::move_deadline(&self.model));
+        tokio::spawn(async move {
+            match arm.move_to(arm.hold, 0.0, deadline).await {
+                Ok(()) => tracing::info!("grasp: mission ended mid-task; the arm is at hold"),
+                Err(e) => tracing::error!(
+                    "grasp: mission ended mid-task; the arm did not reach hold: {e}"
+                ),
+            }
+        });
+    }
+
+    /// One step: call after the hover mission's own update.
+    pub fn tick(&mut self, now_s: f64, mission: &mut HoverMission, telemetry: &Telemetry) {
+        if self.done {
+            return;
+        }
+        let now = Instant::now();
+        if mission.phase() == Phase::Hover && self.hover_since_s.is_none() {
+            self.hover_since_s = Some(now_s);
+        }
+        if self.task.is_none() {
+            let settled = self
+                .hover_since_s
+                .is_some_and(|t| now_s - t >= arm_sweep::SETTLE_BEFORE_S);
+            let (true, Some(home)) = (
+                settled && mission.phase() == Phase::Hover,
+                mission.home_ned_m(),
+            ) else {
+                return;
+            };
+            let params =
+                GraspParams::from_config(&self.cfg, self.model.clone(), home, mission.yaw_rad());
+            self.task = Some(GraspTask::new(params, now_s));
+            self.event("start", now_s, None, None);
+        }
+        let vehicle = vehicle_of(telemetry, now);
+        self.observe(now_s, vehicle.as_ref());
+        let Some(task) = self.task.as_mut() else {
+            return;
+        };
+        while let Ok(a) = self.answers.try_recv() {
+            match a {
+                Answer::Arm(r) => task.arm_done(now_s, r),
+                Answer::Gripper(r) => task.gripper_done(now_s, r),
+            }
+        }
+        let estimate = self.track.estimate(now_s);
+        task.update(now_s, vehicle.as_ref(), estimate.as_ref());
+        while let Some(action) = self.task.as_mut().and_then(GraspTask::poll_action) {
+            self.execute(now_s, action, mission, estimate.map(|e| e.p_ned_m));
+        }
+    }
+
+    /// The newest frame's best located box into the track, placed with the vehicle's pose now.
+    fn observe(&mut self, now_s: f64, vehicle: Option<&Vehicle>) {
+        if !self.vision.has_changed().unwrap_or(false) {
+            return;
+        }
+        let out = self.vision.borrow_and_update().clone();
+        let (Some(out), Some(v)) = (out, vehicle) else {
+            return;
+        };
+        // best score first; a box without depth (no valid pixel in its window) is skipped
+        let Some((det, target)) = out
+            .detections
+            .iter()
+            .find_map(|d| d.target.map(|t| (d.detection, t)))
+        else {
+            return;
+        };
+        let p = target_ned(
+            &v.p_ned_m,
+            &v.q_frd_to_ned,
+            &self.camera_to_body,
+            &Vector3::from(target.p_cam_m),
+        );
+        self.track.push(TargetObservation {
+            t_s: now_s,
+            p_ned_m: p,
+            theta_rad: det.obb.theta_rad,
+        });
+    }
+
+    fn execute(
+        &mut self,
+        now_s: f64,
+        action: GraspAction,
+        mission: &mut HoverMission,
+        target_ned_m: Option<[f64; 3]>,
+    ) {
+        let deadline = arm_sweep::move_deadline(&self.model);
+        match action {
+            GraspAction::Hold { p_ned_m, yaw_rad } => mission.move_hold(p_ned_m, yaw_rad),
+            GraspAction::ArmMove { point, wrist_rad } => {
+                let (arm, tx) = (self.arm.clone(), self.answers_tx.clone());
+                tokio::spawn(async move {
+                    let r = arm
+                        .move_to(point, wrist_rad, deadline)
+                        .await
+                        .map_err(|e| e.to_string());
+                    let _ = tx.send(Answer::Arm(r)).await;
+                });
+            }
+            GraspAction::Gripper { open } => {
+                if !open {
+                    self.event("close", now_s, None, target_ned_m);
+                }
+                let (arm, tx, grip) = (
+                    self.arm.clone(),
+                    self.answers_tx.clone(),
+                    self.model.gripper.clone(),
+                );
+                tokio::spawn(async move {
+                    let r = arm
+                        .gripper(open, deadline)
+                        .await
+                        .map(|units| !open && grip.holds(units))
+                        .map_err(|e| e.to_string());
+                    let _ = tx.send(Answer::Gripper(r)).await;
+                });
+            }
+            GraspAction::Payload { kg } => {
+                let arm = self.arm.clone();
+                tokio::spawn(async move { arm.set_payload(kg).await });
+            }
+            GraspAction::Transition { from, to, reason } => {
+                tracing::info!(from = from.name(), to = to.name(), reason = %reason, t_s = now_s, "grasp: phase");
+                self.event(to.name(), now_s, Some(reason), target_ned_m);
+            }
+            GraspAction::Finished(result) => {
+                self.done = true;
+                match result {
+                    Ok(()) => mission.end_hover(now_s, "grasp mission complete"),
+                    Err(e) if self.aborted => mission.abort(now_s, &format!("grasp: {e}")),
+                    Err(e) => mission.fail(now_s, &format!("grasp: {e}")),
+                }
+            }
+        }
+    }
+
+    fn event(&self, what: &str, t_s: f64, reason: Option<String>, target_ned_m: Option<[f64; 3]>) {
+        let _ = self.events.send(Event::Grasp {
+            what: what.to_string(),
+            t_s,
+            reason,
+            target_ned_m,
+        });
+    }
+}
