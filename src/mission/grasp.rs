@@ -24,7 +24,7 @@ use serde::Serialize;
 use super::grasp_geometry::{grasp_setpoint_ned, target_in_arm, wrist_from_theta};
 use crate::arm::workspace::{check_point, NamedPoint};
 use crate::arm::{ArmModel, ArmPoint};
-use crate::config::GraspConfig;
+use crate::config::{GraspConfig, GraspTimeoutsConfig};
 use crate::estimation::{TargetEstimate, TrackConfig};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -61,22 +61,24 @@ impl GraspPhase {
     }
 }
 
-/// Seconds each phase may take before the task gives up.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PhaseTimeouts {
-    pub search_s: f64,
-    pub align_s: f64,
-    pub settle_s: f64,
-    pub reach_s: f64,
-    pub close_s: f64,
-    pub lift_s: f64,
-    pub to_drop_s: f64,
-    pub release_s: f64,
-    pub return_s: f64,
-    pub stow_s: f64,
-}
+/// Seconds each phase may take before the task gives up: `[grasp.timeouts]` as it is.
+pub type PhaseTimeouts = GraspTimeoutsConfig;
 
 impl PhaseTimeouts {
+    /// Every phase at its timeout: the most a grasp may take.
+    pub fn total_s(&self) -> f64 {
+        self.search_s
+            + self.align_s
+            + self.settle_s
+            + self.reach_s
+            + self.close_s
+            + self.lift_s
+            + self.to_drop_s
+            + self.release_s
+            + self.return_s
+            + self.stow_s
+    }
+
     fn of(&self, p: GraspPhase) -> f64 {
         match p {
             GraspPhase::Search => self.search_s,
@@ -135,7 +137,6 @@ impl GraspParams {
         yaw_rad: f64,
     ) -> Self {
         let at = |xy: [f64; 2], alt_m: f64| home_ned_m + Vector3::new(xy[0], xy[1], -alt_m);
-        let t = &g.timeouts;
         GraspParams {
             arm,
             search_path_ned_m: g
@@ -157,18 +158,7 @@ impl GraspParams {
             max_attempts: g.max_attempts,
             lost_target_s: g.lost_target_s,
             stale_vehicle_s: g.stale_vehicle_s,
-            timeouts: PhaseTimeouts {
-                search_s: t.search_s,
-                align_s: t.align_s,
-                settle_s: t.settle_s,
-                reach_s: t.reach_s,
-                close_s: t.close_s,
-                lift_s: t.lift_s,
-                to_drop_s: t.to_drop_s,
-                release_s: t.release_s,
-                return_s: t.return_s,
-                stow_s: t.stow_s,
-            },
+            timeouts: g.timeouts.clone(),
         }
     }
 }
@@ -412,8 +402,7 @@ impl GraspTask {
                 self.gripper(false);
             }
             (GraspPhase::Lift, _) => self.step = Step::Done,
-            // the arm back at hold after a lost target or an unconfirmed grasp
-            (GraspPhase::Search | GraspPhase::Align, _) => {}
+            // the arm back at hold after a lost target or an unconfirmed grasp: nothing waits on it
             _ => {}
         }
     }

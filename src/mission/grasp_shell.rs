@@ -9,24 +9,21 @@
 //! arrives, not the pose at the frame's exposure (25-50 ms earlier; at the 0.4 m/s align speed
 //! that is 1-2 cm along the track, which the settle phase, at rest, does not have).
 
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
-use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Vector3};
 use tokio::sync::{broadcast, mpsc, watch};
 
 use super::grasp::{track_config, GraspAction, GraspParams, GraspPhase, GraspTask, Vehicle};
 use super::grasp_geometry::{target_ned, CameraMount};
 use super::hover::HoverMission;
-use super::{arm_sweep, Phase};
+use super::{arm_sweep, Phase, POSITION_STALE};
 use crate::arm::{ArmHandle, ArmModel};
 use crate::config::GraspConfig;
 use crate::control::Event;
 use crate::estimation::{TargetObservation, TargetTrack};
 use crate::link::Telemetry;
 use crate::vision::pipeline::VisionOutput;
-
-/// Telemetry older than this is no vehicle state for the task.
-const VEHICLE_STALE: Duration = Duration::from_millis(300);
 
 enum Answer {
     Arm(Result<(), String>),
@@ -54,33 +51,21 @@ pub struct GraspShell {
 /// The most seconds a grasp may hover: every phase at its timeout (each wait has a deadline; the
 /// hover mission's own `hover_s` is this).
 pub fn hover_budget_s(cfg: &GraspConfig) -> f64 {
-    let t = &cfg.timeouts;
-    arm_sweep::SETTLE_BEFORE_S
-        + t.search_s
-        + t.align_s
-        + t.settle_s
-        + t.reach_s
-        + t.close_s
-        + t.lift_s
-        + t.to_drop_s
-        + t.release_s
-        + t.return_s
-        + t.stow_s
+    arm_sweep::SETTLE_BEFORE_S + cfg.timeouts.total_s()
 }
 
 /// The vehicle from telemetry, `None` unless its position, velocity and attitude are fresh.
 pub fn vehicle_of(t: &Telemetry, now: Instant) -> Option<Vehicle> {
     let fresh = t
         .position_received_at
-        .is_some_and(|at| now.saturating_duration_since(at) <= VEHICLE_STALE);
+        .is_some_and(|at| now.saturating_duration_since(at) <= POSITION_STALE);
     if !fresh {
         return None;
     }
-    let rpy = t.attitude_rpy_rad?;
     Some(Vehicle {
         p_ned_m: t.p_ned_m?,
         v_ned_mps: t.v_ned_mps?,
-        q_frd_to_ned: UnitQuaternion::from_euler_angles(rpy.x, rpy.y, rpy.z),
+        q_frd_to_ned: t.q_body_to_ned?,
     })
 }
 

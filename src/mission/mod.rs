@@ -11,7 +11,13 @@ pub mod grasp_shell;
 pub mod hover;
 pub mod runner;
 
+use std::time::Duration;
+
 use serde::Serialize;
+
+/// A LOCAL_POSITION_NED older than this is treated as no position (the hover's snapshot and the
+/// grasp task's vehicle state alike).
+pub const POSITION_STALE: Duration = Duration::from_millis(500);
 
 /// Phases of a mission, in the order a hover mission goes through them (docs/CONTRACTS.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]

@@ -23,7 +23,7 @@ use tokio::task::JoinHandle;
 
 use super::grasp_shell::{self, GraspShell};
 use super::hover::{Action, CommandKind, HoverMission, HoverParams, Snapshot};
-use super::{arm_sweep, MissionKind, Outcome, Phase};
+use super::{arm_sweep, MissionKind, Outcome, Phase, POSITION_STALE};
 use crate::arm::ArmHandle;
 use crate::config::Config;
 use crate::control::{wait_true, Event};
@@ -32,8 +32,6 @@ use crate::vision::pipeline::VisionOutput;
 
 /// How often the machine is stepped (setpoint ramp resolution).
 const TICK: Duration = Duration::from_millis(50);
-/// A LOCAL_POSITION_NED older than this is treated as no position.
-const POSITION_STALE: Duration = Duration::from_millis(500);
 
 /// What `status` reports about the current or last mission.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
