@@ -10,8 +10,11 @@
 //! target must then sit at the arm's grasp point, in weak downwash, or it realigns) → reach
 //! (pre-grasp point behind the grasp point, then the grasp point, the wrist at the box's θ) →
 //! close (confirmed by the gripper) → lift (arm to hold, vehicle up) → to-drop → release →
-//! return → finished. Every phase has a timeout. Target lost before the close → back to search
-//! (the arm to hold first if it was out). A grasp not confirmed → open, arm to hold, realign,
+//! return → finished. Every phase has a timeout. Target lost while aligning → back to search.
+//! From the grasp position on, the task flies on the estimate it had when it arrived (updated
+//! while the camera still sees the target): at the grasp pose the bottle is 0.38 m ahead and
+//! 0.26 m below the body, at the edge of the view or under the arm, and the first real-PX4 grasp
+//! flight lost it in every settle and looped search → settle for its whole budget. A grasp not confirmed → open, arm to hold, realign,
 //! up to `max_attempts`. Any failure or abort → stow (the arm to hold), then finished with the
 //! reason, and the mission lands. Every transition is an action carrying its reason, for the
 //! journal.
@@ -229,6 +232,8 @@ pub struct GraspTask {
     /// Search progress along the path (m of arc length).
     search_s_m: f64,
     target_seen_s: Option<f64>,
+    /// The last estimate seen from the grasp position on (see the module doc).
+    locked: Option<TargetEstimate>,
     /// The target's axis at the time the wrist was set.
     wrist_rad: f64,
     settled_since_s: Option<f64>,
@@ -293,6 +298,7 @@ impl GraspTask {
             goal_ned_m: None,
             search_s_m: 0.0,
             target_seen_s: None,
+            locked: None,
             wrist_rad: 0.0,
             settled_since_s: None,
             attempts: 0,
@@ -507,7 +513,8 @@ impl GraspTask {
             .is_none_or(|t| now_s - t > self.p.lost_target_s);
         match self.phase {
             GraspPhase::Search => self.search(now_s, dt_s, target),
-            GraspPhase::Align | GraspPhase::Settle | GraspPhase::Reach if lost => {
+            GraspPhase::Align if lost => {
+                self.locked = None;
                 self.enter(now_s, GraspPhase::Search, "the target was lost");
                 if self.arm_out {
                     self.pending = None;
@@ -515,7 +522,13 @@ impl GraspTask {
                 }
             }
             GraspPhase::Align => self.align(now_s, dt_s, v, target),
-            GraspPhase::Settle => self.settle(now_s, v, target),
+            GraspPhase::Settle => {
+                if let Some(t) = target {
+                    self.locked = Some(*t);
+                }
+                let locked = self.locked;
+                self.settle(now_s, v, locked.as_ref())
+            }
             GraspPhase::Lift => {
                 self.fly(dt_s, self.p.align_speed_mps);
                 if self.step == Step::Done && self.reached(v) {
@@ -600,6 +613,7 @@ impl GraspTask {
     fn align(&mut self, now_s: f64, dt_s: f64, v: &Vehicle, target: Option<&TargetEstimate>) {
         if let Some(t) = target {
             self.goal_ned_m = Some(self.grasp_goal(t));
+            self.locked = Some(*t);
         }
         self.fly(dt_s, self.p.align_speed_mps);
         if self.pending.is_none() && self.reached(v) {
@@ -857,10 +871,10 @@ mod tests {
     }
 
     #[test]
-    fn a_lost_target_goes_back_to_search() {
+    fn a_target_lost_while_aligning_goes_back_to_search() {
         let mut s = Sim::new(params());
         s.target = Some([1.0, 0.0, -0.3]);
-        s.run_until(30.0, |s| s.task.phase() == GraspPhase::Settle);
+        s.run_until(30.0, |s| s.task.phase() == GraspPhase::Align);
         s.target = None;
         s.run_until(40.0, |s| s.task.phase() == GraspPhase::Search);
         assert_eq!(s.task.phase(), GraspPhase::Search);
@@ -869,6 +883,23 @@ mod tests {
             _ => None,
         });
         assert_eq!(reason.as_deref(), Some("the target was lost"));
+    }
+
+    /// At the grasp pose the bottle leaves the camera's view (the first real-PX4 flight): the
+    /// task grasps on the estimate it arrived with.
+    #[test]
+    fn the_target_out_of_view_at_the_grasp_position_is_grasped_on_the_lock() {
+        let mut s = Sim::new(params());
+        s.target = Some([1.0, 0.0, -0.3]);
+        s.run_until(30.0, |s| s.task.phase() == GraspPhase::Settle);
+        s.target = None;
+        s.run_until(120.0, |s| s.finished().is_some());
+        assert_eq!(s.finished(), Some(&Ok(())), "{:?}", s.phases());
+        assert!(
+            !s.phases()[2..].contains(&GraspPhase::Search),
+            "{:?}",
+            s.phases()
+        );
     }
 
     #[test]

@@ -42,6 +42,10 @@ pub struct HoverParams {
     pub phase_timeout_s: f64,
     pub prestream_s: f64,
     pub max_vel_up_mps: f64,
+    /// The hover is a budget for work done in it (the arm sweep, the grasp), which ends it
+    /// itself: running out of `hover_s` is then a failure, not a completed hover. The first grasp
+    /// flight on real PX4 looped search → settle → lost for the whole budget and ended "success".
+    pub hover_is_budget: bool,
 }
 
 impl HoverParams {
@@ -53,6 +57,7 @@ impl HoverParams {
             phase_timeout_s: mission.phase_timeout_s,
             prestream_s: offboard.prestream_s,
             max_vel_up_mps: offboard.max_vel_up_mps,
+            hover_is_budget: false,
         }
     }
 }
@@ -244,6 +249,12 @@ impl HoverMission {
                     );
                 } else if self.phase == Phase::Takeoff {
                     self.takeoff(now_s, snap);
+                } else if elapsed_s >= self.params.hover_s && self.params.hover_is_budget {
+                    let why = format!(
+                        "hover: the mission's work did not end within its {:.0} s budget",
+                        self.params.hover_s
+                    );
+                    self.start_landing(now_s, Some((Outcome::Failed, why)));
                 } else if elapsed_s >= self.params.hover_s {
                     self.start_landing(now_s, None);
                 } else if snap.p_ned_m.is_none() {
@@ -516,7 +527,26 @@ mod tests {
             phase_timeout_s: 10.0,
             prestream_s: 1.0,
             max_vel_up_mps: 0.5,
+            hover_is_budget: false,
         }
+    }
+
+    #[test]
+    fn a_hover_budget_that_runs_out_is_a_failure() {
+        let mut sim = Sim::new();
+        let mut m = HoverMission::new(
+            HoverParams {
+                hover_is_budget: true,
+                ..params()
+            },
+            0.0,
+        );
+        let (outcome, reason) = sim.run(&mut m, 60.0).expect("did not land");
+        assert_eq!(outcome, Outcome::Failed, "{reason}");
+        assert!(
+            reason.contains("did not end within its 2 s budget"),
+            "{reason}"
+        );
     }
 
     /// A crude vehicle in virtual time: follows the mission's commands the way PX4 answers them.

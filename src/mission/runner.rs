@@ -139,6 +139,7 @@ async fn run(
         (MissionKind::ArmSweep | MissionKind::Grasp, Some(arm)) => {
             match crate::arm::settings::model(&cfg.arm) {
                 Ok(m) => {
+                    params.hover_is_budget = true;
                     params.hover_s = match kind {
                         MissionKind::Grasp => grasp_shell::hover_budget_s(&cfg.grasp),
                         _ => arm_sweep::hover_budget_s(&m),
