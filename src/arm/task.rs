@@ -28,6 +28,9 @@ use super::settings::{ArmModel, Gy53Mode};
 
 /// How long a port that failed is left alone before it is opened again.
 const REOPEN: Duration = Duration::from_secs(1);
+/// Two gripper readings a control tick apart within this (LX units, 0.24° each) mean the
+/// fingers have stopped.
+const GRIPPER_STILL_UNITS: i16 = 3;
 
 /// What the arm reports for `status`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
@@ -288,8 +291,9 @@ async fn run_gy53(
 /// A command waiting for the arm to arrive.
 enum Pending {
     Move(oneshot::Sender<Result<(), ArmError>>),
-    /// Answered with the gripper servo's position once its move time is over.
-    Gripper(oneshot::Sender<Result<i16, ArmError>>, Instant),
+    /// Answered with the gripper servo's position once its move time is over and it has stopped
+    /// moving (the last reading, to compare the next with).
+    Gripper(oneshot::Sender<Result<i16, ArmError>>, Instant, Option<i16>),
 }
 
 struct Arm {
@@ -324,7 +328,7 @@ impl Arm {
             Some(Pending::Move(tx)) => {
                 let _ = tx.send(Err(ArmError::Fault(f.clone())));
             }
-            Some(Pending::Gripper(tx, _)) => {
+            Some(Pending::Gripper(tx, ..)) => {
                 let _ = tx.send(Err(ArmError::Fault(f.clone())));
             }
             None => {}
@@ -512,27 +516,35 @@ async fn run_arm(
                     arm.fault(f);
                 }
             },
-            Some(Pending::Gripper(tx, until)) => {
+            Some(Pending::Gripper(tx, until, last)) => {
                 if Instant::now() >= until {
-                    // where the fingers stopped: short of closed means something is between them
+                    // Where the fingers stopped: short of closed means something is between them.
+                    // Read until two readings a tick apart agree: the move time is the servo's
+                    // plan, and fingers still travelling read "short of closed" too (the first
+                    // real-PX4 grasp flight confirmed a close that way, on an empty gripper).
                     let id = arm.ctl.model().gripper.id;
                     let read = match arm.bus.as_mut() {
                         Some(bus) => Some(bus.read_position(id).await),
                         None => None,
                     };
                     match read {
-                        Some(Ok(units)) => {
+                        Some(Ok(units))
+                            if last.is_some_and(|l| (units - l).abs() <= GRIPPER_STILL_UNITS) =>
+                        {
                             let _ = tx.send(Ok(units));
                         }
+                        Some(Ok(units)) => {
+                            arm.pending = Some(Pending::Gripper(tx, until, Some(units)))
+                        }
                         Some(Err(e)) => {
-                            arm.pending = Some(Pending::Gripper(tx, until));
+                            arm.pending = Some(Pending::Gripper(tx, until, last));
                             arm.on_error(id, e);
                         }
                         // the bus is down: wait for it to reopen (the caller has a deadline)
-                        None => arm.pending = Some(Pending::Gripper(tx, until)),
+                        None => arm.pending = Some(Pending::Gripper(tx, until, last)),
                     }
                 } else {
-                    arm.pending = Some(Pending::Gripper(tx, until));
+                    arm.pending = Some(Pending::Gripper(tx, until, last));
                 }
             }
             None => {}
@@ -559,7 +571,7 @@ fn handle(arm: &mut Arm, cmd: Cmd) {
             Some(Pending::Move(tx)) => {
                 let _ = tx.send(Err(superseded()));
             }
-            Some(Pending::Gripper(tx, _)) => {
+            Some(Pending::Gripper(tx, ..)) => {
                 let _ = tx.send(Err(superseded()));
             }
             None => {}
@@ -596,6 +608,7 @@ fn handle(arm: &mut Arm, cmd: Cmd) {
             arm.pending = Some(Pending::Gripper(
                 reply,
                 Instant::now() + Duration::from_millis(u64::from(ms)),
+                None,
             ));
             // sent on the next tick with the joints' commands
             arm.queued_gripper(c);

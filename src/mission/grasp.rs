@@ -319,6 +319,11 @@ impl GraspTask {
         self.attempts
     }
 
+    /// The estimate the task flies on now (the live one while aligning, then the lock).
+    pub fn target(&self) -> Option<TargetEstimate> {
+        self.locked
+    }
+
     /// The goal the carrot runs to (NED), for status and the log.
     pub fn goal_ned_m(&self) -> Option<Vector3<f64>> {
         self.goal_ned_m

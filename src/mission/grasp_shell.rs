@@ -166,8 +166,9 @@ impl GraspShell {
         }
         let estimate = self.track.estimate(now_s);
         task.update(now_s, vehicle.as_ref(), estimate.as_ref());
+        let target = self.task.as_ref().and_then(GraspTask::target).or(estimate);
         while let Some(action) = self.task.as_mut().and_then(GraspTask::poll_action) {
-            self.execute(now_s, action, mission, estimate.map(|e| e.p_ned_m));
+            self.execute(now_s, action, mission, target.map(|e| e.p_ned_m));
         }
     }
 
