@@ -18,7 +18,7 @@ use super::grasp::{track_config, GraspAction, GraspParams, GraspPhase, GraspTask
 use super::grasp_geometry::{target_ned, CameraMount};
 use super::hover::HoverMission;
 use super::{arm_sweep, Phase, POSITION_STALE};
-use crate::arm::{ArmHandle, ArmModel};
+use crate::arm::{ArmHandle, ArmModel, ArmPoint};
 use crate::config::GraspConfig;
 use crate::control::Event;
 use crate::estimation::{TargetObservation, TargetTrack};
@@ -30,16 +30,59 @@ enum Answer {
     Gripper(Result<bool, String>),
 }
 
+/// One arm command for the worker. The arm takes one command at a time (a newer one supersedes
+/// a waiting one, `arm::task`), so the task's moves, closes and payloads run in order on one
+/// worker: sent side by side, a retry's "open" superseded its "back to hold" and failed the grasp
+/// on the third real-PX4 flight.
+enum Job {
+    Move { point: ArmPoint, wrist_rad: f64 },
+    Gripper { open: bool },
+    Payload { kg: f64 },
+}
+
+/// Arm jobs queued at most (the task asks for two or three at a time).
+const JOBS: usize = 16;
+
+async fn run_jobs(
+    arm: ArmHandle,
+    model: ArmModel,
+    mut jobs: mpsc::Receiver<Job>,
+    answers: mpsc::Sender<Answer>,
+) {
+    let deadline = arm_sweep::move_deadline(&model);
+    while let Some(job) = jobs.recv().await {
+        let answer = match job {
+            Job::Move { point, wrist_rad } => Answer::Arm(
+                arm.move_to(point, wrist_rad, deadline)
+                    .await
+                    .map_err(|e| e.to_string()),
+            ),
+            Job::Gripper { open } => Answer::Gripper(
+                arm.gripper(open, deadline)
+                    .await
+                    .map(|units| !open && model.gripper.holds(units))
+                    .map_err(|e| e.to_string()),
+            ),
+            Job::Payload { kg } => {
+                arm.set_payload(kg).await;
+                continue;
+            }
+        };
+        if answers.send(answer).await.is_err() {
+            return;
+        }
+    }
+}
+
 pub struct GraspShell {
     cfg: GraspConfig,
     model: ArmModel,
-    arm: ArmHandle,
     vision: watch::Receiver<Option<VisionOutput>>,
     camera_to_body: Isometry3<f64>,
     track: TargetTrack,
     task: Option<GraspTask>,
     hover_since_s: Option<f64>,
-    answers_tx: mpsc::Sender<Answer>,
+    jobs: mpsc::Sender<Job>,
     answers: mpsc::Receiver<Answer>,
     events: broadcast::Sender<Event>,
     /// The task is over and its end was handed to the hover mission.
@@ -77,17 +120,18 @@ impl GraspShell {
         vision: watch::Receiver<Option<VisionOutput>>,
         events: broadcast::Sender<Event>,
     ) -> Self {
-        let (answers_tx, answers) = mpsc::channel(8);
+        let (answers_tx, answers) = mpsc::channel(JOBS);
+        let (jobs, jobs_rx) = mpsc::channel(JOBS);
+        tokio::spawn(run_jobs(arm.clone(), model.clone(), jobs_rx, answers_tx));
         GraspShell {
             camera_to_body: CameraMount::from_config(&cfg).camera_to_body(),
             track: TargetTrack::new(track_config(&cfg)),
             cfg,
             model,
-            arm,
             vision,
             task: None,
             hover_since_s: None,
-            answers_tx,
+            jobs,
             answers,
             events,
             done: false,
@@ -209,41 +253,39 @@ impl GraspShell {
         mission: &mut HoverMission,
         target_ned_m: Option<[f64; 3]>,
     ) {
-        let deadline = arm_sweep::move_deadline(&self.model);
-        match action {
-            GraspAction::Hold { p_ned_m, yaw_rad } => mission.move_hold(p_ned_m, yaw_rad),
-            GraspAction::ArmMove { point, wrist_rad } => {
-                let (arm, tx) = (self.arm.clone(), self.answers_tx.clone());
-                tokio::spawn(async move {
-                    let r = arm
-                        .move_to(point, wrist_rad, deadline)
-                        .await
-                        .map_err(|e| e.to_string());
-                    let _ = tx.send(Answer::Arm(r)).await;
-                });
-            }
+        let job = match action {
+            GraspAction::Hold { p_ned_m, yaw_rad } => return mission.move_hold(p_ned_m, yaw_rad),
+            GraspAction::ArmMove { point, wrist_rad } => Some(Job::Move { point, wrist_rad }),
             GraspAction::Gripper { open } => {
                 if !open {
                     self.event("close", now_s, None, target_ned_m);
                 }
-                let (arm, tx, grip) = (
-                    self.arm.clone(),
-                    self.answers_tx.clone(),
-                    self.model.gripper.clone(),
-                );
-                tokio::spawn(async move {
-                    let r = arm
-                        .gripper(open, deadline)
-                        .await
-                        .map(|units| !open && grip.holds(units))
-                        .map_err(|e| e.to_string());
-                    let _ = tx.send(Answer::Gripper(r)).await;
-                });
+                Some(Job::Gripper { open })
             }
-            GraspAction::Payload { kg } => {
-                let arm = self.arm.clone();
-                tokio::spawn(async move { arm.set_payload(kg).await });
+            GraspAction::Payload { kg } => Some(Job::Payload { kg }),
+            other => {
+                self.finish_or_log(now_s, other, mission, target_ned_m);
+                None
             }
+        };
+        if let Some(job) = job {
+            if self.jobs.try_send(job).is_err() {
+                // the worker is gone or far behind: nothing more can be asked of the arm
+                if let Some(t) = self.task.as_mut() {
+                    t.abort(now_s, "the arm's command queue is full or closed");
+                }
+            }
+        }
+    }
+
+    fn finish_or_log(
+        &mut self,
+        now_s: f64,
+        action: GraspAction,
+        mission: &mut HoverMission,
+        target_ned_m: Option<[f64; 3]>,
+    ) {
+        match action {
             GraspAction::Transition { from, to, reason } => {
                 tracing::info!(from = from.name(), to = to.name(), reason = %reason, t_s = now_s, "grasp: phase");
                 self.event(to.name(), now_s, Some(reason), target_ned_m);
@@ -256,6 +298,7 @@ impl GraspShell {
                     Err(e) => mission.fail(now_s, &format!("grasp: {e}")),
                 }
             }
+            _ => {}
         }
     }
 
