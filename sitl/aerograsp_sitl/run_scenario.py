@@ -31,6 +31,8 @@ from .px4.link import parse_udp_address
 from .scenario import ScenarioError, load_scenario
 
 GRIP_CLOSED_BELOW = 0.5  # the gripper's commanded opening (0 closed .. 1 open) under this is a close
+# While the fingers squeeze, the bottle moves this little on its support (m).
+SQUEEZE_TOL_M = 0.02
 HELD_GAP_S = 0.1  # a held bottle may lose a finger's contact this long (a contact flicker) and still be held
 HELD_MIN_S = 0.5  # held at least this long (from leaving its support to the release) to count as grasped
 REST_WINDOW_S = 0.5  # the bottle is at rest at the end: moved under REST_TOL_M over this window
@@ -307,14 +309,25 @@ def grasp_figures(truth, events, drop_zone_ned_m=None, drop_zone_radius_m: float
     rows = [r for r in truth or [] if "grasp" in r]
     if not rows:
         return out
-    # held from leaving the support to the release (the command going open again)
-    i0 = next((i for i, r in enumerate(rows) if r["grasp"]["held"]), None)
+    # held from leaving the support to the release (the command going open again). While the
+    # fingers squeeze, the bottle flickers between held and on the cube (the first real-PX4 grasp
+    # flight: for 0.5 s before the lift); it has left its support at the last such contact.
+    i_first = next((i for i, r in enumerate(rows) if r["grasp"]["held"]), None)
+    i0 = i_first
+    if i_first is not None:
+        j = next((k for k in range(i_first + 1, len(rows)) if rows[k]["grasp"]["grip_cmd"] >= GRIP_CLOSED_BELOW),
+                 len(rows))
+        # contacts where it stood: the squeeze; one after it moved away is a put-down (judged below)
+        p0 = np.asarray(rows[i_first]["grasp"]["bottle_p"])
+        on_support = [k for k in range(i_first, j)
+                      if (rows[k]["grasp"]["on_cube"] or rows[k]["grasp"]["taped"])
+                      and float(np.linalg.norm(np.asarray(rows[k]["grasp"]["bottle_p"]) - p0)) < SQUEEZE_TOL_M]
+        if on_support:
+            i0 = next((k for k in range(on_support[-1] + 1, j) if rows[k]["grasp"]["held"]), None)
     if i0 is None:
         out["grasped"] = False
     else:
         t_held = rows[i0]["t"]
-        j = next((k for k in range(i0 + 1, len(rows)) if rows[k]["grasp"]["grip_cmd"] >= GRIP_CLOSED_BELOW),
-                 len(rows))
         ok, gap_from = True, None
         for r in rows[i0:j]:
             g = r["grasp"]
@@ -335,7 +348,7 @@ def grasp_figures(truth, events, drop_zone_ned_m=None, drop_zone_radius_m: float
                  if e.get("event") == "grasp" and e.get("what") == "close"]
     closes = close_evs or [(t, None) for t in _close_times_from_truth(rows)]
     if closes:
-        t_first_held = rows[i0]["t"] if i0 is not None else math.inf
+        t_first_held = rows[i_first]["t"] if i_first is not None else math.inf
         before = [c for c in closes if c[0] is not None and c[0] <= t_first_held]
         t_close, ev = (before or closes)[-1]
         if t_close is not None:

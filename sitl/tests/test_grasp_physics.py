@@ -391,3 +391,20 @@ def test_both_simulators_log_the_grasp_state(tmp_path):
     assert set(row["grasp"]) == GRASP_LOG_KEYS and row["grasp"]["taped"]
     assert row["grasp"]["bottle_axis"] == pytest.approx([0.0, 0.7071, -0.7071], abs=1e-3)
     w.close()
+
+
+def test_a_squeeze_that_flickers_between_held_and_the_cube_is_still_a_grasp():
+    """The first real-PX4 grasp flight: while the fingers squeezed, the bottle read held, then on
+    the cube, then held again for 0.5 s before the lift carried it off. It left its support at the
+    last contact; the old judge started at the first `held` and called it put down."""
+    truth = _synthetic()
+    for r in truth:
+        if 2.5 <= r["t"] < 3.0:
+            flick = int(r["t"] / 0.06) % 2 == 0
+            r["grasp"].update(held=flick, on_cube=not flick, bottle_p=[2.0, 0.0, -0.2])
+    assert grasp_figures(truth, [], [-0.8, 0.5], 0.3)["grasped"] is True
+    # and a bottle back on the cube after the lift is still not a grasp
+    for r in truth:
+        if 4.0 <= r["t"] < 4.2:
+            r["grasp"].update(held=False, on_cube=True)
+    assert grasp_figures(truth, [], [-0.8, 0.5], 0.3)["grasped"] is False

@@ -30,7 +30,7 @@ def test_the_grasp_scenarios_load_and_build_their_world():
     for name, tilt in (("grasp-vertical.toml", 0.0), ("grasp-45.toml", 45.0)):
         s = load_scenario(SCENARIOS / name)
         assert s.mission["kind"] == "grasp" and s.arm["enabled"] and s.daemon["arm"]["enabled"]
-        assert s.vehicle["bottle_tilt_deg"] == tilt and s.drop_zone == ([-0.8, 0.5], 0.3)
+        assert s.vehicle["bottle_tilt_deg"] == tilt and s.drop_zone == ([-0.44, 0.83], 0.3)
         w = World(s.vehicle, s.seed)
         assert w.tape_active == (tilt != 0.0)
         w.close()
