@@ -99,35 +99,18 @@ impl PhaseTimeouts {
     }
 }
 
-/// The numbers the grasp task flies by. Positions are NED in PX4's local frame (the caller adds
-/// home to the configured offsets).
+/// What the grasp task flies by: `[grasp]` as it is (speeds, tolerances, retries, timeouts),
+/// and the places it names made absolute in PX4's local NED frame.
 #[derive(Debug, Clone)]
 pub struct GraspParams {
     pub arm: ArmModel,
-    /// The search path (NED, m), flown at `search_speed_mps`, then again from its start.
-    pub search_path_ned_m: Vec<Vector3<f64>>,
-    pub search_speed_mps: f64,
-    /// Once the target is seen, the carrot moves this fast towards the grasp setpoint.
-    pub align_speed_mps: f64,
+    pub cfg: GraspConfig,
     /// Heading held through the task (NED, rad).
     pub yaw_rad: f64,
-    pub settle_tol_m: f64,
-    pub settle_speed_mps: f64,
-    pub settle_s: f64,
-    /// After settling, the target must be this close to the grasp point in the arm frame.
-    pub grasp_tol_m: f64,
-    /// The pre-grasp point is this far behind the grasp point along the arm's x.
-    pub approach_back_m: f64,
-    /// Climb after the close (m).
-    pub lift_m: f64,
+    /// The search path (NED, m), flown at `search_speed_mps`, then again from its start.
+    pub search_path_ned_m: Vec<Vector3<f64>>,
     pub drop_ned_m: Vector3<f64>,
     pub return_ned_m: Vector3<f64>,
-    pub max_attempts: u32,
-    /// No target estimate for this long (s) is a lost target.
-    pub lost_target_s: f64,
-    /// No fresh vehicle state for this long (s) fails the task.
-    pub stale_vehicle_s: f64,
-    pub timeouts: PhaseTimeouts,
 }
 
 impl GraspParams {
@@ -142,26 +125,15 @@ impl GraspParams {
         let at = |xy: [f64; 2], alt_m: f64| home_ned_m + Vector3::new(xy[0], xy[1], -alt_m);
         GraspParams {
             arm,
+            cfg: g.clone(),
+            yaw_rad,
             search_path_ned_m: g
                 .search_path_m
                 .iter()
                 .map(|p| at(*p, g.search_alt_m))
                 .collect(),
-            search_speed_mps: g.search_speed_mps,
-            align_speed_mps: g.align_speed_mps,
-            yaw_rad,
-            settle_tol_m: g.settle_tol_m,
-            settle_speed_mps: g.settle_speed_mps,
-            settle_s: g.settle_s,
-            grasp_tol_m: g.grasp_tol_m,
-            approach_back_m: g.approach_back_m,
-            lift_m: g.lift_m,
             drop_ned_m: at(g.drop_m, g.drop_alt_m),
             return_ned_m: at([0.0, 0.0], g.search_alt_m),
-            max_attempts: g.max_attempts,
-            lost_target_s: g.lost_target_s,
-            stale_vehicle_s: g.stale_vehicle_s,
-            timeouts: g.timeouts.clone(),
         }
     }
 }
@@ -435,14 +407,14 @@ impl GraspTask {
                     kg: self.p.arm.object_kg,
                 });
                 self.enter(now_s, GraspPhase::Lift, "the grasp is confirmed");
-                let up =
-                    self.carrot_ned_m.unwrap_or_else(Vector3::zeros) - Vector3::z() * self.p.lift_m;
+                let up = self.carrot_ned_m.unwrap_or_else(Vector3::zeros)
+                    - Vector3::z() * self.p.cfg.lift_m;
                 self.goal_ned_m = Some(up);
                 self.arm(self.p.arm.hold, 0.0);
             }
             GraspPhase::Close => {
                 self.attempts += 1;
-                if self.attempts >= self.p.max_attempts {
+                if self.attempts >= self.p.cfg.max_attempts {
                     return self.fail(
                         now_s,
                         format!("the grasp was not confirmed in {} attempts", self.attempts),
@@ -482,7 +454,7 @@ impl GraspTask {
             return;
         }
         let Some(v) = vehicle else {
-            if now_s - self.vehicle_seen_s > self.p.stale_vehicle_s {
+            if now_s - self.vehicle_seen_s > self.p.cfg.stale_vehicle_s {
                 self.fail(
                     now_s,
                     format!(
@@ -501,11 +473,11 @@ impl GraspTask {
             self.target_seen_s = Some(now_s);
         }
         let elapsed = now_s - self.phase_started_s;
-        if elapsed > self.p.timeouts.of(self.phase) {
+        if elapsed > self.p.cfg.timeouts.of(self.phase) {
             let what = format!(
                 "{} timed out after {:.0} s",
                 self.phase.name(),
-                self.p.timeouts.of(self.phase)
+                self.p.cfg.timeouts.of(self.phase)
             );
             if self.phase == GraspPhase::Stow {
                 let why = self.failure.take().unwrap_or_default();
@@ -515,7 +487,7 @@ impl GraspTask {
         }
         let lost = self
             .target_seen_s
-            .is_none_or(|t| now_s - t > self.p.lost_target_s);
+            .is_none_or(|t| now_s - t > self.p.cfg.lost_target_s);
         match self.phase {
             GraspPhase::Search => self.search(now_s, dt_s, target),
             GraspPhase::Align if lost => {
@@ -535,21 +507,21 @@ impl GraspTask {
                 self.settle(now_s, v, locked.as_ref())
             }
             GraspPhase::Lift => {
-                self.fly(dt_s, self.p.align_speed_mps);
+                self.fly(dt_s, self.p.cfg.align_speed_mps);
                 if self.step == Step::Done && self.reached(v) {
                     self.enter(now_s, GraspPhase::ToDrop, "lifted with the target");
                     self.goal_ned_m = Some(self.p.drop_ned_m);
                 }
             }
             GraspPhase::ToDrop => {
-                self.fly(dt_s, self.p.align_speed_mps);
+                self.fly(dt_s, self.p.cfg.align_speed_mps);
                 if self.reached(v) {
                     self.enter(now_s, GraspPhase::Release, "over the drop point");
                     self.gripper(true);
                 }
             }
             GraspPhase::Return => {
-                self.fly(dt_s, self.p.align_speed_mps);
+                self.fly(dt_s, self.p.cfg.align_speed_mps);
                 if self.reached(v) {
                     self.finish(now_s, Ok(()));
                 }
@@ -581,7 +553,7 @@ impl GraspTask {
     /// At the goal: the carrot on it, the vehicle within `settle_tol_m`.
     fn reached(&self, v: &Vehicle) -> bool {
         match (self.carrot_ned_m, self.goal_ned_m) {
-            (Some(c), Some(g)) => c == g && (v.p_ned_m - g).norm() <= self.p.settle_tol_m,
+            (Some(c), Some(g)) => c == g && (v.p_ned_m - g).norm() <= self.p.cfg.settle_tol_m,
             _ => false,
         }
     }
@@ -597,9 +569,9 @@ impl GraspTask {
         let goal = along_loop(path, self.search_s_m);
         let c = self.carrot_ned_m.unwrap_or(goal);
         // first to the path's start, then along it at the search speed
-        let next = step_towards(c, goal, self.p.search_speed_mps, dt_s);
+        let next = step_towards(c, goal, self.p.cfg.search_speed_mps, dt_s);
         if next == goal {
-            self.search_s_m += self.p.search_speed_mps * dt_s;
+            self.search_s_m += self.p.cfg.search_speed_mps * dt_s;
         }
         self.carrot_ned_m = Some(next);
         self.goal_ned_m = Some(goal);
@@ -620,7 +592,7 @@ impl GraspTask {
             self.goal_ned_m = Some(self.grasp_goal(t));
             self.locked = Some(*t);
         }
-        self.fly(dt_s, self.p.align_speed_mps);
+        self.fly(dt_s, self.p.cfg.align_speed_mps);
         if self.pending.is_none() && self.reached(v) {
             self.enter(now_s, GraspPhase::Settle, "at the grasp position");
         }
@@ -633,20 +605,20 @@ impl GraspTask {
         };
         let goal = self.grasp_goal(t);
         if let Some(g) = self.goal_ned_m {
-            if (goal - g).norm() > self.p.settle_tol_m {
+            if (goal - g).norm() > self.p.cfg.settle_tol_m {
                 self.goal_ned_m = Some(goal);
                 return self.enter(now_s, GraspPhase::Align, "the target estimate moved");
             }
         }
         self.hold();
-        let still = (v.p_ned_m - goal).norm() <= self.p.settle_tol_m
-            && v.v_ned_mps.norm() <= self.p.settle_speed_mps;
+        let still = (v.p_ned_m - goal).norm() <= self.p.cfg.settle_tol_m
+            && v.v_ned_mps.norm() <= self.p.cfg.settle_speed_mps;
         if !still {
             self.settled_since_s = None;
             return;
         }
         let since = *self.settled_since_s.get_or_insert(now_s);
-        if now_s - since < self.p.settle_s {
+        if now_s - since < self.p.cfg.settle_s {
             return;
         }
         // Where the target really is for the arm, from where the vehicle really is.
@@ -657,7 +629,7 @@ impl GraspTask {
             &self.p.arm.masses.arm_to_body(),
         );
         let miss = at.distance_m(&self.p.arm.grasp).hypot(off);
-        if miss > self.p.grasp_tol_m {
+        if miss > self.p.cfg.grasp_tol_m {
             return self.enter(
                 now_s,
                 GraspPhase::Align,
@@ -690,7 +662,7 @@ impl GraspTask {
             ),
         );
         let g = self.p.arm.grasp;
-        let pre = ArmPoint::new(g.x_m - self.p.approach_back_m, g.y_m);
+        let pre = ArmPoint::new(g.x_m - self.p.cfg.approach_back_m, g.y_m);
         self.arm(pre, self.wrist_rad);
     }
 }
@@ -700,41 +672,39 @@ mod tests {
     use super::*;
     use crate::arm::settings::default_model;
 
+    /// The shipped `[grasp]` with the values these tests count on spelled out.
     fn params() -> GraspParams {
-        GraspParams {
-            arm: default_model(),
-            search_path_ned_m: vec![
-                Vector3::new(0.0, 0.0, -1.2),
-                Vector3::new(2.0, 0.0, -1.2),
-                Vector3::new(2.0, 2.0, -1.2),
-            ],
-            search_speed_mps: 0.2,
-            align_speed_mps: 0.5,
-            yaw_rad: 0.0,
-            settle_tol_m: 0.05,
-            settle_speed_mps: 0.05,
-            settle_s: 1.0,
-            grasp_tol_m: 0.03,
-            approach_back_m: 0.08,
-            lift_m: 0.3,
-            drop_ned_m: Vector3::new(-1.0, 1.0, -1.5),
-            return_ned_m: Vector3::new(0.0, 0.0, -1.2),
-            max_attempts: 2,
-            lost_target_s: 1.5,
-            stale_vehicle_s: 0.5,
-            timeouts: PhaseTimeouts {
-                search_s: 60.0,
-                align_s: 20.0,
-                settle_s: 15.0,
-                reach_s: 8.0,
-                close_s: 3.0,
-                lift_s: 10.0,
-                to_drop_s: 30.0,
-                release_s: 3.0,
-                return_s: 30.0,
-                stow_s: 8.0,
-            },
-        }
+        let mut g = crate::config::parse(crate::config::DEFAULT_TOML)
+            .unwrap()
+            .grasp;
+        g.search_path_m = vec![[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]];
+        g.search_alt_m = 1.2;
+        g.search_speed_mps = 0.2;
+        g.align_speed_mps = 0.5;
+        g.settle_tol_m = 0.05;
+        g.settle_speed_mps = 0.05;
+        g.settle_s = 1.0;
+        g.grasp_tol_m = 0.03;
+        g.approach_back_m = 0.08;
+        g.lift_m = 0.3;
+        g.drop_m = [-1.0, 1.0];
+        g.drop_alt_m = 1.5;
+        g.max_attempts = 2;
+        g.lost_target_s = 1.5;
+        g.stale_vehicle_s = 0.5;
+        g.timeouts = PhaseTimeouts {
+            search_s: 60.0,
+            align_s: 20.0,
+            settle_s: 15.0,
+            reach_s: 8.0,
+            close_s: 3.0,
+            lift_s: 10.0,
+            to_drop_s: 30.0,
+            release_s: 3.0,
+            return_s: 30.0,
+            stow_s: 8.0,
+        };
+        GraspParams::from_config(&g, default_model(), Vector3::zeros(), 0.0)
     }
 
     /// A vehicle that goes wherever the setpoint is (PX4's loops are not under test here), the arm
