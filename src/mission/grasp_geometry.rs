@@ -10,8 +10,8 @@
 //! points, i.e. `p_s = p_w + R_B^W (T_C^B p_t − T_0^B p_g)`: one attitude for the detection and
 //! the grasp. Here the two are split ([`target_ned`] at the detection's attitude, then
 //! [`grasp_setpoint_ned`] for a level body at the hold yaw), because the vehicle is tilted
-//! while it flies towards the target and level when it holds; [`paper_grasp_position`] is the
-//! equation as printed, and a test shows the two agree for a level vehicle.
+//! while it flies towards the target and level when it holds; the tests write the equation as
+//! printed and show the two agree for a level vehicle.
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
@@ -84,21 +84,6 @@ pub fn grasp_setpoint_ned(
     target_ned_m - level_at(yaw_rad) * grasp_point_body(arm_to_body, grasp)
 }
 
-/// The paper's equation as printed: one attitude `q_frd_to_ned` for detection and grasp.
-pub fn paper_grasp_position(
-    p_body_ned_m: &Vector3<f64>,
-    q_frd_to_ned: &UnitQuaternion<f64>,
-    camera_to_body: &Isometry3<f64>,
-    p_cam_m: &Vector3<f64>,
-    arm_to_body: &Isometry3<f64>,
-    grasp: ArmPoint,
-) -> Vector3<f64> {
-    let t_b_w = Isometry3::from_parts(Translation3::from(*p_body_ned_m), *q_frd_to_ned);
-    let seen = t_b_w * (camera_to_body * Point3::from(*p_cam_m));
-    let reach = t_b_w * (arm_to_body * Point3::new(grasp.x_m, grasp.y_m, 0.0));
-    p_body_ned_m + (seen - reach)
-}
-
 /// Where a world point is for the arm of a body at `p_body_ned_m`, `q_frd_to_ned`: the point in
 /// the arm's plane (x forward, y down) and its distance out of that plane (m, + = body left).
 pub fn target_in_arm(
@@ -124,17 +109,32 @@ pub fn wrist_from_theta(theta_rad: f64) -> f64 {
     (tilt + FRAC_PI_2).rem_euclid(PI) - FRAC_PI_2
 }
 
-/// The smallest angle between two axes (π-periodic angles), rad in [0, π/2].
-pub fn axis_angle_between(a_rad: f64, b_rad: f64) -> f64 {
-    let d = (a_rad - b_rad).rem_euclid(PI);
-    d.min(PI - d)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::arm::cog::{LinkMass, MassModel};
     use crate::arm::kinematics::PlanarJoints;
+
+    /// The paper's equation as printed: one attitude `q_frd_to_ned` for detection and grasp.
+    fn paper_grasp_position(
+        p_body_ned_m: &Vector3<f64>,
+        q_frd_to_ned: &UnitQuaternion<f64>,
+        camera_to_body: &Isometry3<f64>,
+        p_cam_m: &Vector3<f64>,
+        arm_to_body: &Isometry3<f64>,
+        grasp: ArmPoint,
+    ) -> Vector3<f64> {
+        let t_b_w = Isometry3::from_parts(Translation3::from(*p_body_ned_m), *q_frd_to_ned);
+        let seen = t_b_w * (camera_to_body * Point3::from(*p_cam_m));
+        let reach = t_b_w * (arm_to_body * Point3::new(grasp.x_m, grasp.y_m, 0.0));
+        p_body_ned_m + (seen - reach)
+    }
+
+    /// The smallest angle between two axes (π-periodic angles), rad in [0, π/2].
+    fn axis_angle_between(a_rad: f64, b_rad: f64) -> f64 {
+        let d = (a_rad - b_rad).rem_euclid(PI);
+        d.min(PI - d)
+    }
 
     fn close(a: &Vector3<f64>, b: &Vector3<f64>, tol: f64) -> bool {
         (a - b).norm() < tol
