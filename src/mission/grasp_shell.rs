@@ -253,39 +253,18 @@ impl GraspShell {
         mission: &mut HoverMission,
         target_ned_m: Option<[f64; 3]>,
     ) {
-        let job = match action {
-            GraspAction::Hold { p_ned_m, yaw_rad } => return mission.move_hold(p_ned_m, yaw_rad),
-            GraspAction::ArmMove { point, wrist_rad } => Some(Job::Move { point, wrist_rad }),
+        match action {
+            GraspAction::Hold { p_ned_m, yaw_rad } => mission.move_hold(p_ned_m, yaw_rad),
+            GraspAction::ArmMove { point, wrist_rad } => {
+                self.send(now_s, Job::Move { point, wrist_rad })
+            }
             GraspAction::Gripper { open } => {
                 if !open {
                     self.event("close", now_s, None, target_ned_m);
                 }
-                Some(Job::Gripper { open })
+                self.send(now_s, Job::Gripper { open })
             }
-            GraspAction::Payload { kg } => Some(Job::Payload { kg }),
-            other => {
-                self.finish_or_log(now_s, other, mission, target_ned_m);
-                None
-            }
-        };
-        if let Some(job) = job {
-            if self.jobs.try_send(job).is_err() {
-                // the worker is gone or far behind: nothing more can be asked of the arm
-                if let Some(t) = self.task.as_mut() {
-                    t.abort(now_s, "the arm's command queue is full or closed");
-                }
-            }
-        }
-    }
-
-    fn finish_or_log(
-        &mut self,
-        now_s: f64,
-        action: GraspAction,
-        mission: &mut HoverMission,
-        target_ned_m: Option<[f64; 3]>,
-    ) {
-        match action {
+            GraspAction::Payload { kg } => self.send(now_s, Job::Payload { kg }),
             GraspAction::Transition { from, to, reason } => {
                 tracing::info!(from = from.name(), to = to.name(), reason = %reason, t_s = now_s, "grasp: phase");
                 self.event(to.name(), now_s, Some(reason), target_ned_m);
@@ -298,7 +277,15 @@ impl GraspShell {
                     Err(e) => mission.fail(now_s, &format!("grasp: {e}")),
                 }
             }
-            _ => {}
+        }
+    }
+
+    fn send(&mut self, now_s: f64, job: Job) {
+        if self.jobs.try_send(job).is_err() {
+            // the worker is gone or far behind: nothing more can be asked of the arm
+            if let Some(t) = self.task.as_mut() {
+                t.abort(now_s, "the arm's command queue is full or closed");
+            }
         }
     }
 
