@@ -1,8 +1,8 @@
 """Faults the harness injects between the processes of a flight, each in a window timed from the
 hover phase's start: a UDP relay that can cut or freeze one link (PX4 <-> daemon, or the VIO ->
 daemon) or move the VIO's position (a jump, flagged as a reset or not), a TCP relay that freezes
-the camera's frames, a sender of random bytes and a foreign ground station, both aimed at the
-daemon's link port. Everything here is real sockets on loopback; the processes under test see only datagrams
+the camera's frames or edits them (a ghost bottle, a rolled frame: frame_edits.py), a sender of
+random bytes and a foreign ground station, both aimed at the daemon's link port. Everything here is real sockets on loopback; the processes under test see only datagrams
 that stop, repeat, or should not be there.
 """
 
@@ -92,7 +92,8 @@ class FrameRelay:
     """The camera's AGF1 stream through us: the daemon connects to ``port``, the relay to the frame
     server at ``dest_port``, and forwards whole frames. Mode ``freeze`` sends the last frame again
     in place of each new one (same bytes, same seq and stamp, at the camera's rate: a camera whose
-    driver stopped updating); ``pass`` forwards."""
+    driver stopped updating); ``edit`` sends each frame through ``edit`` ((header, rgb, depth_mm)
+    -> (rgb, depth_mm), frame_edits.py), same seq and stamp; ``pass`` forwards."""
 
     def __init__(self, dest_port: int, host: str = "127.0.0.1"):
         self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -101,7 +102,8 @@ class FrameRelay:
         self.listener.listen(1)
         self.dest = (host, dest_port)
         self.mode = "pass"
-        self.counts = {"forwarded": 0, "repeated": 0, "connections": 0}
+        self.edit = None
+        self.counts = {"forwarded": 0, "repeated": 0, "edited": 0, "connections": 0}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -109,6 +111,13 @@ class FrameRelay:
     @property
     def port(self) -> int:
         return self.listener.getsockname()[1]
+
+    def _edited(self, frame: bytes) -> bytes:
+        from .camera import decode_frame, encode_frame
+        header, rgb, depth, _ = decode_frame(frame)
+        rgb, depth = self.edit(header, rgb, depth)
+        self.counts["edited"] += 1
+        return encode_frame(header["seq"], header["stamp_us"], rgb, depth, header)
 
     def _run(self) -> None:
         from .camera import frame_length
@@ -141,6 +150,9 @@ class FrameRelay:
                         if self.mode == "freeze" and last is not None:
                             frame = last
                             self.counts["repeated"] += 1
+                        elif self.mode == "edit" and self.edit is not None:
+                            last = frame
+                            frame = self._edited(frame)
                         else:
                             last = frame
                             self.counts["forwarded"] += 1
@@ -296,6 +308,29 @@ def relay_window(kind: str, relay: UdpRelay, mode: str, after_s: float, duration
     def off():
         relay.mode = "pass"
     return Window(kind, after_s, duration_s, on, off)
+
+
+def edit_window(kind: str, relay: "FrameRelay", edit, after_s: float, duration_s: float) -> Window:
+    """A window in which every camera frame goes through ``edit`` (see FrameRelay)."""
+    def on():
+        relay.edit = edit
+        relay.mode = "edit"
+
+    def off():
+        relay.mode = "pass"
+    return Window(kind, after_s, duration_s, on, off)
+
+
+def ghost_edit(shift_px: int):
+    """A FrameRelay edit: the frame's near objects a second time, ``shift_px`` aside."""
+    from . import frame_edits
+    return lambda header, rgb, depth: frame_edits.ghost(rgb, depth, shift_px)
+
+
+def roll_edit(roll_deg: float):
+    """A FrameRelay edit: the frame turned ``roll_deg`` about its principal point."""
+    from . import frame_edits
+    return lambda header, rgb, depth: frame_edits.roll(rgb, depth, roll_deg, header["cx"], header["cy"])
 
 
 def sender_window(kind: str, target, after_s: float, duration_s: float) -> Window:

@@ -126,6 +126,22 @@ def _held_through_jump(limit_cm: float, over_s: float = 8.0):
     return check
 
 
+def _closed_on_the_bottle(max_theta_err_deg: float, max_target_err_cm: float):
+    """Where the gripper closed, it closed on the real bottle: the daemon's target estimate at the
+    close within ``max_target_err_cm`` of the bottle's true centre, the wrist within
+    ``max_theta_err_deg`` of its true axis. No close at all passes (the bottle is then judged by
+    ``_bottle_not_knocked``)."""
+    def check(out: dict) -> list[str]:
+        problems = []
+        target, theta = out.get("target_pos_err_cm"), out.get("theta_err_deg")
+        if target is not None and target > max_target_err_cm:
+            problems.append(f"closed {target} cm from the bottle (> {max_target_err_cm})")
+        if theta is not None and theta > max_theta_err_deg:
+            problems.append(f"closed with the wrist {theta}° off the bottle (> {max_theta_err_deg})")
+        return problems
+    return check
+
+
 def _bottle_not_knocked(out: dict) -> list[str]:
     """The bottle ends grasped (and delivered) or where it stood: never knocked off the cube."""
     if out.get("grasped"):
@@ -211,6 +227,16 @@ def _cells() -> list[Cell]:
              "placed with the vehicle's pose of the moment (a bottle that moves with the vehicle); "
              "the bottle is grasped or left standing",
              [lambda o: _journal_has(o, "a frozen or replayed camera"), _bottle_not_knocked]),
+        Cell("camera_ghost", "grasp-vertical.toml", {"camera_ghosts": [[4.0, 20.0, 110]]},
+             "from the first detection to the grasp every frame shows the bottle twice, its copy "
+             "110 px aside (~0.35 m): the track stays on the bottle it found, the close is on the "
+             "real one (target <= 5 cm, wrist <= 10°) or the bottle is left standing",
+             [_bottle_not_knocked, _closed_on_the_bottle(10.0, 5.0)]),
+        Cell("camera_roll", "grasp-vertical.toml", {"camera_rolls": [[14.0, 1.5, 40.0]]},
+             "for 1.5 s as the vehicle creeps in, every frame is turned 40° about its centre (every "
+             "box's angle 40° off, its place turned): gated off the track, the wrist goes to the "
+             "bottle's true axis (<= 10°) or the bottle is left standing",
+             [_bottle_not_knocked, _closed_on_the_bottle(10.0, 5.0)]),
         Cell("mavlink_garbage", "hover.toml", {"mavlink_garbage": [[2.0, 10.0]]},
              "random bytes on the link port are counted and skipped: mission completes",
              [_mission_completes,

@@ -593,7 +593,7 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
             gcs = harness.GcsMonitor(sim_ctx.gcs, sim_ctx.sysid)
         if camera and sim_ctx.ready.get("camera"):
             cam = sim_ctx.ready["camera"]
-            if fl["camera_freezes"]:
+            if fl["camera_freezes"] or fl["camera_ghosts"] or fl["camera_rolls"]:
                 frame_relay = faults.FrameRelay(int(str(cam).rsplit(":", 1)[1]))
                 cam = f"127.0.0.1:{frame_relay.port}"
             overrides.setdefault("vision", {})["source"] = f"tcp:{cam}"
@@ -619,6 +619,14 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
             for after, dur in fl["camera_freezes"]:
                 if frame_relay:
                     windows.append(faults.relay_window("camera_freeze", frame_relay, "freeze", after, dur))
+            for after, dur, shift_px in fl["camera_ghosts"]:
+                if frame_relay:
+                    windows.append(faults.edit_window("camera_ghost", frame_relay,
+                                                      faults.ghost_edit(int(shift_px)), after, dur))
+            for after, dur, roll_deg in fl["camera_rolls"]:
+                if frame_relay:
+                    windows.append(faults.edit_window("camera_roll", frame_relay,
+                                                      faults.roll_edit(roll_deg), after, dur))
             for after, jump, kind in vio_jumps:
                 windows.append(faults.jump_window(kind, jump, after))
             for after, dur in fl["mavlink_garbage"]:

@@ -35,7 +35,11 @@ Layout (every table optional except `mission`; unknown keys are errors):
                port), foreign_frames (a sysid-42 GCS talking to it), camera_freezes (the last camera
                frame sent again in place of each new one); vio_jumps and vio_resets
                [[after_hover_s, jump_m], ...] (the VIO's position moved jump_m along its frame's
-               x for good, unflagged or with reset_counter + 1); kill_daemon_after_hover_s
+               x for good, unflagged or with reset_counter + 1); camera_ghosts
+               [[after_hover_s, duration_s, shift_px], ...] (each frame's near objects, the
+               bottle among them, a second time shift_px aside: a phantom bottle) and
+               camera_rolls [[after_hover_s, duration_s, roll_deg], ...] (each frame turned
+               about its principal point: every box's angle off by roll_deg); kill_daemon_after_hover_s
                (SIGKILL), term_daemon_after_hover_s (SIGTERM)
     [arm]      enabled, echo, reply_latency_ms, slider_max_speed_mps, servo_max_speed_dps,
                gy53_garbage_prob, gy53_mode, silent_servos (the servo bus and GY-53 emulators on
@@ -76,6 +80,7 @@ _SCHEMA = {
                "term_daemon_after_hover_s": (float, None),
                "fc_link_cuts": (list, []), "vio_cuts": (list, []), "vio_freezes": (list, []),
                "vio_jumps": (list, []), "vio_resets": (list, []), "camera_freezes": (list, []),
+               "camera_ghosts": (list, []), "camera_rolls": (list, []),
                "mavlink_garbage": (list, []), "foreign_frames": (list, [])},
     "arm": dict(ARM_SCHEMA),
     "judge": {"max_hover_std_cm": (float, 5.0), "max_tilt_deg": (float, 35.0),
@@ -281,6 +286,16 @@ def parse_scenario(data: dict, path: str = "<scenario>") -> Scenario:
                                     f"jump_m with 0 < |jump_m| <= 10], got {d!r}")
             jumps.append((float(d[0]), float(d[1])))
         tables["faults"][key] = jumps
+    for key, what, lo, hi in (("camera_ghosts", "shift_px", 1, 4096), ("camera_rolls", "roll_deg", 0.1, 180)):
+        edits = []
+        for i, d in enumerate(tables["faults"][key]):
+            if (not isinstance(d, list) or len(d) != 3
+                    or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in d)
+                    or d[0] < 0 or d[1] <= 0 or not (lo <= abs(d[2]) <= hi)):
+                raise ScenarioError(f"{path}: key 'faults.{key}[{i}]' must be [after_hover_s >= 0, "
+                                    f"duration_s > 0, {what} with {lo} <= |{what}| <= {hi}], got {d!r}")
+            edits.append((float(d[0]), float(d[1]), float(d[2])))
+        tables["faults"][key] = edits
     try:
         tables["arm"] = check_arm_config(tables["arm"])
     except ValueError as e:

@@ -122,6 +122,22 @@ def test_every_cell_builds_a_scenario_that_loads(tmp_path):
     assert term.faults["term_daemon_after_hover_s"] == 5.0
     assert load_scenario(tmp_path / "camera_freeze.toml").faults["camera_freezes"] == [(6.0, 4.0)]
     assert load_scenario(tmp_path / "vio_reset.toml").faults["vio_resets"] == [(5.0, 1.0)]
+    assert load_scenario(tmp_path / "camera_ghost.toml").faults["camera_ghosts"] == [(4.0, 20.0, 110.0)]
+    assert load_scenario(tmp_path / "camera_roll.toml").faults["camera_rolls"] == [(14.0, 1.5, 40.0)]
+
+
+@pytest.mark.parametrize("key,entry", [
+    ("camera_ghosts", [4.0, 20.0]),            # no shift
+    ("camera_ghosts", [4.0, 20.0, 0]),         # a ghost on itself
+    ("camera_rolls", [4.0, -1.0, 30.0]),       # no duration
+    ("camera_rolls", [4.0, 1.0, 200.0]),       # more than a half turn
+    ("camera_rolls", [4.0, 1.0, True]),
+])
+def test_a_bad_frame_edit_window_is_refused_naming_it(key, entry):
+    from aerograsp_sitl.scenario import ScenarioError
+    data = {"name": "x", "mission": {"kind": "grasp"}, "faults": {key: [entry]}}
+    with pytest.raises(ScenarioError, match=f"faults.{key}\\[0\\]"):
+        parse_scenario(data, "s.toml")
 
 
 def test_an_unknown_cell_is_refused_by_name(capsys):
@@ -195,9 +211,89 @@ def test_the_frame_relay_repeats_the_last_frame_while_frozen():
         relay.mode = "pass"
         conn.sendall(encode_frame(3, 3000, rgb, depth, intr))
         assert read_frame(client, buf)[0]["seq"] == 3
-        assert relay.counts == {"forwarded": 2, "repeated": 1, "connections": 1}
+        assert relay.counts == {"forwarded": 2, "repeated": 1, "edited": 0, "connections": 1}
         client.close()
         conn.close()
     finally:
+        relay.close()
+        server.close()
+
+
+def test_a_ghost_shows_what_stands_on_the_floor_a_second_time_and_leaves_the_floor_alone():
+    import numpy as np
+    from aerograsp_sitl import frame_edits
+    h, w = 20, 60
+    depth = np.full((h, w), 2000, np.uint16)          # the floor, 2 m
+    depth[:, 40:42] = 2010                            # the floor a little farther: no ghost of it
+    rgb = np.full((h, w, 3), 90, np.uint8)
+    depth[8:14, 10:14] = 1000                         # a bottle, 1 m, red
+    rgb[8:14, 10:14] = (200, 0, 0)
+    depth[0, 0] = 0                                   # no depth here: never a ghost source
+    out_rgb, out_d = frame_edits.ghost(rgb, depth, 25)
+    assert (out_d[8:14, 35:39] == 1000).all() and (out_rgb[8:14, 35:39] == (200, 0, 0)).all()
+    assert (out_d[8:14, 10:14] == 1000).all()         # the real one stays
+    assert out_d[0, 25] == 2000 and out_d[5, 40] == 2010  # floor over floor: the frame's own
+    keep = np.ones((h, w), bool)
+    keep[8:14, 35:39] = False
+    assert (out_d[keep] == depth[keep]).all() and (out_rgb[keep] == rgb[keep]).all()
+    left_d = frame_edits.ghost(rgb, depth, -8)[1]
+    assert (left_d[8:14, 2:6] == 1000).all()
+    with pytest.raises(ValueError, match="rgb is"):
+        frame_edits.ghost(rgb[:, :10], depth, 5)
+
+
+def test_a_roll_turns_the_frame_about_the_principal_point():
+    import numpy as np
+    from aerograsp_sitl import frame_edits
+    h, w = 41, 61
+    cx, cy = 30.0, 20.0
+    depth = np.zeros((h, w), np.uint16)
+    rgb = np.zeros((h, w, 3), np.uint8)
+    depth[20, 30:41] = 1500                           # a bar from the centre along +x (right)
+    rgb[20, 30:41] = 255
+    out_rgb, out_d = frame_edits.roll(rgb, depth, 90.0, cx, cy)
+    # +90°: clockwise on the screen, so +x (right) turns to +y (down)
+    assert (out_d[20:31, 30] == 1500).all() and (out_rgb[20:31, 30] == 255).all()
+    assert out_d[20, 35] == 0 and out_d[15, 30] == 0
+    back = frame_edits.roll(out_rgb, out_d, -90.0, cx, cy)[1]
+    assert (back == depth).all()
+    same = frame_edits.roll(rgb, depth, 0.0, cx, cy)
+    assert (same[1] == depth).all() and (same[0] == rgb).all()
+    # what comes from outside the frame has no depth
+    full = np.full((h, w), 1000, np.uint16)
+    turned = frame_edits.roll(np.zeros((h, w, 3), np.uint8), full, 45.0, cx, cy)[1]
+    assert turned[0, 0] == 0 and turned[20, 30] == 1000
+
+
+def test_the_frame_relay_edits_each_frame_in_an_edit_window_and_keeps_seq_and_stamp():
+    import numpy as np
+    from aerograsp_sitl.camera import encode_frame, read_frame
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    relay = faults.FrameRelay(server.getsockname()[1])
+    intr = {"fx": 300.0, "fy": 300.0, "cx": 8.0, "cy": 4.0}
+    window = faults.edit_window("camera_ghost", relay, faults.ghost_edit(4), 0.0, 0.3)
+    try:
+        client = socket.create_connection(("127.0.0.1", relay.port), timeout=5)
+        conn, _ = server.accept()
+        rgb, depth = np.zeros((8, 16, 3), np.uint8), np.full((8, 16), 2000, np.uint16)
+        depth[2:4, 2:4] = 900
+        buf = bytearray()
+        window.trigger()
+        time.sleep(0.1)
+        conn.sendall(encode_frame(7, 7000, rgb, depth, intr))
+        h, _, d = read_frame(client, buf)
+        assert (h["seq"], h["stamp_us"], h["fx"]) == (7, 7000, 300.0)
+        assert (d[2:4, 6:8] == 900).all() and (d[2:4, 2:4] == 900).all()
+        time.sleep(0.4)                                # the window has closed
+        conn.sendall(encode_frame(8, 8000, rgb, depth, intr))
+        h, _, d = read_frame(client, buf)
+        assert h["seq"] == 8 and (d == depth).all()
+        assert relay.counts == {"forwarded": 1, "repeated": 0, "edited": 1, "connections": 1}
+        client.close()
+        conn.close()
+    finally:
+        window.cancel()
         relay.close()
         server.close()

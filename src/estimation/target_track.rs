@@ -113,6 +113,27 @@ impl TargetTrack {
         }
     }
 
+    /// Which of one frame's candidates (world positions of its located boxes, best score first)
+    /// belongs to this track: the one nearest the estimate at `now_s`; with no estimate, the
+    /// first. Why: a frame that shows two bottle-like things (a second bottle, a reflection, a
+    /// phantom) would otherwise feed the track whichever scored higher in that frame, and a
+    /// median over two alternating places holds neither of them.
+    pub fn associate(&self, now_s: f64, candidates: &[Vector3<f64>]) -> Option<usize> {
+        if candidates.is_empty() {
+            return None;
+        }
+        let Some(e) = self.estimate(now_s) else {
+            return Some(0);
+        };
+        let at = Vector3::from(e.p_ned_m);
+        candidates
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| p.iter().all(|x| x.is_finite()))
+            .min_by(|(_, a), (_, b)| (*a - at).norm().total_cmp(&(*b - at).norm()))
+            .map(|(i, _)| i)
+    }
+
     /// The estimate at `now_s`, or `None`: too few inliers in the window, or the newest too old.
     pub fn estimate(&self, now_s: f64) -> Option<TargetEstimate> {
         let recent: Vec<&TargetObservation> = self
@@ -240,6 +261,37 @@ mod tests {
     fn tilt_of(e: &TargetEstimate) -> f64 {
         let a = e.axis_ned.unwrap();
         a[1].atan2(-a[2])
+    }
+
+    #[test]
+    fn a_second_bottle_in_the_frame_does_not_pull_the_track() {
+        let mut t = TargetTrack::new(cfg());
+        let real = [2.0, 1.0, -0.3];
+        let phantom = Vector3::new(2.0, 1.35, -0.3);
+        // no track yet: the best-scored box (the first) is taken, whatever it is
+        assert_eq!(t.associate(0.0, &[phantom, Vector3::from(real)]), Some(0));
+        assert_eq!(t.associate(0.0, &[]), None);
+        for i in 0..4 {
+            t.push(obs(i as f64 * 0.1, real, 0.0));
+        }
+        // the phantom scores higher in every frame from now on; the real bottle is still chosen
+        for i in 4..20 {
+            let now = i as f64 * 0.1;
+            let real_now = Vector3::from(real) + Vector3::new(0.003 * (i % 3) as f64, 0.0, 0.0);
+            let pick = t.associate(now, &[phantom, real_now]).unwrap();
+            assert_eq!(pick, 1, "frame {i}");
+            t.push(TargetObservation {
+                t_s: now,
+                p_ned_m: [phantom, real_now][pick],
+                axis_ned: None,
+            });
+        }
+        let e = t.estimate(1.9).unwrap();
+        assert!((Vector3::from(e.p_ned_m) - Vector3::from(real)).norm() < 0.01);
+        assert_eq!(e.outliers, 0);
+        // a frame with only the phantom in it still gives it (the gate then leaves it out)
+        assert_eq!(t.associate(2.0, &[phantom]), Some(0));
+        assert_eq!(t.associate(2.0, &[Vector3::new(f64::NAN, 0.0, 0.0)]), None);
     }
 
     #[test]

@@ -8,7 +8,8 @@
 //! search (a constant-speed carrot along the configured path) → align (faster, to the grasp
 //! setpoint of `grasp_geometry`) → settle (position error and speed small for `settle_s`; the
 //! target must then sit at the arm's grasp point, in weak downwash, or it realigns) → reach
-//! (pre-grasp point behind the grasp point, then the grasp point, the wrist at the box's θ) →
+//! (the wrist to the box's θ at the hold pose, then the pre-grasp point behind the grasp point,
+//! then the grasp point) →
 //! close (confirmed by the gripper) → lift (a squeeze, the vehicle up at creep speed with the
 //! arm kept at the grasp pose, then the gripper asked again: still on the bottle, or it slipped
 //! out → search) → to-drop (the grasp point over the drop point) → release (then the arm to
@@ -18,8 +19,9 @@
 //! while the camera still sees the target): at the grasp pose the bottle is 0.38 m ahead and
 //! 0.26 m below the body, at the edge of the view or under the arm, and the first real-PX4 grasp
 //! flight lost it in every settle and looped search → settle for its whole budget. A grasp not
-//! confirmed → open, arm to hold, realign, up to `max_attempts` closes in all. Any failure or abort → stow (the arm to hold), then finished with the
-//! reason, and the mission lands. Every transition is an action carrying its reason, for the
+//! confirmed → back-off (open, out to the pre-grasp point, the vehicle held) → arm to hold,
+//! realign, up to `max_attempts` closes in all. Any failure or abort → stow (the arm to hold),
+//! then finished with the reason, and the mission lands. Every transition is an action carrying its reason, for the
 //! journal.
 
 use std::collections::VecDeque;
@@ -43,6 +45,7 @@ pub enum GraspPhase {
     Settle,
     Reach,
     Close,
+    BackOff,
     Lift,
     ToDrop,
     Release,
@@ -59,6 +62,7 @@ impl GraspPhase {
             GraspPhase::Settle => "settle",
             GraspPhase::Reach => "reach",
             GraspPhase::Close => "close",
+            GraspPhase::BackOff => "back_off",
             GraspPhase::Lift => "lift",
             GraspPhase::ToDrop => "to_drop",
             GraspPhase::Release => "release",
@@ -80,6 +84,7 @@ impl PhaseTimeouts {
             + self.settle_s
             + self.reach_s
             + self.close_s
+            + self.close_s
             + self.lift_s
             + self.to_drop_s
             + self.release_s
@@ -94,6 +99,8 @@ impl PhaseTimeouts {
             GraspPhase::Settle => self.settle_s,
             GraspPhase::Reach => self.reach_s,
             GraspPhase::Close => self.close_s,
+            // the open and the two arm moves back out: as long as a close may take
+            GraspPhase::BackOff => self.close_s,
             GraspPhase::Lift => self.lift_s,
             GraspPhase::ToDrop => self.to_drop_s,
             GraspPhase::Release => self.release_s,
@@ -206,6 +213,7 @@ enum Pending {
 enum Step {
     First,
     Second,
+    Third,
 }
 
 pub struct GraspTask {
@@ -401,12 +409,27 @@ impl GraspTask {
             }
             (GraspPhase::Reach, Step::First) => {
                 self.step = Step::Second;
+                self.arm(self.pre_grasp(), self.wrist_rad);
+            }
+            (GraspPhase::Reach, Step::Second) => {
+                self.step = Step::Third;
                 let g = self.p.arm.grasp;
                 self.arm(g, self.wrist_rad);
             }
-            (GraspPhase::Reach, Step::Second) => {
+            (GraspPhase::Reach, Step::Third) => {
                 self.enter(now_s, GraspPhase::Close, "the gripper is around the target");
                 self.gripper(false);
+            }
+            (GraspPhase::BackOff, Step::Second) => {
+                self.enter(
+                    now_s,
+                    GraspPhase::Align,
+                    format!("backed off (attempt {}); realigning", self.attempts),
+                );
+                // out of view at the grasp pose: the camera gets `lost_target_s` from the
+                // standoff to find it again before the target counts as lost
+                self.target_seen_s = Some(now_s);
+                self.arm(self.p.arm.hold, 0.0);
             }
             // the arm back at hold after a lost target or an unconfirmed grasp: nothing waits on it
             _ => {}
@@ -483,20 +506,24 @@ impl GraspTask {
                         format!("the grasp was not confirmed in {} attempts", self.attempts),
                     );
                 }
-                // open again, back off with the arm, align anew
+                // Open, then out along the approach, then fold and align anew, the vehicle held
+                // still until the fingers are out: folding the open fingers while the vehicle
+                // flew back to the standoff dragged them through a tilted bottle and knocked it
+                // off the cube (3 of the 4 failed trials of batch seed 7, 2026-12-21).
                 self.enter(
                     now_s,
-                    GraspPhase::Align,
+                    GraspPhase::BackOff,
                     format!(
-                        "the grasp was not confirmed (attempt {}); retrying",
+                        "the grasp was not confirmed (attempt {}); opening and backing off",
                         self.attempts
                     ),
                 );
-                // out of view at the grasp pose: the camera gets `lost_target_s` from the
-                // standoff to find it again before the target counts as lost
-                self.target_seen_s = Some(now_s);
-                self.actions.push_back(GraspAction::Gripper { open: true });
-                self.arm(self.p.arm.hold, 0.0);
+                self.gripper(true);
+            }
+            GraspPhase::BackOff => {
+                // open: out along the approach, the way the fingers came in
+                self.step = Step::Second;
+                self.arm(self.pre_grasp(), self.wrist_rad);
             }
             GraspPhase::Release => {
                 self.actions.push_back(GraspAction::Payload { kg: 0.0 });
@@ -623,9 +650,11 @@ impl GraspTask {
                     self.finish(now_s, Ok(()));
                 }
             }
-            GraspPhase::Reach | GraspPhase::Close | GraspPhase::Release | GraspPhase::Stow => {
-                self.hold()
-            }
+            GraspPhase::Reach
+            | GraspPhase::Close
+            | GraspPhase::BackOff
+            | GraspPhase::Release
+            | GraspPhase::Stow => self.hold(),
             GraspPhase::Finished => {}
         }
     }
@@ -843,15 +872,29 @@ impl GraspTask {
                 self.wrist_rad.to_degrees()
             ),
         );
-        // In along link 2: the one line in both the arm's plane and the fingers' plane, so the
-        // bottle slides between the fingers. Along the arm's x the fingers also swept across
-        // their gap by sin(link 2's angle)·sin(wrist) of the way, into a tilted bottle (a
-        // real-PX4 flight pushed the 45° bottle over from 0.2 cm).
+        // The wrist turns first, at the hold pose, clear of the bottle: turned on the way down
+        // the fingers swept an arc through a lying bottle and pushed it round 45° before the
+        // close (batch seed 7, trials 11 and 14, bottles 70° over).
+        self.arm(self.p.arm.hold, self.wrist_rad);
+    }
+
+    /// `approach_back_m` back from the grasp point along link 2, where the reach goes in from
+    /// and the back-off out to. Along link 2: the one line in both the arm's plane and the
+    /// fingers' plane, so the bottle slides between the fingers. Along the arm's x the fingers
+    /// also swept across their gap by sin(link 2's angle)·sin(wrist) of the way, into a tilted
+    /// bottle (a real-PX4 flight pushed the 45° bottle over from 0.2 cm).
+    fn pre_grasp(&self) -> ArmPoint {
         let g = self.p.arm.grasp;
-        let (s, c) = approach_down_rad.unwrap_or(0.0).sin_cos();
+        let approach_down_rad = self
+            .p
+            .arm
+            .geometry
+            .inverse(g)
+            .map(|q| q.shoulder_rad + q.elbow_rad)
+            .unwrap_or(0.0);
+        let (s, c) = approach_down_rad.sin_cos();
         let back = self.p.cfg.approach_back_m;
-        let pre = ArmPoint::new(g.x_m - back * c, g.y_m - back * s);
-        self.arm(pre, self.wrist_rad);
+        ArmPoint::new(g.x_m - back * c, g.y_m - back * s)
     }
 }
 
@@ -1045,6 +1088,10 @@ mod tests {
             })
             .collect();
         let arm = default_model();
+        // the wrist turned at the hold pose, then in to the pre-grasp and the grasp point
+        assert_eq!(moves[0].0, arm.hold);
+        assert_eq!(moves[0].1, moves[2].1);
+        let moves = &moves[1..];
         assert_eq!(moves[1].0, arm.grasp);
         // link 2 points down at the grasp point, so the wrist turns more than the lean
         let q = arm.geometry.inverse(arm.grasp).unwrap();
@@ -1255,6 +1302,60 @@ mod tests {
         );
     }
 
+    /// Batch seed 7 (2026-12-21): with the wrist turned on the way down, the fingers swept
+    /// through a lying bottle; after an unconfirmed close, the arm folded while the vehicle flew
+    /// back to the standoff and dragged the open fingers through it.
+    #[test]
+    fn the_wrist_turns_clear_of_the_bottle_and_an_unconfirmed_grasp_backs_out_the_way_it_came() {
+        let arm = default_model();
+        let mut s = Sim::new(params());
+        s.target = Some([1.0, 0.0, -0.3]);
+        s.axis_ned = [0.0, 0.94, -0.34]; // 70° over, across the approach: a big wrist turn
+        s.holds_object = false;
+        s.run_until(60.0, |s| s.task.phase() == GraspPhase::Reach);
+        s.run_until(s.now_s + 10.0, |s| s.task.phase() == GraspPhase::Align);
+        let mut phase = GraspPhase::Search;
+        let mut seq = Vec::new();
+        for a in &s.log {
+            match a {
+                GraspAction::Transition { to, .. } => phase = *to,
+                GraspAction::ArmMove { point, wrist_rad } => {
+                    seq.push(format!("{}:arm", phase.name()));
+                    if phase == GraspPhase::Reach || phase == GraspPhase::BackOff {
+                        assert!(wrist_rad.abs() > 0.5, "the wrist is turned: {wrist_rad}");
+                    }
+                    if seq.len() == 1 {
+                        assert_eq!(*point, arm.hold, "the wrist turns at the hold pose");
+                    }
+                }
+                GraspAction::Gripper { open } if phase != GraspPhase::Search => seq.push(format!(
+                    "{}:{}",
+                    phase.name(),
+                    if *open { "open" } else { "close" }
+                )),
+                _ => {}
+            }
+        }
+        let end = seq
+            .iter()
+            .position(|x| x == "align:arm")
+            .map_or(seq.len(), |i| i + 1);
+        assert_eq!(
+            seq[..end],
+            [
+                "reach:arm",
+                "reach:arm",
+                "reach:arm",
+                "close:close",
+                "back_off:open",
+                "back_off:arm",
+                "align:arm"
+            ],
+            "{:#?}",
+            s.log
+        );
+    }
+
     #[test]
     fn an_unconfirmed_grasp_retries_then_stows_and_fails() {
         let mut s = Sim::new(params());
@@ -1380,9 +1481,14 @@ mod tests {
                 _ => {}
             }
         }
-        assert_eq!(moves_after.len(), 3, "{moves_after:?}");
-        assert_eq!(moves_after[1], (GraspPhase::Reach, arm.grasp));
-        assert_eq!(moves_after[2], (GraspPhase::Return, arm.hold));
+        assert_eq!(moves_after.len(), 4, "{moves_after:?}");
+        assert_eq!(
+            moves_after[0],
+            (GraspPhase::Reach, arm.hold),
+            "the wrist turns first"
+        );
+        assert_eq!(moves_after[2], (GraspPhase::Reach, arm.grasp));
+        assert_eq!(moves_after[3], (GraspPhase::Return, arm.hold));
         // the grasp point, not the body, over the drop point
         let body = at_release.expect("released");
         let grip =

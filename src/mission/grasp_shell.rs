@@ -5,9 +5,8 @@
 //! tasks (their answers come back on a channel and are fed in on the next tick), the task's
 //! end to the hover mission's landing.
 //!
-//! Known approximation: a detection is placed with the pose the vehicle has when its result
-//! arrives, not the pose at the frame's exposure (25-50 ms earlier; at the 0.4 m/s align speed
-//! that is 1-2 cm along the track, which the settle phase, at rest, does not have).
+//! A detection is placed with the vehicle's pose when its frame was taken (the pose history at
+//! arrival less `camera_latency_ms`); of a frame's several boxes, the one nearest the track.
 
 use std::time::Instant;
 
@@ -227,7 +226,7 @@ impl GraspShell {
         }
     }
 
-    /// The newest frame's best located box into the track, placed with the vehicle's pose when
+    /// The newest frame's located box that continues the track into it, placed with the pose when
     /// the frame was taken (`camera_latency_ms` before it reached the pipeline), or now when
     /// that is not known.
     fn observe(&mut self, now_s: f64, now: Instant, vehicle: Option<&Vehicle>) {
@@ -239,13 +238,14 @@ impl GraspShell {
             return;
         };
         // best score first; a box without depth (no valid pixel in its window) is skipped
-        let Some((det, target)) = out
+        let located: Vec<_> = out
             .detections
             .iter()
-            .find_map(|d| d.target.map(|t| (d.detection, t)))
-        else {
+            .filter_map(|d| d.target.map(|t| (d.detection, t)))
+            .collect();
+        if located.is_empty() {
             return;
-        };
+        }
         let taken_s = out.received_at.map(|at| {
             now_s
                 - now.saturating_duration_since(at).as_secs_f64()
@@ -255,12 +255,23 @@ impl GraspShell {
             Some(pose) => (pose.p_ned_m, pose.q_frd_to_ned),
             None => (v.p_ned_m, v.q_frd_to_ned),
         };
-        let p = target_ned(
-            &p_body,
-            &q_body,
-            &self.camera_to_body,
-            &Vector3::from(target.p_cam_m),
-        );
+        let placed: Vec<Vector3<f64>> = located
+            .iter()
+            .map(|(_, t)| {
+                target_ned(
+                    &p_body,
+                    &q_body,
+                    &self.camera_to_body,
+                    &Vector3::from(t.p_cam_m),
+                )
+            })
+            .collect();
+        // of several boxes, the one that continues the track (a second bottle-like thing in
+        // view must not pull it); with no track yet, the best score
+        let Some(i) = self.track.associate(now_s, &placed) else {
+            return;
+        };
+        let ((det, target), p) = (located[i], placed[i]);
         let q_cam_to_ned = q_body * self.camera_to_body.rotation;
         self.track.push(TargetObservation {
             t_s: now_s,
