@@ -11,6 +11,7 @@ PX4 SITL (`--autopilot udp:HOST:PORT`).
 
 from __future__ import annotations
 
+import ctypes
 import json
 import math
 import os
@@ -32,6 +33,36 @@ DEFAULT_CONFIG = REPO_DIR / "config.toml"
 
 class HarnessError(RuntimeError):
     pass
+
+
+_PR_SET_PDEATHSIG = 1
+try:
+    # loaded here, not in the child: between fork and exec only the call itself is safe
+    _LIBC = ctypes.CDLL("libc.so.6", use_errno=True)
+except OSError:
+    _LIBC = None
+
+
+def _die_with_parent() -> None:
+    """preexec_fn: SIGTERM when the harness dies, however it dies (SIGKILL, a crash): the
+    daemon then commands its safe state and exits, the simulator exits and takes its PX4
+    with it (px4_sitl.py). Without it a killed batch left its daemon running."""
+    if _LIBC is not None:
+        _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def spawn(cmd, **kwargs) -> subprocess.Popen:
+    """subprocess.Popen for every process the harness starts (see _die_with_parent). Start them
+    from the main thread: the death signal follows the thread that forked, not the process."""
+    return subprocess.Popen(cmd, preexec_fn=_die_with_parent, **kwargs)
+
+
+def exit_on_sigterm() -> None:
+    """SIGTERM as SystemExit in the main thread, so every context manager's teardown runs (a
+    plain SIGTERM ends Python without them)."""
+    def _exit(signum, _frame):
+        raise SystemExit(128 + signum)
+    signal.signal(signal.SIGTERM, _exit)
 
 
 def free_udp_port() -> int:
@@ -105,8 +136,8 @@ class SimProcess:
         env["PYTHONPATH"] = str(SITL_DIR) + os.pathsep + env.get("PYTHONPATH", "")
         env.setdefault("MUJOCO_GL", "egl")
         self._stderr = open(self.log_dir / "sim.stderr.log", "w")
-        self.proc = subprocess.Popen(self.command(), stdout=subprocess.PIPE, stderr=self._stderr, env=env,
-                                     cwd=str(SITL_DIR), text=True)
+        self.proc = spawn(self.command(), stdout=subprocess.PIPE, stderr=self._stderr, env=env,
+                          cwd=str(SITL_DIR), text=True)
         self.wall_start = time.time()
         ready = {}
         done = threading.Event()
@@ -305,8 +336,8 @@ class DaemonProcess:
         self._log = open(self.log_dir / "daemon.log", "w")
         env = dict(os.environ)
         env.setdefault("RUST_LOG", "info")
-        self.proc = subprocess.Popen([str(self.binary), "run", "--config", str(self.config_path)],
-                                     stdout=self._log, stderr=subprocess.STDOUT, env=env)
+        self.proc = spawn([str(self.binary), "run", "--config", str(self.config_path)],
+                          stdout=self._log, stderr=subprocess.STDOUT, env=env)
         deadline = time.monotonic() + self.ready_timeout_s
         last_err = "socket not there yet"
         while time.monotonic() < deadline:
@@ -355,7 +386,7 @@ class DaemonProcess:
                "--json"]
         events = []
         with open(self.log_dir / "mission.log", "w") as log:
-            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True)
+            proc = spawn(cmd, stdout=subprocess.PIPE, stderr=log, text=True)
             timer = threading.Timer(timeout_s, proc.kill)
             timer.start()
             try:
@@ -402,8 +433,8 @@ class MavproxyProcess:
         cmd = [sys.executable, str(exe), f"--master=udpin:127.0.0.1:{self.master_port}",
                f"--out=udpout:127.0.0.1:{self.out_port}", "--daemon", "--non-interactive",
                f"--state-basedir={state}", "--default-modules=", "--streamrate=-1", "--source-system=255"]
-        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     cwd=str(state))
+        self.proc = spawn(cmd, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                          cwd=str(state))
         time.sleep(1.0)
         if self.proc.poll() is not None:
             self.__exit__(None, None, None)

@@ -55,7 +55,7 @@ import time
 import tomllib
 from pathlib import Path
 
-from . import run_scenario
+from . import harness, run_scenario
 from .scenario import ScenarioError, load_scenario
 
 SITL_DIR = Path(__file__).resolve().parent.parent
@@ -419,4 +419,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    harness.exit_on_sigterm()
     sys.exit(main())

@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import run_scenario
+from . import harness, run_scenario
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -342,4 +342,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    harness.exit_on_sigterm()
     sys.exit(main())

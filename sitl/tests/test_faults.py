@@ -297,3 +297,40 @@ def test_the_frame_relay_edits_each_frame_in_an_edit_window_and_keeps_seq_and_st
         window.cancel()
         relay.close()
         server.close()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM"])
+def test_a_killed_harness_takes_its_processes_with_it(how):
+    """A batch stopped with kill left its daemon running (2026-12-21): every process the harness
+    starts gets SIGTERM when the harness dies, and a SIGTERMed run-* exits through its teardown."""
+    import signal
+    import subprocess
+    import sys
+    code = ("import sys, time\n"
+            "from aerograsp_sitl import harness\n"
+            "harness.exit_on_sigterm()\n"
+            "child = harness.spawn([sys.executable, '-c', 'import time; time.sleep(60)'])\n"
+            "print(child.pid, flush=True)\n"
+            "try:\n"
+            "    time.sleep(60)\n"
+            "finally:\n"
+            "    print('teardown', flush=True)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    assert _alive(child)
+    parent.send_signal(getattr(signal, how))
+    rest = parent.communicate(timeout=10)[0]
+    if how == "SIGTERM":
+        assert "teardown" in rest and parent.returncode == 128 + signal.SIGTERM
+    deadline = time.monotonic() + 5
+    while _alive(child) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(child), f"the harness's child {child} outlived it"

@@ -161,6 +161,13 @@ pub const LOCK_GATE_PER_M: f64 = 0.1;
 /// ends when the fingers stop, the force builds after it.
 pub const GRIP_SQUEEZE_S: f64 = 0.4;
 
+/// With the arm in, the body must be back within `grasp_tol_m` of the grasp position and
+/// slower than `settle_speed_mps` for this long (s) before the close: the arm's swing forward
+/// pushes the body back (momentum, and the CoG shift before the slider catches up), and a close
+/// the moment the arm arrived shut on air 3.4-6.7 cm short of an upright bottle (batch seed 7,
+/// trial 2, three closes in a row).
+pub const AT_GRASP_DWELL_S: f64 = 0.3;
+
 /// Seen and lost this many times in a row (align → search, never at the standoff) ends the task.
 pub const MAX_LOSSES_IN_A_ROW: u32 = 4;
 
@@ -214,6 +221,8 @@ enum Step {
     First,
     Second,
     Third,
+    /// The arm is in; the close waits for the body to be back at the grasp position.
+    Wait,
 }
 
 pub struct GraspTask {
@@ -417,8 +426,8 @@ impl GraspTask {
                 self.arm(g, self.wrist_rad);
             }
             (GraspPhase::Reach, Step::Third) => {
-                self.enter(now_s, GraspPhase::Close, "the gripper is around the target");
-                self.gripper(false);
+                self.step = Step::Wait;
+                self.settled_since_s = None;
             }
             (GraspPhase::BackOff, Step::Second) => {
                 self.enter(
@@ -650,6 +659,21 @@ impl GraspTask {
                     self.finish(now_s, Ok(()));
                 }
             }
+            GraspPhase::Reach if self.step == Step::Wait && self.pending.is_none() => {
+                self.hold();
+                if self.at_grasp_for(now_s, v, AT_GRASP_DWELL_S) {
+                    let miss = self.carrot_ned_m.map_or(0.0, |c| (v.p_ned_m - c).norm());
+                    self.enter(
+                        now_s,
+                        GraspPhase::Close,
+                        format!(
+                            "the gripper is around the target (the body {:.1} cm from the grasp position)",
+                            miss * 100.0
+                        ),
+                    );
+                    self.gripper(false);
+                }
+            }
             GraspPhase::Reach
             | GraspPhase::Close
             | GraspPhase::BackOff
@@ -791,6 +815,20 @@ impl GraspTask {
     /// the clock restarts whenever it is not.
     fn still_for(&mut self, now_s: f64, v: &Vehicle, hold_s: f64) -> bool {
         if !(self.reached(v) && v.v_ned_mps.norm() <= self.p.cfg.settle_speed_mps) {
+            self.settled_since_s = None;
+            return false;
+        }
+        let since = *self.settled_since_s.get_or_insert(now_s);
+        now_s - since >= hold_s
+    }
+
+    /// Whether the body has been within `grasp_tol_m` of the carrot (the grasp position),
+    /// slower than `settle_speed_mps`, for `hold_s`; the clock restarts whenever it is not.
+    fn at_grasp_for(&mut self, now_s: f64, v: &Vehicle, hold_s: f64) -> bool {
+        let near = self
+            .carrot_ned_m
+            .is_some_and(|c| (v.p_ned_m - c).norm() <= self.p.cfg.grasp_tol_m);
+        if !(near && v.v_ned_mps.norm() <= self.p.cfg.settle_speed_mps) {
             self.settled_since_s = None;
             return false;
         }
@@ -1353,6 +1391,41 @@ mod tests {
             ],
             "{:#?}",
             s.log
+        );
+    }
+
+    #[test]
+    fn the_close_waits_for_the_body_to_be_back_at_the_grasp_position() {
+        let mut s = Sim::new(params());
+        s.target = Some([1.0, 0.0, -0.3]);
+        s.run_until(60.0, |s| s.task.phase() == GraspPhase::Reach);
+        assert_eq!(s.task.phase(), GraspPhase::Reach);
+        assert_eq!(s.closes(), 0);
+        // the arm answers at once, so it is in; its swing pushed the body 5 cm back
+        let pushed = Vehicle {
+            p_ned_m: s.vehicle.p_ned_m - Vector3::new(0.05, 0.0, 0.0),
+            ..s.vehicle
+        };
+        let est = s.estimate();
+        for _ in 0..40 {
+            s.now_s += 0.05;
+            s.task.update(s.now_s, Some(&pushed), est.as_ref());
+            while let Some(a) = s.task.poll_action() {
+                assert!(
+                    !matches!(a, GraspAction::Gripper { open: false }),
+                    "closed 5 cm short of the grasp position"
+                );
+            }
+        }
+        assert_eq!(s.task.phase(), GraspPhase::Reach);
+        // back at the grasp position: the close comes once it has been still for the dwell
+        let t_back = s.now_s;
+        s.run_until(s.now_s + 2.0, |s| s.closes() > 0);
+        assert_eq!(s.closes(), 1);
+        assert!(
+            s.now_s - t_back >= AT_GRASP_DWELL_S - 1e-9,
+            "{}",
+            s.now_s - t_back
         );
     }
 
