@@ -241,8 +241,6 @@ pub struct GraspTask {
     target_seen_s: Option<f64>,
     /// Estimates left unfollowed since the target was last seen ([`GraspTask::plausible`]).
     implausible: usize,
-    /// Since when every estimate has disagreed with the lock (None while they agree).
-    disputed_since_s: Option<f64>,
     /// The last estimate seen from the grasp position on (see the module doc).
     locked: Option<TargetEstimate>,
     /// The target's axis at the time the wrist was set.
@@ -312,7 +310,6 @@ impl GraspTask {
             search_s_m: 0.0,
             target_seen_s: None,
             implausible: 0,
-            disputed_since_s: None,
             locked: None,
             wrist_rad: 0.0,
             settled_since_s: None,
@@ -578,7 +575,6 @@ impl GraspTask {
         let target = match target {
             Some(t) if !self.plausible(t, v) => {
                 self.implausible += 1;
-                self.disputed_since_s.get_or_insert(now_s);
                 None
             }
             t => t,
@@ -586,7 +582,6 @@ impl GraspTask {
         if target.is_some() {
             self.target_seen_s = Some(now_s);
             self.implausible = 0;
-            self.disputed_since_s = None;
         }
         let elapsed = now_s - self.phase_started_s;
         if elapsed > self.p.cfg.timeouts.of(self.phase) {
@@ -632,27 +627,6 @@ impl GraspTask {
             }
             GraspPhase::Align => self.align(now_s, dt_s, v, target),
             GraspPhase::Settle => {
-                // The gate keeps a jump off the lock from being followed; but an estimate that
-                // disagrees with it for a whole track window says the lock is what is wrong (it
-                // followed a phantom or a turned frame in small steps, camera_ghost and
-                // camera_roll cells): never reach on it, take what the camera sees now.
-                if let Some(since) = self.disputed_since_s {
-                    if now_s - since >= self.p.cfg.track_window_s && self.pending.is_none() {
-                        let n = self.implausible;
-                        self.locked = None;
-                        self.disputed_since_s = None;
-                        self.implausible = 0;
-                        return self.enter(
-                            now_s,
-                            GraspPhase::Align,
-                            format!(
-                                "the camera disagreed with the lock for {:.1} s ({n} estimates); \
-                                 realigning on what it sees",
-                                now_s - since
-                            ),
-                        );
-                    }
-                }
                 if let Some(t) = target {
                     self.locked = Some(*t);
                 }
@@ -875,7 +849,7 @@ impl GraspTask {
             self.settled_since_s = None;
         }
         self.fly(dt_s, self.p.cfg.creep_speed_mps);
-        if !self.still_for(now_s, v, self.p.cfg.settle_s) || self.disputed_since_s.is_some() {
+        if !self.still_for(now_s, v, self.p.cfg.settle_s) {
             return;
         }
         // Where the target really is for the arm, from where the vehicle really is.
@@ -1418,58 +1392,6 @@ mod tests {
             "{:#?}",
             s.log
         );
-    }
-
-    /// camera_ghost and camera_roll cells (2026-12-21): the lock had followed a phantom in
-    /// small steps, the gate then refused the real bottle's estimate for good, and the reach
-    /// went for the lock and knocked the bottle off the cube.
-    #[test]
-    fn a_lock_the_camera_disputes_for_a_track_window_is_dropped_before_the_reach() {
-        let p = params();
-        let mut s = Sim::new(params());
-        s.target = Some([1.0, 0.0, -0.3]);
-        s.run_until(60.0, |s| s.task.phase() == GraspPhase::Settle);
-        assert_eq!(s.task.phase(), GraspPhase::Settle);
-        // a short dispute (under a track window) changes nothing: the reach comes on the lock
-        let mut brief = Sim::new(params());
-        brief.target = Some([1.0, 0.0, -0.3]);
-        brief.run_until(60.0, |s| s.task.phase() == GraspPhase::Settle);
-        brief.target = Some([1.0, 0.3, -0.3]);
-        brief.run_until(brief.now_s + p.cfg.track_window_s * 0.5, |_| false);
-        brief.target = Some([1.0, 0.0, -0.3]);
-        brief.run_until(brief.now_s + 20.0, |s| s.task.phase() == GraspPhase::Reach);
-        assert_eq!(
-            brief.task.phase(),
-            GraspPhase::Reach,
-            "{:?}",
-            brief.phases()
-        );
-        assert!(
-            !brief.phases()[3..].contains(&GraspPhase::Align),
-            "{:?}",
-            brief.phases()
-        );
-        // the camera sees it 30 cm off the lock, steadily: no reach on the lock, but a realign
-        let n = s.log.len();
-        s.target = Some([1.0, 0.3, -0.3]);
-        s.run_until(s.now_s + 10.0, |s| s.task.phase() != GraspPhase::Settle);
-        assert_eq!(s.task.phase(), GraspPhase::Align, "{:#?}", &s.log[n..]);
-        let reason = s.log[n..].iter().find_map(|a| match a {
-            GraspAction::Transition { reason, .. } => Some(reason.clone()),
-            _ => None,
-        });
-        assert!(
-            reason
-                .as_deref()
-                .is_some_and(|r| r.contains("disagreed with the lock")),
-            "{reason:?}"
-        );
-        assert_eq!(s.task.target(), None, "the lock is dropped");
-        // and the realign goes for what the camera sees
-        s.run_until(s.now_s + 30.0, |s| s.task.phase() == GraspPhase::Reach);
-        assert_eq!(s.task.phase(), GraspPhase::Reach);
-        let lock = s.task.target().expect("locked anew");
-        assert!((lock.p_ned_m[1] - 0.3).abs() < 1e-9, "{lock:?}");
     }
 
     #[test]
