@@ -80,8 +80,11 @@ fn frames_from_the_stream_come_out_as_detections_in_status() {
     let config = vision_config(dir.path(), &format!("tcp:127.0.0.1:{port}"), &model);
     let daemon = Daemon::spawn_config(dir.path(), &config, &[]);
 
+    // the third frame of one connection: frames_done alone also counts a connection the
+    // daemon dropped and remade (its seq starts again at 1), as it did once on a loaded CI VM
     let status = daemon.wait_for("three detected frames", READY_DEADLINE, |s| {
         s["vision"]["stats"]["frames_done"].as_u64().unwrap_or(0) >= 3
+            && s["vision"]["last"]["seq"].as_u64().unwrap_or(0) >= 3
     });
     let v = &status["vision"];
     assert_eq!(v["running"], true, "{v}");

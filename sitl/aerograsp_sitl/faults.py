@@ -2,8 +2,9 @@
 hover phase's start: a UDP relay that can cut or freeze one link (PX4 <-> daemon, or the VIO ->
 daemon) or move the VIO's position (a jump, flagged as a reset or not), a TCP relay that freezes
 the camera's frames or edits them (a ghost bottle, a rolled frame: frame_edits.py), a sender of
-random bytes and a foreign ground station, both aimed at the daemon's link port. Everything here is real sockets on loopback; the processes under test see only datagrams
-that stop, repeat, or should not be there.
+random bytes and a foreign ground station, both aimed at the daemon's link port. Everything here
+is real sockets on loopback; the processes under test see only datagrams and frames that stop,
+repeat, change, or should not be there.
 """
 
 from __future__ import annotations

@@ -21,8 +21,8 @@
 //! flight lost it in every settle and looped search → settle for its whole budget. A grasp not
 //! confirmed → back-off (open, out to the pre-grasp point, the vehicle held) → arm to hold,
 //! realign, up to `max_attempts` closes in all. Any failure or abort → stow (the arm to hold),
-//! then finished with the reason, and the mission lands. Every transition is an action carrying its reason, for the
-//! journal.
+//! then finished with the reason, and the mission lands. Every transition is an action
+//! carrying its reason, for the journal.
 
 use std::collections::VecDeque;
 
@@ -99,7 +99,7 @@ impl PhaseTimeouts {
             GraspPhase::Settle => self.settle_s,
             GraspPhase::Reach => self.reach_s,
             GraspPhase::Close => self.close_s,
-            // the open and the two arm moves back out: as long as a close may take
+            // the open and the move back out: as long as a close may take
             GraspPhase::BackOff => self.close_s,
             GraspPhase::Lift => self.lift_s,
             GraspPhase::ToDrop => self.to_drop_s,
@@ -882,15 +882,7 @@ impl GraspTask {
         ) {
             return self.enter(now_s, GraspPhase::Align, format!("{e}; realigning"));
         }
-        // link 2's angle at the grasp point: the wrist turns about it
-        let approach_down_rad = self
-            .p
-            .arm
-            .geometry
-            .inverse(self.p.arm.grasp)
-            .map(|q| q.shoulder_rad + q.elbow_rad)
-            .ok();
-        let (wrist_rad, axis) = match (t.axis_ned, approach_down_rad) {
+        let (wrist_rad, axis) = match (t.axis_ned, self.approach_down_rad()) {
             (Some(a), Some(alpha)) => (
                 wrist_for_axis(&Vector3::from(a), self.p.yaw_rad, alpha),
                 format!(
@@ -916,6 +908,17 @@ impl GraspTask {
         self.arm(self.p.arm.hold, self.wrist_rad);
     }
 
+    /// Link 2's angle below the arm's x at the grasp point: the wrist turns about it, and the
+    /// reach goes in along it.
+    fn approach_down_rad(&self) -> Option<f64> {
+        self.p
+            .arm
+            .geometry
+            .inverse(self.p.arm.grasp)
+            .map(|q| q.shoulder_rad + q.elbow_rad)
+            .ok()
+    }
+
     /// `approach_back_m` back from the grasp point along link 2, where the reach goes in from
     /// and the back-off out to. Along link 2: the one line in both the arm's plane and the
     /// fingers' plane, so the bottle slides between the fingers. Along the arm's x the fingers
@@ -923,14 +926,7 @@ impl GraspTask {
     /// bottle (a real-PX4 flight pushed the 45° bottle over from 0.2 cm).
     fn pre_grasp(&self) -> ArmPoint {
         let g = self.p.arm.grasp;
-        let approach_down_rad = self
-            .p
-            .arm
-            .geometry
-            .inverse(g)
-            .map(|q| q.shoulder_rad + q.elbow_rad)
-            .unwrap_or(0.0);
-        let (s, c) = approach_down_rad.sin_cos();
+        let (s, c) = self.approach_down_rad().unwrap_or(0.0).sin_cos();
         let back = self.p.cfg.approach_back_m;
         ArmPoint::new(g.x_m - back * c, g.y_m - back * s)
     }
