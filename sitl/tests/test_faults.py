@@ -318,8 +318,8 @@ def test_a_killed_harness_takes_its_processes_with_it(how):
             "from aerograsp_sitl import harness\n"
             "harness.exit_on_sigterm()\n"
             "child = harness.spawn([sys.executable, '-c', 'import time; time.sleep(60)'])\n"
-            "print(child.pid, flush=True)\n"
             "try:\n"
+            "    print(child.pid, flush=True)\n"  # in the try: the signal may come at once
             "    time.sleep(60)\n"
             "finally:\n"
             "    print('teardown', flush=True)\n")
