@@ -189,34 +189,44 @@ def test_a_vio_jump_moves_every_sample_after_it_and_a_flagged_one_bumps_the_rese
         dest.close()
 
 
-def test_the_frame_relay_repeats_the_last_frame_while_frozen():
-    import numpy as np
-    from aerograsp_sitl.camera import encode_frame, read_frame
+FRAME_INTR = {"fx": 300.0, "fy": 300.0, "cx": 8.0, "cy": 4.0}
+
+
+@pytest.fixture
+def frame_rig():
+    """A frame server socket, a FrameRelay to it, and both ends connected: (relay, client, conn)."""
     server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     server.bind(("127.0.0.1", 0))
     server.listen(1)
     relay = faults.FrameRelay(server.getsockname()[1])
-    intr = {"fx": 300.0, "fy": 300.0, "cx": 8.0, "cy": 4.0}
+    client = socket.create_connection(("127.0.0.1", relay.port), timeout=5)
+    conn, _ = server.accept()
     try:
-        client = socket.create_connection(("127.0.0.1", relay.port), timeout=5)
-        conn, _ = server.accept()
-        rgb, depth = np.zeros((8, 16, 3), np.uint8), np.zeros((8, 16), np.uint16)
-        buf = bytearray()
-        conn.sendall(encode_frame(1, 1000, rgb, depth, intr))
-        assert read_frame(client, buf)[0]["seq"] == 1
-        relay.mode = "freeze"
-        conn.sendall(encode_frame(2, 2000, rgb, depth, intr))
-        h = read_frame(client, buf)[0]
-        assert (h["seq"], h["stamp_us"]) == (1, 1000)  # frame 1 again, in frame 2's place
-        relay.mode = "pass"
-        conn.sendall(encode_frame(3, 3000, rgb, depth, intr))
-        assert read_frame(client, buf)[0]["seq"] == 3
-        assert relay.counts == {"forwarded": 2, "repeated": 1, "edited": 0, "connections": 1}
+        yield relay, client, conn
+    finally:
         client.close()
         conn.close()
-    finally:
         relay.close()
         server.close()
+
+
+def test_the_frame_relay_repeats_the_last_frame_while_frozen(frame_rig):
+    import numpy as np
+    from aerograsp_sitl.camera import encode_frame, read_frame
+    relay, client, conn = frame_rig
+    intr = FRAME_INTR
+    rgb, depth = np.zeros((8, 16, 3), np.uint8), np.zeros((8, 16), np.uint16)
+    buf = bytearray()
+    conn.sendall(encode_frame(1, 1000, rgb, depth, intr))
+    assert read_frame(client, buf)[0]["seq"] == 1
+    relay.mode = "freeze"
+    conn.sendall(encode_frame(2, 2000, rgb, depth, intr))
+    h = read_frame(client, buf)[0]
+    assert (h["seq"], h["stamp_us"]) == (1, 1000)  # frame 1 again, in frame 2's place
+    relay.mode = "pass"
+    conn.sendall(encode_frame(3, 3000, rgb, depth, intr))
+    assert read_frame(client, buf)[0]["seq"] == 3
+    assert relay.counts == {"forwarded": 2, "repeated": 1, "edited": 0, "connections": 1}
 
 
 def test_a_ghost_shows_what_stands_on_the_floor_a_second_time_and_leaves_the_floor_alone():
@@ -265,18 +275,13 @@ def test_a_roll_turns_the_frame_about_the_principal_point():
     assert turned[0, 0] == 0 and turned[20, 30] == 1000
 
 
-def test_the_frame_relay_edits_each_frame_in_an_edit_window_and_keeps_seq_and_stamp():
+def test_the_frame_relay_edits_each_frame_in_an_edit_window_and_keeps_seq_and_stamp(frame_rig):
     import numpy as np
     from aerograsp_sitl.camera import encode_frame, read_frame
-    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    server.bind(("127.0.0.1", 0))
-    server.listen(1)
-    relay = faults.FrameRelay(server.getsockname()[1])
-    intr = {"fx": 300.0, "fy": 300.0, "cx": 8.0, "cy": 4.0}
+    relay, client, conn = frame_rig
+    intr = FRAME_INTR
     window = faults.edit_window("camera_ghost", relay, faults.ghost_edit(4), 0.0, 0.3)
     try:
-        client = socket.create_connection(("127.0.0.1", relay.port), timeout=5)
-        conn, _ = server.accept()
         rgb, depth = np.zeros((8, 16, 3), np.uint8), np.full((8, 16), 2000, np.uint16)
         depth[2:4, 2:4] = 900
         buf = bytearray()
@@ -291,12 +296,8 @@ def test_the_frame_relay_edits_each_frame_in_an_edit_window_and_keeps_seq_and_st
         h, _, d = read_frame(client, buf)
         assert h["seq"] == 8 and (d == depth).all()
         assert relay.counts == {"forwarded": 1, "repeated": 0, "edited": 1, "connections": 1}
-        client.close()
-        conn.close()
     finally:
         window.cancel()
-        relay.close()
-        server.close()
 
 
 def _alive(pid: int) -> bool:
