@@ -302,20 +302,13 @@ class Window:
                 "started_wall": self.started_wall, "stopped_wall": self.stopped_wall}
 
 
-def relay_window(kind: str, relay: UdpRelay, mode: str, after_s: float, duration_s: float) -> Window:
+def relay_window(kind: str, relay, mode: str, after_s: float, duration_s: float, edit=None) -> Window:
+    """A window in which ``relay`` (a UdpRelay or FrameRelay) runs in ``mode``; ``edit`` is the
+    FrameRelay's frame edit for mode ``edit``."""
     def on():
+        if edit is not None:
+            relay.edit = edit
         relay.mode = mode
-
-    def off():
-        relay.mode = "pass"
-    return Window(kind, after_s, duration_s, on, off)
-
-
-def edit_window(kind: str, relay: "FrameRelay", edit, after_s: float, duration_s: float) -> Window:
-    """A window in which every camera frame goes through ``edit`` (see FrameRelay)."""
-    def on():
-        relay.edit = edit
-        relay.mode = "edit"
 
     def off():
         relay.mode = "pass"

@@ -29,7 +29,7 @@ def ghost(rgb: np.ndarray, depth_mm: np.ndarray, shift_px: int,
     """The frame z-merged with itself moved ``shift_px`` to the right (negative: left): a shifted
     pixel wins where it has depth and is ``min_gap_mm`` nearer than the frame's own pixel (or the
     frame's own has none)."""
-    h, w = depth_mm.shape
+    w = depth_mm.shape[1]
     _check(rgb, depth_mm)
     s = int(shift_px)
     if s == 0 or abs(s) >= w:

@@ -621,12 +621,12 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
                     windows.append(faults.relay_window("camera_freeze", frame_relay, "freeze", after, dur))
             for after, dur, shift_px in fl["camera_ghosts"]:
                 if frame_relay:
-                    windows.append(faults.edit_window("camera_ghost", frame_relay,
-                                                      faults.ghost_edit(int(shift_px)), after, dur))
+                    windows.append(faults.relay_window("camera_ghost", frame_relay, "edit", after, dur,
+                                                       edit=faults.ghost_edit(int(shift_px))))
             for after, dur, roll_deg in fl["camera_rolls"]:
                 if frame_relay:
-                    windows.append(faults.edit_window("camera_roll", frame_relay,
-                                                      faults.roll_edit(roll_deg), after, dur))
+                    windows.append(faults.relay_window("camera_roll", frame_relay, "edit", after, dur,
+                                                       edit=faults.roll_edit(roll_deg)))
             for after, jump, kind in vio_jumps:
                 windows.append(faults.jump_window(kind, jump, after))
             for after, dur in fl["mavlink_garbage"]:

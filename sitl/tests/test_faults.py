@@ -280,7 +280,7 @@ def test_the_frame_relay_edits_each_frame_in_an_edit_window_and_keeps_seq_and_st
     from aerograsp_sitl.camera import encode_frame, read_frame
     relay, client, conn = frame_rig
     intr = FRAME_INTR
-    window = faults.edit_window("camera_ghost", relay, faults.ghost_edit(4), 0.0, 0.3)
+    window = faults.relay_window("camera_ghost", relay, "edit", 0.0, 0.3, edit=faults.ghost_edit(4))
     try:
         rgb, depth = np.zeros((8, 16, 3), np.uint8), np.full((8, 16), 2000, np.uint16)
         depth[2:4, 2:4] = 900

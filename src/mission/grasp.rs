@@ -814,7 +814,13 @@ impl GraspTask {
     /// Whether the vehicle has been at the goal, slower than `settle_speed_mps`, for `hold_s`;
     /// the clock restarts whenever it is not.
     fn still_for(&mut self, now_s: f64, v: &Vehicle, hold_s: f64) -> bool {
-        if !(self.reached(v) && v.v_ned_mps.norm() <= self.p.cfg.settle_speed_mps) {
+        let ok = self.reached(v) && v.v_ned_mps.norm() <= self.p.cfg.settle_speed_mps;
+        self.dwell(now_s, ok, hold_s)
+    }
+
+    /// Whether `ok` has held for `hold_s` (the `settled_since_s` clock, restarted when not).
+    fn dwell(&mut self, now_s: f64, ok: bool, hold_s: f64) -> bool {
+        if !ok {
             self.settled_since_s = None;
             return false;
         }
@@ -828,12 +834,8 @@ impl GraspTask {
         let near = self
             .carrot_ned_m
             .is_some_and(|c| (v.p_ned_m - c).norm() <= self.p.cfg.grasp_tol_m);
-        if !(near && v.v_ned_mps.norm() <= self.p.cfg.settle_speed_mps) {
-            self.settled_since_s = None;
-            return false;
-        }
-        let since = *self.settled_since_s.get_or_insert(now_s);
-        now_s - since >= hold_s
+        let ok = near && v.v_ned_mps.norm() <= self.p.cfg.settle_speed_mps;
+        self.dwell(now_s, ok, hold_s)
     }
 
     /// Creeps from the standoff to the grasp position at `creep_speed_mps`, following the
