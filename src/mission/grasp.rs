@@ -161,11 +161,13 @@ pub const LOCK_GATE_PER_M: f64 = 0.1;
 /// ends when the fingers stop, the force builds after it.
 pub const GRIP_SQUEEZE_S: f64 = 0.4;
 
-/// With the arm in, the body must be back within `grasp_tol_m` of the grasp position and
-/// slower than `settle_speed_mps` for this long (s) before the close: the arm's swing forward
-/// pushes the body back (momentum, and the CoG shift before the slider catches up), and a close
-/// the moment the arm arrived shut on air 3.4-6.7 cm short of an upright bottle (batch seed 7,
-/// trial 2, three closes in a row).
+/// With the arm at the pre-grasp point, and again with it in, the body must be back within
+/// `grasp_tol_m` of the grasp position and slower than `settle_speed_mps` for this long (s)
+/// before the next step: the arm's swing forward pushes the body back (its reaction pitches the
+/// body, PX4 takes a second to undo it). A close the moment the arm arrived shut on air 3.4-6.7
+/// cm short of an upright bottle (batch seed 7, trial 2, three closes in a row); a move in while
+/// the body was 4 cm back dragged a tilted bottle round 18° before the close (batch seed 7, trial
+/// 15).
 pub const AT_GRASP_DWELL_S: f64 = 0.3;
 
 /// Seen and lost this many times in a row (align → search, never at the standoff) ends the task.
@@ -219,8 +221,13 @@ enum Pending {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Step {
     First,
+    /// Reach only: the swing out from the hold pose to the far end of the approach line.
+    Swing,
     Second,
     Third,
+    /// The arm is at the pre-grasp point; the move in waits for the body to be back at the
+    /// grasp position, so the fingers go round the bottle from where they were planned.
+    WaitPre,
     /// The arm is in; the close waits for the body to be back at the grasp position.
     Wait,
 }
@@ -417,19 +424,27 @@ impl GraspTask {
                 self.finish(now_s, Err(why));
             }
             (GraspPhase::Reach, Step::First) => {
+                self.step = Step::Swing;
+                self.arm(self.swing_out_point(), self.wrist_rad);
+            }
+            (GraspPhase::Reach, Step::Swing) => {
                 self.step = Step::Second;
                 self.arm(self.pre_grasp(), self.wrist_rad);
             }
             (GraspPhase::Reach, Step::Second) => {
-                self.step = Step::Third;
-                let g = self.p.arm.grasp;
-                self.arm(g, self.wrist_rad);
+                self.step = Step::WaitPre;
+                self.settled_since_s = None;
             }
             (GraspPhase::Reach, Step::Third) => {
                 self.step = Step::Wait;
                 self.settled_since_s = None;
             }
             (GraspPhase::BackOff, Step::Second) => {
+                // on out along the approach before the fold: the swing back sweeps the same arc
+                self.step = Step::Swing;
+                self.arm(self.swing_out_point(), self.wrist_rad);
+            }
+            (GraspPhase::BackOff, Step::Swing) => {
                 self.enter(
                     now_s,
                     GraspPhase::Align,
@@ -657,6 +672,15 @@ impl GraspTask {
                 self.fly(dt_s, self.p.cfg.align_speed_mps);
                 if self.pending.is_none() && self.reached(v) {
                     self.finish(now_s, Ok(()));
+                }
+            }
+            GraspPhase::Reach if self.step == Step::WaitPre && self.pending.is_none() => {
+                self.hold();
+                if self.at_grasp_for(now_s, v, AT_GRASP_DWELL_S) {
+                    self.step = Step::Third;
+                    self.settled_since_s = None;
+                    let g = self.p.arm.grasp;
+                    self.arm(g, self.wrist_rad);
                 }
             }
             GraspPhase::Reach if self.step == Step::Wait && self.pending.is_none() => {
@@ -927,16 +951,38 @@ impl GraspTask {
     /// also swept across their gap by sin(link 2's angle)·sin(wrist) of the way, into a tilted
     /// bottle (a real-PX4 flight pushed the 45° bottle over from 0.2 cm).
     fn pre_grasp(&self) -> ArmPoint {
+        self.on_approach(self.p.cfg.approach_back_m)
+            .unwrap_or(self.p.arm.grasp)
+    }
+
+    /// Where the swing from the hold pose ends: as far back along the approach as the arm
+    /// reaches, up to twice `approach_back_m` (the shoulder's limit stops the shipped arm at 13
+    /// cm), so the last stretch to the pre-grasp point runs along it. A swing straight to the
+    /// pre-grasp point turns link 2 from pointing back to 63° down while the tip rises, so with
+    /// the wrist turned for a lying bottle the forward finger sweeps low through the bottle
+    /// (batch seed 7, trial 4: a 56° bottle shoved 6 cm and turned 64°, the close empty);
+    /// `swing_clears_a_lying_bottle` below measures it.
+    fn swing_out_point(&self) -> ArmPoint {
+        let back_m = self.p.cfg.approach_back_m;
+        (0..=20)
+            .map(|i| back_m * (2.0 - 0.05 * f64::from(i)))
+            .filter_map(|b| self.on_approach(b))
+            .find(|p| self.p.arm.geometry.inverse(*p).is_ok())
+            .unwrap_or_else(|| self.pre_grasp())
+    }
+
+    /// The point `back_m` back from the grasp point along link 2 (the approach).
+    fn on_approach(&self, back_m: f64) -> Option<ArmPoint> {
         let g = self.p.arm.grasp;
-        let (s, c) = self.approach_down_rad().unwrap_or(0.0).sin_cos();
-        let back = self.p.cfg.approach_back_m;
-        ArmPoint::new(g.x_m - back * c, g.y_m - back * s)
+        let (s, c) = self.approach_down_rad()?.sin_cos();
+        Some(ArmPoint::new(g.x_m - back_m * c, g.y_m - back_m * s))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::arm::kinematics::{ArmGeometry, PlanarJoints};
     use crate::arm::settings::default_model;
 
     /// The shipped `[grasp]` with the values these tests count on spelled out.
@@ -989,6 +1035,8 @@ mod tests {
         slips_on_lift: bool,
         log: Vec<GraspAction>,
         arm_fails: bool,
+        /// Where the body is off the setpoint it holds (an arm's swing pushing it).
+        push_m: Vector3<f64>,
     }
 
     impl Sim {
@@ -1007,6 +1055,7 @@ mod tests {
                 slips_on_lift: false,
                 log: Vec::new(),
                 arm_fails: false,
+                push_m: Vector3::zeros(),
             }
         }
 
@@ -1031,7 +1080,9 @@ mod tests {
                 .update(self.now_s, Some(&self.vehicle), est.as_ref());
             while let Some(a) = self.task.poll_action() {
                 match &a {
-                    GraspAction::Hold { p_ned_m, .. } => self.vehicle.p_ned_m = *p_ned_m,
+                    GraspAction::Hold { p_ned_m, .. } => {
+                        self.vehicle.p_ned_m = *p_ned_m + self.push_m
+                    }
                     GraspAction::ArmMove { .. } => {
                         let r = if self.arm_fails {
                             Err("servo 2 silent".to_string())
@@ -1124,10 +1175,10 @@ mod tests {
             })
             .collect();
         let arm = default_model();
-        // the wrist turned at the hold pose, then in to the pre-grasp and the grasp point
+        // the wrist turned at the hold pose, then out, in to the pre-grasp and the grasp point
         assert_eq!(moves[0].0, arm.hold);
-        assert_eq!(moves[0].1, moves[2].1);
-        let moves = &moves[1..];
+        assert_eq!(moves[0].1, moves[3].1);
+        let moves = &moves[2..];
         assert_eq!(moves[1].0, arm.grasp);
         // link 2 points down at the grasp point, so the wrist turns more than the lean
         let q = arm.geometry.inverse(arm.grasp).unwrap();
@@ -1350,18 +1401,28 @@ mod tests {
         s.holds_object = false;
         s.run_until(60.0, |s| s.task.phase() == GraspPhase::Reach);
         s.run_until(s.now_s + 10.0, |s| s.task.phase() == GraspPhase::Align);
+        let (swing, pre) = (s.task.swing_out_point(), s.task.pre_grasp());
+        assert!(swing.distance_m(&pre) > 0.05, "{swing} {pre}");
+        let name = |p: &ArmPoint| {
+            [
+                (arm.hold, "hold"),
+                (swing, "swing"),
+                (pre, "pre"),
+                (arm.grasp, "grasp"),
+            ]
+            .iter()
+            .find(|(q, _)| q.distance_m(p) < 1e-9)
+            .map_or("?", |(_, n)| n)
+        };
         let mut phase = GraspPhase::Search;
         let mut seq = Vec::new();
         for a in &s.log {
             match a {
                 GraspAction::Transition { to, .. } => phase = *to,
                 GraspAction::ArmMove { point, wrist_rad } => {
-                    seq.push(format!("{}:arm", phase.name()));
+                    seq.push(format!("{}:{}", phase.name(), name(point)));
                     if phase == GraspPhase::Reach || phase == GraspPhase::BackOff {
                         assert!(wrist_rad.abs() > 0.5, "the wrist is turned: {wrist_rad}");
-                    }
-                    if seq.len() == 1 {
-                        assert_eq!(*point, arm.hold, "the wrist turns at the hold pose");
                     }
                 }
                 GraspAction::Gripper { open } if phase != GraspPhase::Search => seq.push(format!(
@@ -1374,49 +1435,120 @@ mod tests {
         }
         let end = seq
             .iter()
-            .position(|x| x == "align:arm")
+            .position(|x| x.starts_with("align:"))
             .map_or(seq.len(), |i| i + 1);
         assert_eq!(
             seq[..end],
             [
-                "reach:arm",
-                "reach:arm",
-                "reach:arm",
+                "reach:hold",
+                "reach:swing",
+                "reach:pre",
+                "reach:grasp",
                 "close:close",
                 "back_off:open",
-                "back_off:arm",
-                "align:arm"
+                "back_off:pre",
+                "back_off:swing",
+                "align:hold"
             ],
             "{:#?}",
             s.log
         );
     }
 
+    /// The fingers (the SITL gripper: from 5.5 cm behind the grasp point to 3.5 cm past it,
+    /// their inner faces 5 cm either side of it, open, 4 cm tall) against a bottle lying across the arm's
+    /// plane at the grasp point, with the wrist turned `wrist_rad` for it: the least clearance
+    /// (m) over a move straight in joint space (trajectory.rs) through `points`.
+    fn finger_clearance_m(geometry: &ArmGeometry, points: &[ArmPoint], wrist_rad: f64) -> f64 {
+        let (bottle, radius_m) = (points[points.len() - 1], 0.0325);
+        let bottle = ArmPoint::new(bottle.x_m, bottle.y_m);
+        let mut least = f64::INFINITY;
+        let joints: Vec<PlanarJoints> = points
+            .iter()
+            .map(|p| geometry.inverse(*p).unwrap())
+            .collect();
+        for (a, b) in joints.iter().zip(&joints[1..joints.len() - 1]) {
+            for i in 0..=100 {
+                let s = f64::from(i) / 100.0;
+                let q = PlanarJoints {
+                    shoulder_rad: a.shoulder_rad + (b.shoulder_rad - a.shoulder_rad) * s,
+                    elbow_rad: a.elbow_rad + (b.elbow_rad - a.elbow_rad) * s,
+                };
+                let tip = geometry.forward(q);
+                let (sn, cs) = (q.shoulder_rad + q.elbow_rad).sin_cos();
+                // the close direction and the fingers' height both lie along the in-plane normal
+                // to link 2, by sin and cos of the wrist
+                for (side, h) in [-1.0, 1.0]
+                    .into_iter()
+                    .flat_map(|a| [(a, -0.02), (a, 0.0), (a, 0.02)])
+                {
+                    let off = side * 0.055 * wrist_rad.sin() + h * wrist_rad.cos();
+                    for j in 0..=10 {
+                        let along = -0.055 + 0.009 * f64::from(j);
+                        let x = tip.x_m + along * cs - off * sn;
+                        let y = tip.y_m + along * sn + off * cs;
+                        let d = (x - bottle.x_m).hypot(y - bottle.y_m) - radius_m - 0.005;
+                        least = least.min(d);
+                    }
+                }
+            }
+        }
+        least
+    }
+
     #[test]
-    fn the_close_waits_for_the_body_to_be_back_at_the_grasp_position() {
+    fn swing_clears_a_lying_bottle() {
+        let s = Sim::new(params());
+        let (t, arm) = (&s.task, &s.task.p.arm);
+        for wrist_deg in [45.0f64, 60.0, 75.0, 90.0] {
+            let w = wrist_deg.to_radians();
+            let direct = [arm.hold, t.pre_grasp(), arm.grasp];
+            let swung = [arm.hold, t.swing_out_point(), t.pre_grasp(), arm.grasp];
+            let (d, c) = (
+                finger_clearance_m(&arm.geometry, &direct, w),
+                finger_clearance_m(&arm.geometry, &swung, w),
+            );
+            assert!(
+                d < -0.015,
+                "wrist {wrist_deg}°: straight to the pre-grasp point {d}"
+            );
+            assert!(c > 0.007, "wrist {wrist_deg}°: by the swing-out point {c}");
+        }
+    }
+
+    #[test]
+    fn the_move_in_and_the_close_each_wait_for_the_body_to_be_back_at_the_grasp_position() {
         let mut s = Sim::new(params());
         s.target = Some([1.0, 0.0, -0.3]);
         s.run_until(60.0, |s| s.task.phase() == GraspPhase::Reach);
         assert_eq!(s.task.phase(), GraspPhase::Reach);
-        assert_eq!(s.closes(), 0);
-        // the arm answers at once, so it is in; its swing pushed the body 5 cm back
-        let pushed = Vehicle {
-            p_ned_m: s.vehicle.p_ned_m - Vector3::new(0.05, 0.0, 0.0),
-            ..s.vehicle
+        let grasp = s.task.p.arm.grasp;
+        let moves_in = |s: &Sim| {
+            s.log
+                .iter()
+                .filter(|a| matches!(a, GraspAction::ArmMove { point, .. } if *point == grasp))
+                .count()
         };
-        let est = s.estimate();
-        for _ in 0..40 {
-            s.now_s += 0.05;
-            s.task.update(s.now_s, Some(&pushed), est.as_ref());
-            while let Some(a) = s.task.poll_action() {
-                assert!(
-                    !matches!(a, GraspAction::Gripper { open: false }),
-                    "closed 5 cm short of the grasp position"
-                );
-            }
-        }
+        // the swing out to the pre-grasp point pushed the body 5 cm back: the fingers stay out
+        s.push_m = Vector3::new(-0.05, 0.0, 0.0);
+        s.run_until(s.now_s + 2.0, |_| false);
+        assert_eq!(moves_in(&s), 0, "went in 5 cm short of the grasp position");
         assert_eq!(s.task.phase(), GraspPhase::Reach);
-        // back at the grasp position: the close comes once it has been still for the dwell
+        // back: in once it has been still for the dwell, and the swing in pushes it back again
+        s.push_m = Vector3::zeros();
+        let t_back = s.now_s;
+        s.run_until(s.now_s + 2.0, |s| moves_in(s) > 0);
+        assert_eq!(moves_in(&s), 1);
+        assert!(
+            s.now_s - t_back >= AT_GRASP_DWELL_S - 1e-9,
+            "{}",
+            s.now_s - t_back
+        );
+        s.push_m = Vector3::new(-0.05, 0.0, 0.0);
+        s.run_until(s.now_s + 2.0, |_| false);
+        assert_eq!(s.closes(), 0, "closed 5 cm short of the grasp position");
+        assert_eq!(s.task.phase(), GraspPhase::Reach);
+        s.push_m = Vector3::zeros();
         let t_back = s.now_s;
         s.run_until(s.now_s + 2.0, |s| s.closes() > 0);
         assert_eq!(s.closes(), 1);
@@ -1541,7 +1673,7 @@ mod tests {
             }
         }
         assert_eq!(s.finished(), Some(&Ok(())), "{:#?}", s.log);
-        // pre-grasp, grasp, and the fold only after the release
+        // the wrist, the swing out, pre-grasp, grasp, and the fold only after the release
         let arm = default_model();
         let mut moves_after = Vec::new();
         let mut phase = GraspPhase::Search;
@@ -1552,14 +1684,14 @@ mod tests {
                 _ => {}
             }
         }
-        assert_eq!(moves_after.len(), 4, "{moves_after:?}");
+        assert_eq!(moves_after.len(), 5, "{moves_after:?}");
         assert_eq!(
             moves_after[0],
             (GraspPhase::Reach, arm.hold),
             "the wrist turns first"
         );
-        assert_eq!(moves_after[2], (GraspPhase::Reach, arm.grasp));
-        assert_eq!(moves_after[3], (GraspPhase::Return, arm.hold));
+        assert_eq!(moves_after[3], (GraspPhase::Reach, arm.grasp));
+        assert_eq!(moves_after[4], (GraspPhase::Return, arm.hold));
         // the grasp point, not the body, over the drop point
         let body = at_release.expect("released");
         let grip =
