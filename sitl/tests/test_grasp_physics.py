@@ -12,7 +12,8 @@ Each flight: 0.8 m north at 1.2 m, the arm out at shoulder 0.6 rad (link 2 pitch
 DCS slider compensating, then the open gripper is flown in along its approach axis (link 2), so a
 bottle whose axis lies in the fingers' plane enters between the fingers without touching them
 (flying in along body x instead sweeps the fingers sideways across a tilted bottle), then close,
-lift 0.6 m. About 15 simulated seconds, 3-6 s of wall time on the CI machine. A drop: 20
+lift 0.6 m; and the same at the daemon's own grasp pose (link 2 63° down). About 15 simulated
+seconds, 3-6 s of wall time on the CI machine. A drop: 20
 simulated seconds, about 3 s of wall time.
 """
 
@@ -25,8 +26,8 @@ import pytest
 from aerograsp_sitl.controller import ControlState, MulticopterController, TrajectorySetpoint
 from aerograsp_sitl.run_scenario import axis_error_deg, grasp_figures, judge
 from aerograsp_sitl.scenario import ScenarioError, parse_scenario
-from aerograsp_sitl.world import (TAPE_PEEL_N, World, WorldError, enu_to_ned, ned_to_enu,
-                                   q_frd_ned_to_flu_enu, quat_from_yaw_ned, quat_mul)
+from aerograsp_sitl.world import (ARM_L1_M, ARM_L2_M, TAPE_PEEL_N, World, WorldError, enu_to_ned,
+                                   ned_to_enu, q_frd_ned_to_flu_enu, quat_from_yaw_ned, quat_mul)
 from vehicle_helpers import dcs_slider_for
 
 SHOULDER_RAD = 0.6
@@ -38,11 +39,12 @@ CLOSE_S = 0.256  # the gripper servo's 400 units (96°) at 375 °/s
 class Flight:
     """The world, the controller and the arm pose of one grasp flight."""
 
-    def __init__(self, tilt_deg: float, seed: int = 0, **vehicle):
+    def __init__(self, tilt_deg: float, seed: int = 0, pose=(SHOULDER_RAD, 0.0), **vehicle):
         self.w = World({"target_pos_m": [2.0, 0.0], "bottle_tilt_deg": tilt_deg, **vehicle}, seed=seed)
         self.ctrl = MulticopterController()
         self.cmd = np.zeros(6)
-        self.slider = dcs_slider_for(self.w, SHOULDER_RAD, 0.0)
+        self.pose = pose
+        self.slider = dcs_slider_for(self.w, *pose)
         self.rows: list | None = None  # a list: truth rows ({"t", "grasp"}) at the truth log's 50 Hz
 
     def fly(self, p_ned, seconds: float) -> None:
@@ -59,7 +61,7 @@ class Flight:
                 self.rows.append({"t": round(w.time_s, 3), "grasp": w.grasp_state()})
 
     def arm(self, wrist_rad: float, gripper_open: float) -> None:
-        self.w.set_arm_targets(SHOULDER_RAD, 0.0, wrist_rad, gripper_open, self.slider)
+        self.w.set_arm_targets(*self.pose, wrist_rad, gripper_open, self.slider)
 
     def close(self, wrist_rad: float, hold_at) -> None:
         """Close the gripper as the servo bus does: the target runs at the LX-15D's 375 °/s over
@@ -74,7 +76,7 @@ class Flight:
         return axis_error_deg(g["bottle_axis"], g["grip_approach"], g["grip_axis"])
 
 
-def aligned_wrist_rad(w: World) -> float:
+def aligned_wrist_rad(w: World, pose=(SHOULDER_RAD, 0.0)) -> float:
     """The wrist angle that puts the bottle's axis in the fingers' plane at the flight's arm pose
     (link 2 pitched down, so for a tilted bottle it is not the tilt itself), found on a scratch
     copy of the world's state."""
@@ -82,7 +84,7 @@ def aligned_wrist_rad(w: World) -> float:
     d = mujoco.MjData(m)
     d.qpos[:] = w.data.qpos
     adr = {n: m.jnt_qposadr[m.joint(n).id] for n in ("shoulder", "elbow", "wrist")}
-    d.qpos[adr["shoulder"]], d.qpos[adr["elbow"]] = SHOULDER_RAD, 0.0
+    d.qpos[adr["shoulder"]], d.qpos[adr["elbow"]] = pose
     grip = m.body("gripper").id
     axis = w.bottle_axis_ned()
     best = None
@@ -97,11 +99,12 @@ def aligned_wrist_rad(w: World) -> float:
 
 
 def grasp_flight(tilt_deg: float, wrist_off_deg: float = 0.0, early: bool = False, lift: bool = True,
-                 hold_s: float = 1.5) -> tuple[Flight, dict]:
-    """Fly one grasp; returns the flight and its figures (at the close, after the hold, after the lift)."""
-    f = Flight(tilt_deg)
+                 hold_s: float = 1.5, pose=(SHOULDER_RAD, 0.0)) -> tuple[Flight, dict]:
+    """Fly one grasp with the arm at ``pose`` (shoulder, elbow); returns the flight and its
+    figures (at the close, after the hold, after the lift)."""
+    f = Flight(tilt_deg, pose=pose)
     w = f.w
-    wrist = aligned_wrist_rad(w) + math.radians(wrist_off_deg)
+    wrist = aligned_wrist_rad(w, pose) + math.radians(wrist_off_deg)
     f.fly([0.8, 0.0, -1.2], 3.0)
     f.arm(wrist, 1.0)
     if early:
@@ -114,10 +117,14 @@ def grasp_flight(tilt_deg: float, wrist_off_deg: float = 0.0, early: bool = Fals
     f.fly(at - BACK_M * approach - [0.25, 0.0, 0.0], 3.0)
     f.fly(at - BACK_M * approach, 2.0)
     n = 40
+    palm = False
     for i in range(1, n + 1):  # in along the approach axis at 7.5 cm/s
         f.fly(at - BACK_M * (1.0 - i / n) * approach, 2.0 / n)
+        palm |= palm_touches(w)
     f.fly(at, 1.0)
-    out = {"theta_err_deg": f.theta_err_deg(), "taped_before_close": w.tape_active}
+    palm |= palm_touches(w)
+    out = {"theta_err_deg": f.theta_err_deg(), "taped_before_close": w.tape_active,
+           "palm_touched": palm, "pushed_m": float(np.linalg.norm(w.bottle_centre_ned() - centre))}
     f.close(wrist, at)
     f.fly(at, hold_s)
     g = w.grasp_state()
@@ -128,6 +135,18 @@ def grasp_flight(tilt_deg: float, wrist_off_deg: float = 0.0, early: bool = Fals
         out.update(held=w.bottle_held(), bottle_z=float(w.bottle_centre_ned()[2]),
                    cube_z=float(w.cube_pose()[0][2]), peeled_at_s=w.tape_peeled_at_s, at=at)
     return f, out
+
+
+def palm_touches(w: World) -> bool:
+    """Whether the gripper's palm or the wrist servo touches the bottle."""
+    m, d = w.model, w.data
+    parts = {m.geom("palm").id, m.geom("wrist_servo").id}
+    bottle = m.body("bottle").id
+    for i in range(d.ncon):
+        g1, g2 = int(d.contact[i].geom[0]), int(d.contact[i].geom[1])
+        if ({g1, g2} & parts) and bottle in (m.geom_bodyid[g1], m.geom_bodyid[g2]):
+            return True
+    return False
 
 
 def finger_normal_forces_n(w: World) -> float:
@@ -178,6 +197,29 @@ def test_an_aligned_close_lifts_the_45_deg_bottle_and_the_lift_peels_the_tape():
     assert abs(r["cube_z"] + 0.05) < 0.01  # the tape let go of the cube: it stayed
     print(f"\n45 deg: theta_err {r['theta_err_deg']:.1f} deg, tape peak {w.tape_peak_n:.2f} N, "
           f"peeled at {r['peeled_at_s']:.2f} s")
+
+
+def mission_grasp_pose() -> tuple[float, float]:
+    """The daemon's grasp pose: config.toml's grasp_point_m (0.32, 0.18) by the downward-elbow IK
+    (link 2 63° down, steeper than the flights above)."""
+    l1, l2, x, y = ARM_L1_M, ARM_L2_M, 0.32, 0.18
+    elbow = math.acos((x * x + y * y - l1 * l1 - l2 * l2) / (2 * l1 * l2))
+    return math.atan2(y, x) - math.atan2(l2 * math.sin(elbow), l1 + l2 * math.cos(elbow)), elbow
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 30.0, 45.0, 60.0, 75.0])
+def test_at_the_missions_grasp_pose_an_aligned_close_lifts_the_bottle(tilt_deg):
+    """The pose the daemon grasps at, upright to nearly lying: the bottle goes in between the
+    open fingers along link 2 and the close lifts it (the taped ones peel). Upright, the palm
+    brushes the bottle's shoulder on the way in (the steep approach meets the axis at 27°) and
+    moves it under a centimetre: measured 0.9 cm, still held."""
+    f, r = grasp_flight(tilt_deg, pose=mission_grasp_pose())
+    assert r["theta_err_deg"] < 3.0
+    assert r["pushed_m"] < 0.015, r
+    assert r["palm_touched"] == (tilt_deg == 0.0), r
+    assert r["closed_fingers"] == 3
+    assert r["held"], f.w.grasp_state()
+    assert r["bottle_z"] < -0.6
 
 
 def test_finger_contact_alone_does_not_peel_the_tape():
