@@ -136,6 +136,7 @@ pub struct GraspConfig {
     pub settle_speed_mps: f64,
     pub settle_s: f64,
     pub grasp_tol_m: f64,
+    pub reach_tol_m: f64,
     pub approach_back_m: f64,
     pub lift_m: f64,
     pub drop_m: [f64; 2],

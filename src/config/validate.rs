@@ -243,6 +243,7 @@ pub fn validate(cfg: &Config) -> Vec<Violation> {
         ("creep_speed_mps", g.creep_speed_mps),
         ("settle_speed_mps", g.settle_speed_mps),
         ("grasp_tol_m", g.grasp_tol_m),
+        ("reach_tol_m", g.reach_tol_m),
         ("lost_target_s", g.lost_target_s),
         ("min_hold_alt_m", g.min_hold_alt_m),
         ("stale_vehicle_s", g.stale_vehicle_s),

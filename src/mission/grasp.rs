@@ -162,7 +162,7 @@ pub const LOCK_GATE_PER_M: f64 = 0.1;
 pub const GRIP_SQUEEZE_S: f64 = 0.4;
 
 /// With the arm at the pre-grasp point, and again with it in, the body must be back within
-/// `grasp_tol_m` of the grasp position and slower than `settle_speed_mps` for this long (s)
+/// `reach_tol_m` of the grasp position and slower than `settle_speed_mps` for this long (s)
 /// before the next step: the arm's swing forward pushes the body back (its reaction pitches the
 /// body, PX4 takes a second to undo it). A close the moment the arm arrived shut on air 3.4-6.7
 /// cm short of an upright bottle (batch seed 7, trial 2, three closes in a row); a move in while
@@ -852,12 +852,12 @@ impl GraspTask {
         now_s - since >= hold_s
     }
 
-    /// Whether the body has been within `grasp_tol_m` of the carrot (the grasp position),
+    /// Whether the body has been within `reach_tol_m` of the carrot (the grasp position),
     /// slower than `settle_speed_mps`, for `hold_s`; the clock restarts whenever it is not.
     fn at_grasp_for(&mut self, now_s: f64, v: &Vehicle, hold_s: f64) -> bool {
         let near = self
             .carrot_ned_m
-            .is_some_and(|c| (v.p_ned_m - c).norm() <= self.p.cfg.grasp_tol_m);
+            .is_some_and(|c| (v.p_ned_m - c).norm() <= self.p.cfg.reach_tol_m);
         let ok = near && v.v_ned_mps.norm() <= self.p.cfg.settle_speed_mps;
         self.dwell(now_s, ok, hold_s)
     }
@@ -1000,6 +1000,7 @@ mod tests {
         g.standoff_m = 0.25;
         g.creep_speed_mps = 0.1;
         g.grasp_tol_m = 0.03;
+        g.reach_tol_m = 0.02;
         g.approach_back_m = 0.08;
         g.lift_m = 0.3;
         g.drop_m = [-1.0, 1.0];
