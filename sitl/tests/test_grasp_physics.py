@@ -99,9 +99,12 @@ def aligned_wrist_rad(w: World, pose=(SHOULDER_RAD, 0.0)) -> float:
 
 
 def grasp_flight(tilt_deg: float, wrist_off_deg: float = 0.0, early: bool = False, lift: bool = True,
-                 hold_s: float = 1.5, pose=(SHOULDER_RAD, 0.0)) -> tuple[Flight, dict]:
+                 hold_s: float = 1.5, pose=(SHOULDER_RAD, 0.0),
+                 seat_per_cos_m: float = 0.0) -> tuple[Flight, dict]:
     """Fly one grasp with the arm at ``pose`` (shoulder, elbow); returns the flight and its
-    figures (at the close, after the hold, after the lift)."""
+    figures (at the close, after the hold, after the lift). ``seat_per_cos_m``: the bottle's
+    centre goes that far past the grasp point along the approach, times |cos| of its axis's
+    angle to the approach (the daemon's seat)."""
     f = Flight(tilt_deg, pose=pose)
     w = f.w
     wrist = aligned_wrist_rad(w, pose) + math.radians(wrist_off_deg)
@@ -113,7 +116,8 @@ def grasp_flight(tilt_deg: float, wrist_off_deg: float = 0.0, early: bool = Fals
     centre = w.bottle_centre_ned()
     grasp_offset = enu_to_ned(w.data.site_xpos[w.model.site("grasp").id]) - w.truth().p_ned
     approach = w.gripper_axes_ned()[0]
-    at = centre - grasp_offset  # the vehicle position that puts the grasp point on the bottle's centre
+    seat_m = seat_per_cos_m * abs(float(np.dot(approach, w.bottle_axis_ned())))
+    at = centre - grasp_offset - seat_m * approach  # the grasp point on the bottle's centre, less the seat
     f.fly(at - BACK_M * approach - [0.25, 0.0, 0.0], 3.0)
     f.fly(at - BACK_M * approach, 2.0)
     n = 40
@@ -207,19 +211,32 @@ def mission_grasp_pose() -> tuple[float, float]:
     return math.atan2(y, x) - math.atan2(l2 * math.sin(elbow), l1 + l2 * math.cos(elbow)), elbow
 
 
+# src/mission/grasp_geometry.rs SEAT_PER_COS_M: the daemon seats the bottle's axis this far past
+# the grasp point along the approach per unit of |cos| of the axis's angle to it
+SEAT_PER_COS_M = 0.02
+
+
 @pytest.mark.parametrize("tilt_deg", [0.0, 30.0, 45.0, 60.0, 75.0])
-def test_at_the_missions_grasp_pose_an_aligned_close_lifts_the_bottle(tilt_deg):
-    """The pose the daemon grasps at, upright to nearly lying: the bottle goes in between the
-    open fingers along link 2 and the close lifts it (the taped ones peel). Upright, the palm
-    brushes the bottle's shoulder on the way in (the steep approach meets the axis at 27°) and
-    moves it under a centimetre: measured 0.9 cm, still held."""
-    f, r = grasp_flight(tilt_deg, pose=mission_grasp_pose())
+def test_at_the_missions_grasp_pose_the_seated_bottle_clears_the_palm_and_is_lifted(tilt_deg):
+    """The pose the daemon grasps at, upright to nearly lying, the bottle seated as the daemon
+    seats it: in between the open fingers along link 2 without the palm touching it, and the
+    close lifts it (the taped ones peel). Measured around the seat (flights like these): at 1.5
+    cm every tilt here is lifted; at 2.5 cm the 60° bottle slips off the fingertips, at 3-4 cm
+    the 30° and 45° ones too; unseated the palm hits the upright one (below)."""
+    f, r = grasp_flight(tilt_deg, pose=mission_grasp_pose(), seat_per_cos_m=SEAT_PER_COS_M)
     assert r["theta_err_deg"] < 3.0
-    assert r["pushed_m"] < 0.015, r
-    assert r["palm_touched"] == (tilt_deg == 0.0), r
+    assert not r["palm_touched"], r
+    assert r["pushed_m"] < 0.01, r
     assert r["closed_fingers"] == 3
     assert r["held"], f.w.grasp_state()
     assert r["bottle_z"] < -0.6
+
+
+def test_at_the_missions_grasp_pose_the_palm_hits_an_upright_bottle_put_on_the_grasp_point():
+    """Why the daemon seats it: link 2's 63° approach meets an upright axis at 27°, and with the
+    axis on the grasp point (4.3 cm out from the palm) the palm runs into the bottle's shoulder."""
+    f, r = grasp_flight(0.0, pose=mission_grasp_pose(), lift=False)
+    assert r["palm_touched"], r
 
 
 def test_finger_contact_alone_does_not_peel_the_tape():

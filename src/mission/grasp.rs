@@ -30,7 +30,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use super::grasp_geometry::{
-    grasp_point_body, grasp_setpoint_ned, level_at, target_in_arm, wrist_for_axis,
+    grasp_point_body, grasp_setpoint_ned, level_at, seat_point, target_in_arm, wrist_for_axis,
 };
 use crate::arm::workspace::{check_point, NamedPoint};
 use crate::arm::{ArmModel, ArmPoint};
@@ -791,8 +791,27 @@ impl GraspTask {
             &Vector3::from(target.p_ned_m),
             self.p.yaw_rad,
             &self.p.arm.masses.arm_to_body(),
-            self.p.arm.grasp,
+            self.seat(target),
         )
+    }
+
+    /// Where in the arm frame the target's axis goes at the grasp ([`seat_point`]): out along
+    /// the approach from the grasp point as far as its angle to the approach needs to keep it
+    /// off the palm. No axis seen counts as upright, as for the wrist.
+    fn seat(&self, target: &TargetEstimate) -> ArmPoint {
+        let axis = target
+            .axis_ned
+            .map_or(Vector3::new(0.0, 0.0, -1.0), Vector3::from);
+        match self.approach_down_rad() {
+            Some(alpha) => seat_point(
+                self.p.arm.grasp,
+                alpha,
+                &axis,
+                self.p.yaw_rad,
+                &self.p.arm.masses.arm_to_body(),
+            ),
+            None => self.p.arm.grasp,
+        }
     }
 
     /// The standoff: `standoff_m` short of the grasp position along the hold heading, at its
@@ -885,7 +904,7 @@ impl GraspTask {
             &v.q_frd_to_ned,
             &self.p.arm.masses.arm_to_body(),
         );
-        let miss = at.distance_m(&self.p.arm.grasp).hypot(off);
+        let miss = at.distance_m(&self.seat(t)).hypot(off);
         if miss > self.p.cfg.grasp_tol_m {
             return self.enter(
                 now_s,
@@ -1334,13 +1353,23 @@ mod tests {
         );
     }
 
-    /// Where the body holds to grasp a target at `target_ned_m` (yaw 0, as the tests fly).
+    /// Where the body holds to grasp an upright target at `target_ned_m` (yaw 0, as the tests
+    /// fly): its axis seated out along the approach.
     fn grasp_goal_at(p: &GraspParams, target_ned_m: [f64; 3]) -> Vector3<f64> {
+        let q = p.arm.geometry.inverse(p.arm.grasp).unwrap();
+        let seat = seat_point(
+            p.arm.grasp,
+            q.shoulder_rad + q.elbow_rad,
+            &Vector3::new(0.0, 0.0, -1.0),
+            0.0,
+            &p.arm.masses.arm_to_body(),
+        );
+        assert!(seat.distance_m(&p.arm.grasp) > 0.015, "{seat}");
         grasp_setpoint_ned(
             &Vector3::from(target_ned_m),
             0.0,
             &p.arm.masses.arm_to_body(),
-            p.arm.grasp,
+            seat,
         )
     }
 

@@ -75,6 +75,39 @@ pub fn grasp_point_body(arm_to_body: &Isometry3<f64>, grasp: ArmPoint) -> Vector
     (arm_to_body * Point3::new(grasp.x_m, grasp.y_m, 0.0)).coords
 }
 
+/// How far past the grasp point along the approach the target's axis is seated, per unit of
+/// |cos| of the angle between the axis and the approach (m). The grasp point is midway along
+/// the open fingers, 4.3 cm out from the palm: an axis square to the approach sits clear of the
+/// palm there, but one the approach meets obliquely does not — under link 2's 63° approach an
+/// upright bottle reaches 2.1 cm into the palm and the wrist servo (the SITL gripper posed by
+/// hand), and in flight the arm's move in hooked a 15° and a 25° bottle off the cube with the
+/// palm (batch seed 7, trials 3 and 5). Measured with the SITL physics
+/// (sitl/tests/test_grasp_physics.py), upright to 75° over: seated 1.5 cm out the palm stays
+/// clear and every bottle is lifted; seated 2.5 cm the 60° one slips off the fingertips on the
+/// lift, and 3-4 cm loses the 30° and 45° ones too. 2 cm × |cos| (1.8 cm upright, 1.3 cm at
+/// 45°, 0.5 cm at 75°) keeps each in that window.
+pub const SEAT_PER_COS_M: f64 = 0.02;
+
+/// The point of the arm frame where a target with axis `axis_ned` is put (the grasp point,
+/// moved out along the approach by [`SEAT_PER_COS_M`] × |cos| of the axis's angle to it), for
+/// a level body at `yaw_rad` with link 2 at `approach_down_rad` below the arm's x.
+pub fn seat_point(
+    grasp: ArmPoint,
+    approach_down_rad: f64,
+    axis_ned: &Vector3<f64>,
+    yaw_rad: f64,
+    arm_to_body: &Isometry3<f64>,
+) -> ArmPoint {
+    let (s, c) = approach_down_rad.sin_cos();
+    let approach_ned = level_at(yaw_rad) * (arm_to_body.rotation * Vector3::new(c, s, 0.0));
+    let cos_phi = match axis_ned.try_normalize(1e-9) {
+        Some(a) => a.dot(&approach_ned).abs().min(1.0),
+        None => 0.0,
+    };
+    let out_m = SEAT_PER_COS_M * cos_phi;
+    ArmPoint::new(grasp.x_m + out_m * c, grasp.y_m + out_m * s)
+}
+
 /// Where the body must hold (NED) so that the grasp point is on the target, level at `yaw_rad`.
 pub fn grasp_setpoint_ned(
     target_ned_m: &Vector3<f64>,
@@ -243,6 +276,33 @@ mod tests {
         let s = 20f64.to_radians();
         let want = Vector3::new(1.0, 2.0 + 0.14 + s.cos(), -1.5 + 0.01 + s.sin());
         assert!(close(&p, &want, 1e-12), "{p} vs {want}");
+    }
+
+    /// Hand-computed: an upright axis under a 63° approach is met at 27° (|cos| = sin 63°), so
+    /// it is seated 2 sin 63° cm out along link 2; an axis square to the approach (lying across
+    /// the arm's plane) is not moved; the heading does not matter.
+    #[test]
+    fn the_seat_moves_an_oblique_axis_out_along_the_approach() {
+        let grasp = ArmPoint::new(0.32, 0.18);
+        let alpha = 63f64.to_radians();
+        for yaw in [0.0, 1.1, -2.9] {
+            let up = seat_point(
+                grasp,
+                alpha,
+                &Vector3::new(0.0, 0.0, -1.0),
+                yaw,
+                &arm_mount(),
+            );
+            let out = SEAT_PER_COS_M * alpha.sin();
+            let want = ArmPoint::new(0.32 + out * alpha.cos(), 0.18 + out * alpha.sin());
+            assert!(up.distance_m(&want) < 1e-12, "{yaw}: {up} vs {want}");
+            let across = level_at(yaw) * Vector3::new(0.0, 1.0, 0.0);
+            let lying = seat_point(grasp, alpha, &across, yaw, &arm_mount());
+            assert!(lying.distance_m(&grasp) < 1e-12, "{yaw}: {lying}");
+        }
+        // a zero axis (no direction at all) is treated as square: the grasp point itself
+        let none = seat_point(grasp, alpha, &Vector3::zeros(), 0.0, &arm_mount());
+        assert!(none.distance_m(&grasp) < 1e-12);
     }
 
     /// The grasp setpoint puts the arm's grasp point on the target: round trip through
