@@ -431,6 +431,7 @@ mod tests {
         VisionOutput {
             seq,
             stamp_us: seq,
+            image_px: [424, 240],
             detections: vec![LocatedDetection {
                 detection: Detection {
                     obb,

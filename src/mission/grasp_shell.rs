@@ -73,6 +73,13 @@ async fn run_jobs(
     }
 }
 
+/// A box with a corner this close to the image's edge (px) is not used for the target: the
+/// border cuts the bottle there, and the box is the part in view, its centre and angle not the
+/// bottle's. In the last 12 cm of the creep the D435's view (20° down, 43° tall) loses the
+/// bottle's lower half under the arm, so those frames would pull the estimate up and the
+/// axis off; the settle then goes on on the lock, made of whole-bottle frames.
+pub const BORDER_MARGIN_PX: f64 = 2.0;
+
 pub struct GraspShell {
     cfg: GraspConfig,
     model: ArmModel,
@@ -237,10 +244,17 @@ impl GraspShell {
         let (Some(out), Some(v)) = (out, vehicle) else {
             return;
         };
-        // best score first; a box without depth (no valid pixel in its window) is skipped
+        // best score first; a box without depth (no valid pixel in its window) is skipped, and
+        // so is one the image's border cuts
+        let [width, height] = out.image_px;
         let located: Vec<_> = out
             .detections
             .iter()
+            .filter(|d| {
+                d.detection
+                    .obb
+                    .clear_of_border(width, height, BORDER_MARGIN_PX)
+            })
             .filter_map(|d| d.target.map(|t| (d.detection, t)))
             .collect();
         if located.is_empty() {

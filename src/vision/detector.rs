@@ -482,6 +482,8 @@ pub struct LocatedDetection {
 pub struct DetectReply {
     pub seq: u64,
     pub stamp_us: u64,
+    /// The frame's size (px): the boxes are in its pixels.
+    pub image_px: [u32; 2],
     pub result: Result<(Vec<LocatedDetection>, Timings), VisionError>,
 }
 
@@ -541,6 +543,7 @@ impl DetectorWorker {
                     let reply = DetectReply {
                         seq: frame.header.seq,
                         stamp_us: frame.header.stamp_us,
+                        image_px: [frame.header.width, frame.header.height],
                         result: detect_frame(&mut det, &frame),
                     };
                     if reply_tx.blocking_send(reply).is_err() {

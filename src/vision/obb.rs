@@ -80,6 +80,16 @@ impl Obb {
         self.corners_about(0.0, 0.0)
     }
 
+    /// Whether all four corners lie at least `margin_px` inside a `width`×`height` image: a box
+    /// the border cuts is the visible part of the object, its centre and angle not the object's.
+    pub fn clear_of_border(&self, width: u32, height: u32, margin_px: f64) -> bool {
+        let (w, h) = (f64::from(width), f64::from(height));
+        self.is_finite()
+            && self.corners().iter().all(|&(x, y)| {
+                x >= margin_px && y >= margin_px && x <= w - margin_px && y <= h - margin_px
+            })
+    }
+
     /// The corners relative to the point (ox, oy): used by the IoU to keep the arithmetic near 0
     /// for boxes far from the image origin.
     pub fn corners_about(&self, ox: f64, oy: f64) -> [(f64, f64); 4] {
@@ -121,6 +131,22 @@ mod tests {
             b.theta_rad
         );
         assert!(wrap_pi(-1e-18) < PI);
+    }
+
+    #[test]
+    fn a_box_the_border_cuts_is_not_clear_of_it() {
+        // 40 × 10 at 30°: its corners reach 19.8 px out in x and 14.3 px in y from the centre
+        let inside = Obb::new(100.0, 50.0, 40.0, 10.0, 30f64.to_radians());
+        assert!(inside.clear_of_border(424, 240, 3.0));
+        for (cx, cy) in [(22.0, 50.0), (402.0, 50.0), (100.0, 17.0), (100.0, 223.0)] {
+            let cut = Obb { cx, cy, ..inside };
+            assert!(!cut.clear_of_border(424, 240, 3.0), "({cx}, {cy})");
+        }
+        let nan = Obb {
+            cx: f64::NAN,
+            ..inside
+        };
+        assert!(!nan.clear_of_border(424, 240, 3.0));
     }
 
     #[test]

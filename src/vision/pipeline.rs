@@ -33,6 +33,8 @@ pub enum FrameSourceConfig {
 pub struct VisionOutput {
     pub seq: u64,
     pub stamp_us: u64,
+    /// The frame's size (px, width × height): the boxes are in its pixels.
+    pub image_px: [u32; 2],
     /// Best score first; each with its target position when depth allowed.
     pub detections: Vec<LocatedDetection>,
     pub timings: Timings,
@@ -219,6 +221,7 @@ fn publish(
             out.send_replace(Some(VisionOutput {
                 seq: reply.seq,
                 stamp_us: reply.stamp_us,
+                image_px: reply.image_px,
                 detections,
                 timings,
                 stats: *stats,
