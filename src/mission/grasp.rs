@@ -674,29 +674,29 @@ impl GraspTask {
                     self.finish(now_s, Ok(()));
                 }
             }
-            GraspPhase::Reach if self.step == Step::WaitPre && self.pending.is_none() => {
+            GraspPhase::Reach
+                if matches!(self.step, Step::WaitPre | Step::Wait) && self.pending.is_none() =>
+            {
                 self.hold();
-                if self.at_grasp_for(now_s, v, AT_GRASP_DWELL_S) {
+                if !self.at_grasp_for(now_s, v, AT_GRASP_DWELL_S) {
+                    return;
+                }
+                if self.step == Step::WaitPre {
                     self.step = Step::Third;
                     self.settled_since_s = None;
                     let g = self.p.arm.grasp;
-                    self.arm(g, self.wrist_rad);
+                    return self.arm(g, self.wrist_rad);
                 }
-            }
-            GraspPhase::Reach if self.step == Step::Wait && self.pending.is_none() => {
-                self.hold();
-                if self.at_grasp_for(now_s, v, AT_GRASP_DWELL_S) {
-                    let miss = self.carrot_ned_m.map_or(0.0, |c| (v.p_ned_m - c).norm());
-                    self.enter(
-                        now_s,
-                        GraspPhase::Close,
-                        format!(
-                            "the gripper is around the target (the body {:.1} cm from the grasp position)",
-                            miss * 100.0
-                        ),
-                    );
-                    self.gripper(false);
-                }
+                let miss = self.carrot_ned_m.map_or(0.0, |c| (v.p_ned_m - c).norm());
+                self.enter(
+                    now_s,
+                    GraspPhase::Close,
+                    format!(
+                        "the gripper is around the target (the body {:.1} cm from the grasp position)",
+                        miss * 100.0
+                    ),
+                );
+                self.gripper(false);
             }
             GraspPhase::Reach
             | GraspPhase::Close
