@@ -213,7 +213,13 @@ pub async fn serve(cfg: Config, mut stop: watch::Receiver<u32>) -> Result<(), Da
         "waiting for the autopilot on {}",
         cfg.link.address
     ))]);
-    let link = match Link::start(&cfg.link, &cfg.offboard, shutdown.clone()).await {
+    let link = match Link::start(
+        &cfg.link,
+        crate::guidance::offboard_setup(&cfg.offboard),
+        shutdown.clone(),
+    )
+    .await
+    {
         Ok(link) => link,
         Err(e) => {
             socket.close();

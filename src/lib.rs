@@ -10,6 +10,7 @@ pub mod daemon;
 pub mod estimation;
 pub mod flightlog;
 pub mod frames;
+pub mod guidance;
 pub mod link;
 pub mod mission;
 pub mod report;

@@ -71,9 +71,13 @@ async fn link_heartbeat(sock: &UdpSocket, within: Duration) -> bool {
 
 async fn start(address: String) -> (Link, watch::Sender<bool>) {
     let (stop, rx) = watch::channel(false);
-    let link = Link::start(&cfg(address), &off(), rx)
-        .await
-        .expect("link starts");
+    let link = Link::start(
+        &cfg(address),
+        aerograsp::guidance::offboard_setup(&off()),
+        rx,
+    )
+    .await
+    .expect("link starts");
     (link, stop)
 }
 

@@ -183,9 +183,13 @@ async fn rig_started<F: std::future::Future<Output = Option<Peer>>>(
     start_peer: impl FnOnce(&Link) -> F,
 ) -> Option<Rig> {
     let (shutdown, rx) = watch::channel(false);
-    let link = Link::start(&cfg, &offboard_cfg(), rx)
-        .await
-        .expect("link starts");
+    let link = Link::start(
+        &cfg,
+        aerograsp::guidance::offboard_setup(&offboard_cfg()),
+        rx,
+    )
+    .await
+    .expect("link starts");
     let peer = start_peer(&link).await?;
     link.wait_connected(Duration::from_secs(10))
         .await
@@ -543,9 +547,13 @@ async fn setpoint_stream_rate_and_mask() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn aiding_forwarded_rotated_to_ned() {
     let (shutdown, rx) = watch::channel(false);
-    let link = Link::start(&link_cfg(), &offboard_cfg(), rx.clone())
-        .await
-        .expect("link");
+    let link = Link::start(
+        &link_cfg(),
+        aerograsp::guidance::offboard_setup(&offboard_cfg()),
+        rx.clone(),
+    )
+    .await
+    .expect("link");
     let vio_cfg = vio_cfg(VioOutput::Odometry);
     let vio = link::vision::spawn(&vio_cfg, link.clone(), rx)
         .await
@@ -783,9 +791,13 @@ async fn next_link_event(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn slow_vio_rate_measured_and_stale_detected() {
     let (shutdown, rx) = watch::channel(false);
-    let link = Link::start(&link_cfg(), &offboard_cfg(), rx.clone())
-        .await
-        .expect("link");
+    let link = Link::start(
+        &link_cfg(),
+        aerograsp::guidance::offboard_setup(&offboard_cfg()),
+        rx.clone(),
+    )
+    .await
+    .expect("link");
     let vio_cfg = vio_cfg(VioOutput::VisionPositionEstimate);
     let vio = link::vision::spawn(&vio_cfg, link.clone(), rx)
         .await

@@ -86,9 +86,13 @@ async fn signed_peer_is_heard_unsigned_is_not() {
     let path = key_file(&dir, &key, 0o600);
     let (_stop, rx) = watch::channel(false);
 
-    let link = Link::start(&cfg(&path), &off(), rx.clone())
-        .await
-        .expect("link with signing");
+    let link = Link::start(
+        &cfg(&path),
+        aerograsp::guidance::offboard_setup(&off()),
+        rx.clone(),
+    )
+    .await
+    .expect("link with signing");
     let port = link.local_addr().unwrap().port();
     let heard = autopilot(port, Some(key), Duration::from_millis(1500)).await;
     link.wait_connected(Duration::from_millis(100))
@@ -99,7 +103,7 @@ async fn signed_peer_is_heard_unsigned_is_not() {
         "the link's own heartbeat is signed and verifies with the key"
     );
 
-    let link2 = Link::start(&cfg(&path), &off(), rx)
+    let link2 = Link::start(&cfg(&path), aerograsp::guidance::offboard_setup(&off()), rx)
         .await
         .expect("second link");
     let port2 = link2.local_addr().unwrap().port();
@@ -116,9 +120,13 @@ async fn signed_peer_is_heard_unsigned_is_not() {
     assert_eq!(s.frames_received, 0, "{s:?}");
 
     let (_stop3, rx3) = watch::channel(false);
-    let link3 = Link::start(&cfg(&path), &off(), rx3)
-        .await
-        .expect("third link");
+    let link3 = Link::start(
+        &cfg(&path),
+        aerograsp::guidance::offboard_setup(&off()),
+        rx3,
+    )
+    .await
+    .expect("third link");
     let port3 = link3.local_addr().unwrap().port();
     autopilot(port3, Some([0xa5u8; 32]), Duration::from_millis(800)).await;
     assert!(
@@ -136,7 +144,13 @@ async fn loose_or_short_key_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let (_stop, rx) = watch::channel(false);
     let path = key_file(&dir, &[1u8; 32], 0o644);
-    match Link::start(&cfg(&path), &off(), rx.clone()).await {
+    match Link::start(
+        &cfg(&path),
+        aerograsp::guidance::offboard_setup(&off()),
+        rx.clone(),
+    )
+    .await
+    {
         Err(e @ LinkError::SigningKey { .. }) => {
             assert!(e.to_string().contains("must be 0600"), "{e}")
         }
@@ -144,7 +158,7 @@ async fn loose_or_short_key_is_refused() {
         Ok(_) => panic!("a 0644 key was accepted"),
     }
     let path = key_file(&dir, &[1u8; 16], 0o600);
-    match Link::start(&cfg(&path), &off(), rx).await {
+    match Link::start(&cfg(&path), aerograsp::guidance::offboard_setup(&off()), rx).await {
         Err(e) => assert!(e.to_string().contains("exactly 32"), "{e}"),
         Ok(_) => panic!("a 16-byte key was accepted"),
     }
@@ -158,9 +172,13 @@ async fn signing_on_tcp_as_on_udp() {
     let key = [0x3cu8; 32];
     let path = key_file(&dir, &key, 0o600);
     let (_stop, rx) = watch::channel(false);
-    let link = Link::start(&cfg_at(&path, "tcpin:127.0.0.1:0"), &off(), rx)
-        .await
-        .expect("tcpin link with signing");
+    let link = Link::start(
+        &cfg_at(&path, "tcpin:127.0.0.1:0"),
+        aerograsp::guidance::offboard_setup(&off()),
+        rx,
+    )
+    .await
+    .expect("tcpin link with signing");
     let to = format!("tcpout:{}", link.local_addr().expect("tcpin address"));
 
     autopilot_at(&to, None, Duration::from_millis(800)).await;

@@ -65,9 +65,13 @@ async fn tcp_both_directions() {
     });
     tokio::time::sleep(Duration::from_millis(100)).await;
     let (_stop, rx) = watch::channel(false);
-    let link = Link::start(&cfg(format!("tcpout:127.0.0.1:{port}")), &off(), rx)
-        .await
-        .expect("tcpout link");
+    let link = Link::start(
+        &cfg(format!("tcpout:127.0.0.1:{port}")),
+        aerograsp::guidance::offboard_setup(&off()),
+        rx,
+    )
+    .await
+    .expect("tcpout link");
     let ap = server.await.unwrap().expect("tcpin accepted the link");
     ap.send(&AP, &heartbeat()).await.unwrap();
     link.wait_connected(Duration::from_secs(3))
@@ -94,9 +98,13 @@ async fn tcp_both_directions() {
 async fn serial_pty_both_directions() {
     let (mut master, slave_fd, slave_path) = common::pty::open_raw();
     let (_stop, rx) = watch::channel(false);
-    let link = Link::start(&cfg(format!("serial:{slave_path}:921600")), &off(), rx)
-        .await
-        .expect("serial link");
+    let link = Link::start(
+        &cfg(format!("serial:{slave_path}:921600")),
+        aerograsp::guidance::offboard_setup(&off()),
+        rx,
+    )
+    .await
+    .expect("serial link");
     let reader = master.try_clone().unwrap();
     let (tx, mut heard) = tokio::sync::mpsc::unbounded_channel();
     std::thread::spawn(move || {
@@ -210,7 +218,11 @@ async fn start(address: String) -> (Link, watch::Sender<bool>) {
     let (stop, rx) = watch::channel(false);
     let link = tokio::time::timeout(
         Duration::from_secs(2),
-        Link::start(&cfg(address.clone()), &off(), rx),
+        Link::start(
+            &cfg(address.clone()),
+            aerograsp::guidance::offboard_setup(&off()),
+            rx,
+        ),
     )
     .await
     .unwrap_or_else(|_| panic!("Link::start({address}) blocked"))
@@ -513,7 +525,13 @@ async fn unreachable_stream_addresses_fail_start_naming_the_address() {
         format!("serial:{}:921600", missing.display()),
     ] {
         let (_stop, rx) = watch::channel(false);
-        match Link::start(&cfg(address.clone()), &off(), rx).await {
+        match Link::start(
+            &cfg(address.clone()),
+            aerograsp::guidance::offboard_setup(&off()),
+            rx,
+        )
+        .await
+        {
             Err(e @ LinkError::Open { .. }) => {
                 assert!(e.to_string().contains(&address), "{e}")
             }

@@ -74,7 +74,7 @@ async fn start() -> (Link, SocketAddr, watch::Sender<bool>) {
     // Heartbeats at 5 Hz: what the link sends, so where it goes is what is checked.
     let link = Link::start(
         &common::link_cfg("udpin:127.0.0.1:0"),
-        &common::offboard_cfg(),
+        aerograsp::guidance::offboard_setup(&common::offboard_cfg()),
         rx,
     )
     .await
@@ -188,7 +188,7 @@ async fn udpout_takes_the_autopilot_only_from_its_destination() {
     let (_stop, rx) = watch::channel(false);
     let link = Link::start(
         &common::link_cfg(&format!("udpout:{}", autopilot.local_addr().unwrap())),
-        &common::offboard_cfg(),
+        aerograsp::guidance::offboard_setup(&common::offboard_cfg()),
         rx,
     )
     .await

@@ -72,7 +72,7 @@ async fn start_with(cfg: VioConfig) -> (VioHandle, UdpSocket, watch::Sender<bool
     let (stop, rx) = watch::channel(false);
     let link = Link::start(
         &common::link_cfg(&format!("udpout:{ap_addr}")),
-        &common::offboard_cfg(),
+        aerograsp::guidance::offboard_setup(&common::offboard_cfg()),
         rx.clone(),
     )
     .await

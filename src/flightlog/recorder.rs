@@ -473,9 +473,13 @@ mod tests {
         cfg.log.dir = root.path().display().to_string();
         cfg.link.address = "udpin:127.0.0.1:0".into();
         let (_stop_tx, shutdown) = watch::channel(false);
-        let link = Link::start(&cfg.link, &cfg.offboard, shutdown.clone())
-            .await
-            .unwrap();
+        let link = Link::start(
+            &cfg.link,
+            crate::link::OffboardSetup::without_law(cfg.offboard.rate_hz),
+            shutdown.clone(),
+        )
+        .await
+        .unwrap();
         let (events, _) = broadcast::channel(16);
         let (vision_tx, vision) = watch::channel(None);
         let grabs = FrameGrabs::default();

@@ -365,8 +365,9 @@ pub async fn bench(opts: &BenchOptions) -> Result<BenchLinkReport, String> {
         heartbeat_timeout_s: 3.5,
         ..defaults.link
     };
-    let off_cfg = defaults.offboard;
-    let link = Link::start(&link_cfg, &off_cfg, shutdown.clone())
+    // Position setpoints only: the companion law is not what this bench measures.
+    let offboard = super::OffboardSetup::without_law(defaults.offboard.rate_hz);
+    let link = Link::start(&link_cfg, offboard, shutdown.clone())
         .await
         .map_err(|e| e.to_string())?;
     let link_port = link
@@ -560,7 +561,7 @@ pub async fn bench(opts: &BenchOptions) -> Result<BenchLinkReport, String> {
             .collect()
     };
     let mut latency = latency_of(&|i, _| i < opts.samples);
-    let period_ms = 1e3 / off_cfg.rate_hz;
+    let period_ms = 1e3 / defaults.offboard.rate_hz;
     let (rate, intervals, p50, p99, max) =
         stream_figures(&a.setpoints, base_from, base_until, period_ms);
     let detect = detected.map(|(model, threads, frame_hz, seen)| {

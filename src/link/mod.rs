@@ -34,14 +34,14 @@ use mavlink::dialects::common::{
 use mavlink::MavHeader;
 use tokio::sync::{broadcast, mpsc, watch};
 
-use crate::config::{LinkConfig, OffboardConfig};
+use crate::config::LinkConfig;
 use command::{CommandAttempts, Step};
 use connection::{Conn, Dispatch};
 use heartbeat::HeartbeatMonitor;
 use timesync::OffsetEstimator;
 
 pub use command::CommandError;
-pub use offboard::{Offboard, Setpoint};
+pub use offboard::{Offboard, OffboardSetup, PositionLaw, Setpoint};
 pub use params::{ParamError, ParamValue};
 pub use px4_mode::Px4Mode;
 pub use rates::{RateOutcome, RateRequest};
@@ -397,7 +397,7 @@ impl Link {
     /// sending, so PX4 holds and then applies COM_OBL_RC_ACT.
     pub async fn start(
         cfg: &LinkConfig,
-        offboard: &OffboardConfig,
+        offboard: OffboardSetup,
         shutdown: watch::Receiver<bool>,
     ) -> Result<Link, LinkError> {
         if cfg.sysid == cfg.autopilot_sysid && cfg.compid == cfg.autopilot_compid {
@@ -442,7 +442,7 @@ impl Link {
             texts: Mutex::new(VecDeque::new()),
             command_lock: tokio::sync::Mutex::new(()),
             param_lock: tokio::sync::Mutex::new(()),
-            offboard: Offboard::new(telemetry_rx, offboard),
+            offboard: Offboard::new(telemetry_rx, offboard.rate_hz),
             local_addr,
             rates: Mutex::new(rates::pending()),
         });
@@ -459,7 +459,7 @@ impl Link {
         tokio::spawn(offboard::run_streamer(
             inner.offboard.shared(),
             conn,
-            offboard.clone(),
+            offboard.law,
             shutdown,
         ));
         let link = Link { inner };
@@ -797,15 +797,15 @@ mod tests {
         }
     }
 
-    fn off() -> OffboardConfig {
-        defaults().offboard
+    fn off() -> OffboardSetup {
+        OffboardSetup::without_law(defaults().offboard.rate_hz)
     }
 
     #[tokio::test]
     async fn refuses_the_autopilots_own_identity() {
         let (_tx, rx) = watch::channel(false);
         let bad = LinkConfig { compid: 1, ..cfg() };
-        match Link::start(&bad, &off(), rx).await {
+        match Link::start(&bad, off(), rx).await {
             Err(e @ LinkError::BadConfig(_)) => assert!(e.to_string().contains("compid 1"), "{e}"),
             Err(e) => panic!("wrong error: {e}"),
             Ok(_) => panic!("started as the autopilot"),
@@ -815,7 +815,7 @@ mod tests {
     #[tokio::test]
     async fn nothing_goes_out_before_the_autopilot_is_heard() {
         let (_tx, rx) = watch::channel(false);
-        let link = Link::start(&cfg(), &off(), rx).await.unwrap();
+        let link = Link::start(&cfg(), off(), rx).await.unwrap();
         assert!(matches!(
             link.arm(false).await,
             Err(CommandError::LinkDown { .. })

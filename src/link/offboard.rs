@@ -1,9 +1,11 @@
-//! The offboard setpoint streamer and the companion-side position loop.
+//! The offboard setpoint streamer.
 //!
 //! PX4 only stays in (and only enters) OFFBOARD while a setpoint stream is alive, so the stream
 //! is a task of its own that repeats the latest [`Setpoint`] at `rate_hz` whatever the mission is
-//! doing. The sans-IO parts — type masks, the message builder and the position PID ([`PositionPid`],
-//! the paper's split: position loop here, velocity loop in PX4) — are plain functions and structs.
+//! doing. The sans-IO parts — type masks, the message builder, what goes on the wire for a
+//! setpoint ([`wire_setpoint`]) — are plain functions. The link holds no control law: a
+//! [`Setpoint::CompanionPosition`] is closed by the [`PositionLaw`] it is given at start
+//! (`guidance::PositionPid` in the daemon), on a position whose age the streamer checks.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -17,7 +19,6 @@ use tokio::sync::watch;
 
 use super::connection::Conn;
 use super::telemetry::Telemetry;
-use crate::config::OffboardConfig;
 
 /// What the streamer sends; it repeats the latest at `rate_hz`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -54,6 +55,35 @@ pub fn mask_velocity_yaw() -> Tm {
         | Tm::POSITION_TARGET_TYPEMASK_AY_IGNORE
         | Tm::POSITION_TARGET_TYPEMASK_AZ_IGNORE
         | Tm::POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+}
+
+/// The control law behind [`Setpoint::CompanionPosition`], stepped once per streamer tick with a
+/// fresh position only (a stale one resets it and the stream stands still).
+pub trait PositionLaw: Send + 'static {
+    /// The velocity setpoint (NED, m/s) for target `p_sp_ned_m` and measured `p_meas_ned_m`,
+    /// `dt_s` after the previous step (0 on the first after a reset).
+    fn step(
+        &mut self,
+        dt_s: f64,
+        p_sp_ned_m: Vector3<f64>,
+        p_meas_ned_m: Vector3<f64>,
+    ) -> Vector3<f64>;
+    /// Forgets integrator and derivative history (a new setpoint kind, a restart, a stale position).
+    fn reset(&mut self);
+}
+
+/// How the streamer runs: its rate and the law for companion positions. Without a law a
+/// [`Setpoint::CompanionPosition`] is sent as "stand still" (and warned about), never guessed.
+pub struct OffboardSetup {
+    pub rate_hz: f64,
+    pub law: Option<Box<dyn PositionLaw>>,
+}
+
+impl OffboardSetup {
+    /// A streamer for position and velocity setpoints only (benches, wire tests).
+    pub fn without_law(rate_hz: f64) -> Self {
+        Self { rate_hz, law: None }
+    }
 }
 
 /// What goes on the wire after the companion loop has run.
@@ -107,129 +137,6 @@ pub fn setpoint_message(
     m
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct AxisGains {
-    pub kp: f64,
-    pub ki: f64,
-    pub kd: f64,
-}
-
-/// The companion position loop: velocity setpoint = kp·e + ki·∫e + kd·d(e)/dt per axis (the
-/// derivative taken on the measurement, so a new target does not kick), then limited — the
-/// horizontal vector by its norm to `max_vel_xy_mps`, down-positive z to [−up, +down].
-/// Anti-windup: the integral does not grow on an axis whose output is saturated in the direction
-/// of its error, and is clamped so ki·∫e alone never exceeds that axis's limit.
-#[derive(Debug, Clone)]
-pub struct PositionPid {
-    pub xy: AxisGains,
-    pub z: AxisGains,
-    pub max_vel_xy_mps: f64,
-    pub max_vel_up_mps: f64,
-    pub max_vel_down_mps: f64,
-    integral: Vector3<f64>,
-    prev_meas: Option<Vector3<f64>>,
-}
-
-impl PositionPid {
-    pub fn from_config(cfg: &OffboardConfig) -> Self {
-        Self {
-            xy: AxisGains {
-                kp: cfg.pos_kp_xy,
-                ki: cfg.pos_ki_xy,
-                kd: cfg.pos_kd_xy,
-            },
-            z: AxisGains {
-                kp: cfg.pos_kp_z,
-                ki: cfg.pos_ki_z,
-                kd: cfg.pos_kd_z,
-            },
-            max_vel_xy_mps: cfg.max_vel_xy_mps,
-            max_vel_up_mps: cfg.max_vel_up_mps,
-            max_vel_down_mps: cfg.max_vel_down_mps,
-            integral: Vector3::zeros(),
-            prev_meas: None,
-        }
-    }
-
-    pub fn reset(&mut self) {
-        self.integral = Vector3::zeros();
-        self.prev_meas = None;
-    }
-
-    pub fn integral(&self) -> Vector3<f64> {
-        self.integral
-    }
-
-    fn gains(&self, axis: usize) -> AxisGains {
-        if axis < 2 {
-            self.xy
-        } else {
-            self.z
-        }
-    }
-
-    fn limit(&self, v: Vector3<f64>) -> Vector3<f64> {
-        let mut out = v;
-        let h = (v.x * v.x + v.y * v.y).sqrt();
-        if h > self.max_vel_xy_mps && h > 0.0 {
-            let s = self.max_vel_xy_mps / h;
-            out.x *= s;
-            out.y *= s;
-        }
-        out.z = v.z.clamp(-self.max_vel_up_mps, self.max_vel_down_mps);
-        out
-    }
-
-    fn axis_limit(&self, axis: usize) -> f64 {
-        match axis {
-            0 | 1 => self.max_vel_xy_mps,
-            _ => self.max_vel_up_mps.max(self.max_vel_down_mps),
-        }
-    }
-
-    /// One step: `dt_s` since the last call, target and measured position (NED, m). Returns the
-    /// velocity setpoint (NED, m/s).
-    pub fn update(&mut self, dt_s: f64, p_sp: Vector3<f64>, p_meas: Vector3<f64>) -> Vector3<f64> {
-        let dt = if dt_s.is_finite() && dt_s > 0.0 {
-            dt_s.min(0.5)
-        } else {
-            0.0
-        };
-        let e = p_sp - p_meas;
-        let d_meas = match (self.prev_meas, dt > 0.0) {
-            (Some(prev), true) => (p_meas - prev) / dt,
-            _ => Vector3::zeros(),
-        };
-        self.prev_meas = Some(p_meas);
-        let output = |integral: &Vector3<f64>, this: &Self| {
-            Vector3::from_fn(|i, _| {
-                let g = this.gains(i);
-                g.kp * e[i] + g.ki * integral[i] - g.kd * d_meas[i]
-            })
-        };
-        let mut candidate = self.integral + e * dt;
-        for i in 0..3 {
-            let g = self.gains(i);
-            if g.ki > 0.0 {
-                let cap = self.axis_limit(i) / g.ki;
-                candidate[i] = candidate[i].clamp(-cap, cap);
-            } else {
-                candidate[i] = 0.0;
-            }
-        }
-        let raw = output(&candidate, self);
-        let limited = self.limit(raw);
-        for i in 0..3 {
-            let saturated = (raw[i] - limited[i]).abs() > 1e-12;
-            if saturated && e[i] * raw[i] > 0.0 {
-                candidate[i] = self.integral[i];
-            }
-        }
-        self.integral = candidate;
-        self.limit(output(&self.integral, self))
-    }
-}
-
 #[derive(Debug, Default)]
 struct StreamState {
     setpoint: Option<Setpoint>,
@@ -276,9 +183,9 @@ fn kind(sp: &Setpoint) -> u8 {
 }
 
 impl Offboard {
-    pub(crate) fn new(telemetry: watch::Receiver<Telemetry>, cfg: &OffboardConfig) -> Self {
-        let rate = if cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0 {
-            cfg.rate_hz
+    pub(crate) fn new(telemetry: watch::Receiver<Telemetry>, rate_hz: f64) -> Self {
+        let rate = if rate_hz.is_finite() && rate_hz > 0.0 {
+            rate_hz
         } else {
             20.0
         };
@@ -358,13 +265,14 @@ impl Offboard {
 /// What goes on the wire for `setpoint` at `now`, `dt_s` after the previous tick (0 on the first).
 /// The companion loop closes on a fresh position only: on a stale one it would keep commanding
 /// the velocity that the last known error asked for (a climb, say) for as long as the stream
-/// lives, so it sends "stand still" and forgets its state instead. The bool says it did.
+/// lives, so it sends "stand still" and forgets its state instead; so it does without a law.
+/// The bool says it stood still.
 pub fn wire_setpoint(
     setpoint: Setpoint,
     t: &Telemetry,
     now: Instant,
     dt_s: f64,
-    pid: &mut PositionPid,
+    law: Option<&mut (dyn PositionLaw + '_)>,
 ) -> (WireSetpoint, bool) {
     match setpoint {
         // the mission frame into PX4's: the one place they meet (reference: telemetry)
@@ -378,16 +286,18 @@ pub fn wire_setpoint(
         Setpoint::Velocity { v_ned_mps, yaw_rad } => {
             (WireSetpoint::Velocity { v_ned_mps, yaw_rad }, false)
         }
-        Setpoint::CompanionPosition { p_ned_m, yaw_rad } => match t.fresh_p_ned_m(now) {
-            Some(p_meas) => (
+        Setpoint::CompanionPosition { p_ned_m, yaw_rad } => match (t.fresh_p_ned_m(now), law) {
+            (Some(p_meas), Some(law)) => (
                 WireSetpoint::Velocity {
-                    v_ned_mps: pid.update(dt_s, p_ned_m, p_meas),
+                    v_ned_mps: law.step(dt_s, p_ned_m, p_meas),
                     yaw_rad,
                 },
                 false,
             ),
-            None => {
-                pid.reset();
+            (_, law) => {
+                if let Some(law) = law {
+                    law.reset();
+                }
                 let still = WireSetpoint::Velocity {
                     v_ned_mps: Vector3::zeros(),
                     yaw_rad,
@@ -406,10 +316,9 @@ const SEND_FAILURE_LOG_EVERY: u64 = 100;
 pub(crate) async fn run_streamer(
     shared: Arc<OffboardShared>,
     conn: Arc<Conn>,
-    cfg: OffboardConfig,
+    mut law: Option<Box<dyn PositionLaw>>,
     mut shutdown: watch::Receiver<bool>,
 ) {
-    let mut pid = PositionPid::from_config(&cfg);
     let mut generation = u64::MAX;
     let mut last_tick: Option<Instant> = None;
     // Consecutive failed sends: a stream that is reconnecting fails every tick, so only the
@@ -437,21 +346,34 @@ pub(crate) async fn run_streamer(
             }
         };
         if gen != generation {
-            pid.reset();
+            if let Some(law) = law.as_mut() {
+                law.reset();
+            }
             generation = gen;
             last_tick = None;
         }
         let Some(setpoint) = setpoint else { continue };
         let dt_s = last_tick.map(|t| (now - t).as_secs_f64()).unwrap_or(0.0);
-        let (wire, blind) =
-            wire_setpoint(setpoint, &shared.telemetry.borrow(), now, dt_s, &mut pid);
+        let (wire, blind) = wire_setpoint(
+            setpoint,
+            &shared.telemetry.borrow(),
+            now,
+            dt_s,
+            law.as_deref_mut(),
+        );
         if blind != standing_blind {
             standing_blind = blind;
             if blind {
-                tracing::warn!(
-                    "offboard: no fresh position (none for {:?}); the companion loop stands still",
-                    super::telemetry::POSITION_STALE
-                );
+                if law.is_none() {
+                    tracing::warn!(
+                        "offboard: a companion position without a position law; standing still"
+                    );
+                } else {
+                    tracing::warn!(
+                        "offboard: no fresh position (none for {:?}); the companion loop stands still",
+                        super::telemetry::POSITION_STALE
+                    );
+                }
             } else {
                 tracing::info!("offboard: position fresh again; the companion loop resumes");
             }
@@ -490,19 +412,18 @@ mod tests {
     use super::super::telemetry::POSITION_STALE;
     use super::*;
 
-    fn cfg() -> OffboardConfig {
-        OffboardConfig {
-            rate_hz: 50.0,
-            prestream_s: 1.0,
-            pos_kp_xy: 1.0,
-            pos_ki_xy: 0.5,
-            pos_kd_xy: 0.0,
-            pos_kp_z: 1.0,
-            pos_ki_z: 0.0,
-            pos_kd_z: 0.2,
-            max_vel_xy_mps: 1.0,
-            max_vel_up_mps: 0.7,
-            max_vel_down_mps: 0.5,
+    /// A stand-in law for these tests (the real one is `guidance::PositionPid`): proportional,
+    /// counting its resets.
+    #[derive(Default)]
+    struct Proportional {
+        resets: usize,
+    }
+    impl PositionLaw for Proportional {
+        fn step(&mut self, _dt_s: f64, p_sp: Vector3<f64>, p_meas: Vector3<f64>) -> Vector3<f64> {
+            p_sp - p_meas
+        }
+        fn reset(&mut self) {
+            self.resets += 1;
         }
     }
 
@@ -537,68 +458,6 @@ mod tests {
         );
         assert_eq!(m.type_mask.bits(), 2503);
         assert_eq!((m.vx, m.vz), (0.1, -0.3));
-    }
-
-    #[test]
-    fn pid_proportional_and_limits() {
-        let mut pid = PositionPid::from_config(&OffboardConfig {
-            pos_ki_xy: 0.0,
-            ..cfg()
-        });
-        let v = pid.update(0.02, Vector3::new(0.3, 0.0, 0.0), Vector3::zeros());
-        assert!((v.x - 0.3).abs() < 1e-9);
-        // Far away: horizontal speed limited by norm, direction kept.
-        let v = pid.update(0.02, Vector3::new(3.0, 4.0, 0.0), Vector3::zeros());
-        assert!(((v.x * v.x + v.y * v.y).sqrt() - 1.0).abs() < 1e-9);
-        assert!((v.y / v.x - 4.0 / 3.0).abs() < 1e-9);
-        // Up (negative z in NED) limited to 0.7, down to 0.5.
-        pid.reset();
-        let v = pid.update(0.02, Vector3::new(0.0, 0.0, -10.0), Vector3::zeros());
-        assert!((v.z + 0.7).abs() < 1e-9);
-        pid.reset();
-        let v = pid.update(0.02, Vector3::new(0.0, 0.0, 10.0), Vector3::zeros());
-        assert!((v.z - 0.5).abs() < 1e-9);
-    }
-
-    #[test]
-    fn pid_integral_removes_steady_error_and_does_not_wind_up() {
-        let mut pid = PositionPid::from_config(&cfg());
-        // Small error: the integral grows.
-        for _ in 0..50 {
-            pid.update(0.02, Vector3::new(0.1, 0.0, 0.0), Vector3::zeros());
-        }
-        assert!(
-            (pid.integral().x - 0.1).abs() < 1e-9,
-            "{}",
-            pid.integral().x
-        );
-        // Saturated for a long time: the integral must not grow.
-        pid.reset();
-        for _ in 0..500 {
-            let v = pid.update(0.02, Vector3::new(10.0, 0.0, 0.0), Vector3::zeros());
-            assert!((v.x - 1.0).abs() < 1e-9);
-        }
-        assert!(
-            pid.integral().x.abs() < 1e-9,
-            "wound up to {}",
-            pid.integral().x
-        );
-        // So reaching the target gives no overshoot command.
-        let v = pid.update(
-            0.02,
-            Vector3::new(10.0, 0.0, 0.0),
-            Vector3::new(10.0, 0.0, 0.0),
-        );
-        assert!(v.x.abs() < 1e-6);
-    }
-
-    #[test]
-    fn pid_derivative_on_measurement() {
-        let mut pid = PositionPid::from_config(&cfg());
-        pid.update(0.1, Vector3::zeros(), Vector3::zeros());
-        // Moving down at 1 m/s (z growing) with kd_z 0.2: the D term pushes up (−0.2) on top of P.
-        let v = pid.update(0.1, Vector3::zeros(), Vector3::new(0.0, 0.0, 0.1));
-        assert!((v.z - (-0.1 - 0.2)).abs() < 1e-9, "{}", v.z);
     }
 
     #[test]
@@ -656,7 +515,7 @@ mod tests {
     /// climb the last error asked for (a full-speed climb until the phase timeout).
     #[test]
     fn the_companion_loop_stands_still_on_a_stale_position() {
-        let mut pid = PositionPid::from_config(&cfg());
+        let mut law = Proportional::default();
         let t0 = Instant::now();
         let t = Telemetry {
             p_ned_m: Some(Vector3::new(0.0, 0.0, -0.2)),
@@ -667,7 +526,7 @@ mod tests {
             p_ned_m: Vector3::new(0.0, 0.0, -1.5),
             yaw_rad: 0.0,
         };
-        let (wire, blind) = wire_setpoint(sp, &t, t0, 0.0, &mut pid);
+        let (wire, blind) = wire_setpoint(sp, &t, t0, 0.0, Some(&mut law));
         assert!(!blind);
         let WireSetpoint::Velocity { v_ned_mps, .. } = wire else {
             panic!("{wire:?}")
@@ -677,7 +536,7 @@ mod tests {
             "climbing while the position is fresh: {v_ned_mps}"
         );
         let late = t0 + POSITION_STALE + Duration::from_millis(20);
-        let (wire, blind) = wire_setpoint(sp, &t, late, 0.02, &mut pid);
+        let (wire, blind) = wire_setpoint(sp, &t, late, 0.02, Some(&mut law));
         assert!(blind);
         assert_eq!(
             wire,
@@ -686,13 +545,37 @@ mod tests {
                 yaw_rad: 0.0
             }
         );
+        assert_eq!(law.resets, 1, "the law forgets the error it had");
+    }
+
+    /// A streamer given no law (a bench, a wire test) never invents one for a companion position.
+    #[test]
+    fn a_companion_position_without_a_law_stands_still() {
+        let now = Instant::now();
+        let t = Telemetry {
+            p_ned_m: Some(Vector3::new(0.0, 0.0, -0.2)),
+            position_received_at: Some(now),
+            ..Default::default()
+        };
+        let sp = Setpoint::CompanionPosition {
+            p_ned_m: Vector3::new(0.0, 0.0, -1.5),
+            yaw_rad: 0.3,
+        };
+        let (wire, blind) = wire_setpoint(sp, &t, now, 0.0, None);
+        assert!(blind);
+        assert_eq!(
+            wire,
+            WireSetpoint::Velocity {
+                v_ned_mps: Vector3::zeros(),
+                yaw_rad: 0.3
+            }
+        );
     }
 
     /// After PX4's estimate was reset 1 m north, a position held in the mission frame goes on
     /// the wire 1 m further north in PX4's frame: the same place in the world.
     #[test]
     fn a_position_setpoint_goes_out_in_px4s_frame_after_a_reset() {
-        let mut pid = PositionPid::from_config(&cfg());
         let now = Instant::now();
         let t = Telemetry {
             p_ned_m: Some(Vector3::new(0.0, 0.0, -1.5)),
@@ -704,7 +587,7 @@ mod tests {
             p_ned_m: Vector3::new(0.5, 0.0, -1.5),
             yaw_rad: 0.0,
         };
-        let (wire, _) = wire_setpoint(sp, &t, now, 0.0, &mut pid);
+        let (wire, _) = wire_setpoint(sp, &t, now, 0.0, None);
         assert_eq!(
             wire,
             WireSetpoint::Position {
@@ -726,7 +609,7 @@ mod tests {
             ..Default::default()
         };
         let (_tx, rx) = watch::channel(t);
-        let off = Offboard::new(rx, &cfg());
+        let off = Offboard::new(rx, 50.0);
         off.set(Setpoint::Position {
             p_ned_m: Vector3::new(0.0, 0.0, -1.5),
             yaw_rad: 0.0,
