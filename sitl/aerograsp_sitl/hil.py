@@ -155,6 +155,48 @@ class HilServer:
         self.bad_bytes = 0
         self.send_timeouts = 0
         self.closed_by_px4 = False
+        # HIL_ACTUATOR_CONTROLS counted when the current connection was made: lockstep waits
+        # for PX4's answer only once PX4 has answered on this connection
+        self._answers_at_accept = 0
+
+    @property
+    def answers_this_connection(self) -> int:
+        return self.actuator_messages - self._answers_at_accept if self.conn is not None else 0
+
+    def drop(self) -> None:
+        """Forget PX4's connection (PX4 was killed): nothing is sent or read until ``try_accept``
+        takes the next one; a fresh parser, so a half frame of the old stream cannot leak."""
+        if self.conn is not None:
+            try:
+                self.conn.close()
+            except OSError:
+                pass
+        self.conn = None
+        self.closed_by_px4 = False
+        self.last_actuator = None
+        self.parser = mavlink.MAVLink(None)
+        self.parser.robust_parsing = True
+
+    def try_accept(self) -> bool:
+        """Take a waiting connection from PX4 without blocking; True once connected."""
+        if self.conn is not None:
+            return True
+        self.listen_sock.setblocking(False)
+        try:
+            conn, _ = self.listen_sock.accept()
+        except (BlockingIOError, socket.timeout):
+            return False
+        finally:
+            self.listen_sock.setblocking(True)
+        self._take(conn)
+        return True
+
+    def _take(self, conn: socket.socket) -> None:
+        conn.setblocking(True)
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        conn.settimeout(SEND_TIMEOUT_S)
+        self.conn = conn
+        self._answers_at_accept = self.actuator_messages
 
     def accept(self, timeout_s: float, alive=lambda: True) -> None:
         """Wait for PX4 to connect; ``alive()`` false (PX4 died) or the deadline → HilError."""
@@ -170,9 +212,7 @@ class HilServer:
                 if time.monotonic() > deadline:
                     raise HilError(f"hil: PX4's simulator_mavlink did not connect to tcp {self.host}:{self.port} "
                                    f"within {timeout_s:.0f} s (waited for the TCP connection from PX4)")
-        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        conn.settimeout(SEND_TIMEOUT_S)
-        self.conn = conn
+        self._take(conn)
 
     def send(self, msg) -> None:
         if self.conn is None or self.closed_by_px4:

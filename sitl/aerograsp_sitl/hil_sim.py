@@ -15,7 +15,10 @@ real-time factor says so, and the judge refuses to judge a run below its minimum
 
 PX4 itself is a child process (``px4_sitl.Px4Process``): instance N with free ports, a fresh
 working directory under the log directory, the ULog kept there. PX4 dying ends the run with the
-reason (its exit status and the last lines of its log).
+reason (its exit status and the last lines of its log) — except where the scenario kills it on
+purpose (``[faults] px4_restarts``): a power cut (SIGKILL), the world running on with the motors
+stopped and no lockstep, PX4 started again in the same working directory (its saved parameters
+and the scenario's) after ``down_s``, and lockstep resumed once it connects again.
 """
 
 from __future__ import annotations
@@ -86,6 +89,10 @@ class Px4Sim:
         # wall time given up behind real time (MAX_CATCH_UP_S) and in how many spells
         self.lost_time_s = 0.0
         self.lost_time_spells = 0
+        # the scenario's PX4 power cuts, sim time [(at_s, down_s)], and what each did
+        self.restarts_due = sorted(scenario.faults.get("px4_restarts", []))
+        self.restarts: list[dict] = []
+        self.restart: dict | None = None  # the one in progress
 
     def endpoints(self) -> dict:
         p = self.ports
@@ -132,6 +139,8 @@ class Px4Sim:
         msgs = self.sensors.step(t_imu, gyro, accel, truth.q_body_to_ned, truth.p_ned, w.range_m(),
                                  rf.latest_stamp_s)
         answered = self.hil.actuator_messages
+        # lockstep only once PX4 has answered on this connection (a rebooting PX4 has not yet)
+        in_lockstep = self.hil.answers_this_connection > 0
         for m in msgs:
             self.hil.send(m)
         self.vio_out.send(self.vio.update(t, truth))
@@ -140,7 +149,7 @@ class Px4Sim:
         tilt = math.degrees(float(truth.tilt_rad))
         self.max_tilt_deg = max(self.max_tilt_deg, tilt)
         self.crashed = self.crashed or bool(truth.crashed)
-        if answered > 0:
+        if in_lockstep:
             t0 = time.monotonic()
             if not self.hil.wait_actuators(answered, ACTUATOR_WAIT_S):
                 self.stalls += 1
@@ -190,6 +199,9 @@ class Px4Sim:
         last_answers = 0
         was_dropping = False
         while not self.stop:
+            self._px4_power()
+            if self.end_reason:
+                break
             self._step()
             if self.camera is not None:
                 self.camera.maybe_render(self.world.time_s)
@@ -197,7 +209,7 @@ class Px4Sim:
             if self.hil.actuator_messages != last_answers:
                 last_answers = self.hil.actuator_messages
                 last_answer_wall = now
-            if not self.px4.alive():
+            if not self.px4.alive() and self.restart is None:
                 self.end_reason = (f"PX4 exited (status {self.px4.returncode()}) at t={self.world.time_s:.2f} s; "
                                    f"last lines of {self.px4.log_path}:\n{self.px4.log_tail()}")
                 break
@@ -222,6 +234,40 @@ class Px4Sim:
             was_dropping = dropping
         return self.stats()
 
+    def _px4_power(self) -> None:
+        """Cuts PX4's power when a restart is due, starts it again ``down_s`` later, and ends the
+        restart when its simulator_mavlink has connected again (a deadline: PX4_CONNECT_TIMEOUT_S)."""
+        t = self.world.time_s
+        r = self.restart
+        if r is None:
+            if self.restarts_due and t >= self.restarts_due[0][0]:
+                at_s, down_s = self.restarts_due.pop(0)
+                was_armed = self.armed
+                self.px4.kill()
+                self.hil.drop()
+                self.motor_cmd = np.zeros(6)  # the ESCs stop without PX4's outputs
+                self.armed = False
+                self.restart = {"at_s": round(t, 3), "down_s": down_s, "armed_at_cut": was_armed,
+                                "started_s": None, "connected_s": None,
+                                "_answers_at_cut": self.hil.actuator_messages}
+                self.restarts.append(self.restart)
+            return
+        if r["started_s"] is None:
+            if t >= r["at_s"] + r["down_s"]:
+                self.px4.start()
+                r["started_s"] = round(t, 3)
+            return
+        if self.hil.try_accept():
+            r["connected_s"] = round(t, 3)
+            r["_answers_at_connect"] = self.hil.actuator_messages
+            self.restart = None
+        elif not self.px4.alive():
+            self.end_reason = (f"PX4 exited (status {self.px4.returncode()}) while restarting at t={t:.2f} s; "
+                               f"last lines of {self.px4.log_path}:\n{self.px4.log_tail()}")
+        elif t - r["started_s"] > float(os.environ.get("AEROGRASP_PX4_CONNECT_TIMEOUT_S", PX4_CONNECT_TIMEOUT_S)):
+            self.end_reason = (f"PX4 restarted at t={r['started_s']:.2f} s but its simulator_mavlink did not "
+                               f"connect to tcp {self.hil.host}:{self.hil.port} again")
+
     def stats(self) -> dict:
         wall = time.monotonic() - self.wall_start if self.wall_start else 0.0
         sim = self.world.time_s
@@ -238,7 +284,21 @@ class Px4Sim:
             "max_tilt_deg": round(self.max_tilt_deg, 2), "crashed": self.crashed,
             "px4_alive": self.px4.alive(), "px4_returncode": self.px4.returncode(),
             "ulog": str(ulog) if ulog else None, "end_reason": self.end_reason,
+            # what each PX4 power cut did; answers_since: HIL_ACTUATOR_CONTROLS from the rebooted
+            # PX4 (lockstep resumed) until the next cut or now
+            "px4_restarts": self._restart_records(),
         }
+
+    def _restart_records(self) -> list[dict]:
+        out = []
+        for i, r in enumerate(self.restarts):
+            rec = {k: v for k, v in r.items() if not k.startswith("_")}
+            if "_answers_at_connect" in r:
+                until = (self.restarts[i + 1].get("_answers_at_cut", self.hil.actuator_messages)
+                         if i + 1 < len(self.restarts) else self.hil.actuator_messages)
+                rec["answers_since"] = until - r["_answers_at_connect"]
+            out.append(rec)
+        return out
 
     def close(self) -> None:
         if self.camera is not None and hasattr(self.camera, "close"):

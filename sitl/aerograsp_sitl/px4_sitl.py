@@ -186,10 +186,14 @@ class Px4Process:
         logs = sorted((self.work_dir / "log").glob("**/*.ulg"), key=lambda p: p.stat().st_mtime)
         return logs[-1] if logs else None
 
+    def kill(self) -> Optional[int]:
+        """Power cut: SIGKILL to PX4's process group, no shutdown of its own."""
+        return self.stop(grace_s=0.0)
+
     def stop(self, grace_s: float = 5.0) -> Optional[int]:
         if self.proc is None:
             return None
-        if self.proc.poll() is None:
+        if self.proc.poll() is None and grace_s > 0:
             try:
                 os.killpg(self.proc.pid, signal.SIGTERM)
             except ProcessLookupError:

@@ -75,6 +75,13 @@ def _journal_has(out: dict, *needles: str) -> list[str]:
     return [f"daemon journal lacks {n!r}" for n in missing]
 
 
+def _px4_came_back(out: dict) -> list[str]:
+    restarts = out.get("px4_restarts") or []
+    if not restarts:
+        return ["PX4 was never restarted (no px4_restarts in the simulator's record)"]
+    return [f"PX4 cut at t={r['at_s']} s did not connect again" for r in restarts if r.get("connected_s") is None]
+
+
 def fault_drift_cm(out: dict) -> float | None:
     """Largest true distance (cm) from where the vehicle was when the first fault window opened,
     from then until 2 s after it closed (what a lost or frozen aid let it wander)."""
@@ -253,6 +260,11 @@ def _cells() -> list[Cell]:
              "PX4 lands by itself on the lost offboard stream (COM_OF_LOSS_T, COM_OBL_RC_ACT land)",
              [lambda o: [] if (o.get("failsafe") or {}).get("landed_by_autopilot")
               else ["PX4 did not land by itself"]]),
+        Cell("px4_restart", "hover_px4_restart.toml", {},
+             "PX4's power cut on the ground (3 s) before the mission: the daemon finds the restarted "
+             "PX4 again (heartbeat lost, regained) and the mission then flies",
+             [_mission_completes, _px4_came_back,
+              lambda o: _journal_has(o, "link: autopilot heartbeat lost", "link: autopilot heartbeat regained")]),
         Cell("servo_silent", "arm-sweep.toml", {},
              "a servo that does not answer stops the mission before take-off; the vehicle never flies",
              [_mission_ends_unsuccessful], arm={"silent_servos": [2]}),

@@ -725,6 +725,7 @@ def run(scenario_path: str, autopilot: str | None = None, log_dir: str | None = 
                 termed_at_wall=killed.get("term_wall"))
     out["log_dir"] = str(logs)
     out["daemon_link"] = link_status
+    out["px4_restarts"] = (sim_ctx.stats or {}).get("px4_restarts") or []
     out["faults"] = []
     for w in windows:
         r = w.record()

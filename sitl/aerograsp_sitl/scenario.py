@@ -40,7 +40,9 @@ Layout (every table optional except `mission`; unknown keys are errors):
                bottle among them, a second time shift_px aside: a phantom bottle) and
                camera_rolls [[after_hover_s, duration_s, roll_deg], ...] (each frame turned
                about its principal point: every box's angle off by roll_deg); kill_daemon_after_hover_s
-               (SIGKILL), term_daemon_after_hover_s (SIGTERM)
+               (SIGKILL), term_daemon_after_hover_s (SIGTERM); px4_restarts [[at_s, down_s], ...]
+               (simulation time: PX4's power cut, SIGKILL, and PX4 started again down_s later; real
+               PX4 only)
     [arm]      enabled, echo, reply_latency_ms, slider_max_speed_mps, servo_max_speed_dps,
                gy53_garbage_prob, gy53_mode, silent_servos (the servo bus and GY-53 emulators on
                ptys, arm_devices.py)
@@ -81,7 +83,8 @@ _SCHEMA = {
                "fc_link_cuts": (list, []), "vio_cuts": (list, []), "vio_freezes": (list, []),
                "vio_jumps": (list, []), "vio_resets": (list, []), "camera_freezes": (list, []),
                "camera_ghosts": (list, []), "camera_rolls": (list, []),
-               "mavlink_garbage": (list, []), "foreign_frames": (list, [])},
+               "mavlink_garbage": (list, []), "foreign_frames": (list, []),
+               "px4_restarts": (list, [])},
     "arm": dict(ARM_SCHEMA),
     "judge": {"max_hover_std_cm": (float, 5.0), "max_tilt_deg": (float, 35.0),
               "min_realtime_factor": (float, 1.0), "max_alt_err_cm": (float, 5.0),
@@ -266,6 +269,18 @@ def parse_scenario(data: dict, path: str = "<scenario>") -> Scenario:
             raise ScenarioError(f"{path}: key 'faults.vio_dropouts[{i}]' must be [start_s, duration_s >= 0], got {d!r}")
         drops.append((float(d[0]), float(d[1])))
     tables["faults"]["vio_dropouts"] = drops
+    restarts = []
+    for i, d in enumerate(tables["faults"]["px4_restarts"]):
+        if (not isinstance(d, list) or len(d) != 2
+                or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in d) or d[0] < 0
+                or not 0 < d[1] <= 60):
+            raise ScenarioError(f"{path}: key 'faults.px4_restarts[{i}]' must be [at_s >= 0, 0 < down_s <= 60], "
+                                f"got {d!r}")
+        restarts.append((float(d[0]), float(d[1])))
+    if restarts and autopilot != "px4":
+        raise ScenarioError(f"{path}: key 'faults.px4_restarts' needs autopilot = \"px4\" (the stand-in "
+                            f"cannot be restarted), got {autopilot!r}")
+    tables["faults"]["px4_restarts"] = restarts
     for key in ("fc_link_cuts", "vio_cuts", "vio_freezes", "mavlink_garbage", "foreign_frames", "camera_freezes"):
         windows = []
         for i, d in enumerate(tables["faults"][key]):

@@ -202,6 +202,44 @@ def test_px4_dying_ends_the_run_with_the_reason(px4_sim):
     assert px4_sim.stats is not None and "PX4 exited" in (px4_sim.stats.get("end_reason") or ""), px4_sim.stats
 
 
+def test_a_px4_power_cut_in_the_scenario_reboots_it_and_lockstep_resumes(px4_bin, tmp_path):
+    """[faults] px4_restarts: PX4 is killed at 4 s of simulation, the world runs on without it and
+    PX4 boots again 2 s later; its heartbeat comes back on the same link and the simulator records
+    the cut, the restart and the new connection (before: PX4 dying always ended the run)."""
+    scen = tmp_path / "restart.toml"
+    scen.write_text((SITL / "scenarios" / "hover.toml").read_text() + "\n[faults]\npx4_restarts = [[4.0, 2.0]]\n")
+    with harness.SimProcess(tmp_path, str(scen), vio_port=harness.free_udp_port()) as sim:
+        first_pid = sim.ready["px4_pid"]
+        peer = peer_for(sim)
+        try:
+            deadline = time.monotonic() + 60.0
+            while time.monotonic() < deadline and sim.alive():
+                truth = sim.truth()
+                if truth and truth[-1]["t"] >= 10.0:
+                    break
+                time.sleep(0.2)
+            assert sim.alive(), "the simulator ended at PX4's power cut"
+            t0 = peer.mark()
+            hb = peer.wait("HEARTBEAT", lambda m: m.get_srcComponent() == 1, timeout_s=30.0, since=t0)
+            assert hb is not None, "no HEARTBEAT from the rebooted PX4"
+            out = subprocess.run(["pgrep", "-f", f"px4 -d -i {sim.ready['px4_instance']} "],
+                                 capture_output=True, text=True).stdout.split()
+            assert out and str(first_pid) not in out, f"PX4's processes: {out} (first {first_pid})"
+        finally:
+            peer.close()
+    stats = sim.stats or {}
+    assert not stats.get("end_reason"), stats
+    (r,) = stats["px4_restarts"]
+    assert 4.0 <= r["at_s"] < 4.1 and r["down_s"] == 2.0 and not r["armed_at_cut"], r
+    assert 6.0 <= r["started_s"] < 6.1 and r["connected_s"] >= r["started_s"], r
+    # lockstep again: the rebooted PX4 answers (nearly) every HIL_SENSOR at 250 Hz (the first
+    # version read nothing after PX4's first answer and stalled)
+    run_s = stats["sim_time_s"] - r["connected_s"]
+    assert run_s > 2.0 and r["answers_since"] >= 0.8 * 250 * run_s, (run_s, r)
+    log = Path(sim.ready["px4_log"]).read_text()
+    assert log.count("Simulator connected on TCP port") == 2, log[-2000:]
+
+
 def test_no_px4_is_left_running_when_the_simulator_is_killed(px4_bin, tmp_path):
     sim = harness.SimProcess(tmp_path, autopilot="px4")
     sim.__enter__()

@@ -110,3 +110,16 @@ def test_timed_fault_windows_parse_and_bad_ones_name_the_key():
             parse_scenario({"mission": {"kind": "hover"}, "faults": {"mavlink_garbage": bad}}, "f.toml")
     with pytest.raises(ScenarioError, match="faults"):
         parse_scenario({"mission": {"kind": "hover"}, "faults": {"vio_cut": [[1.0, 1.0]]}}, "f.toml")
+
+
+def test_px4_restarts_parse_and_bad_ones_name_the_key():
+    s = parse_scenario({"mission": {"kind": "hover"}, "faults": {"px4_restarts": [[6, 3.0]]}}, "f.toml")
+    assert s.faults["px4_restarts"] == [(6.0, 3.0)]
+    assert parse_scenario({"mission": {"kind": "hover"}}, "f.toml").faults["px4_restarts"] == []
+    for bad in ([[5.0]], [[-1.0, 2.0]], [[1.0, 0.0]], [[1.0, 61.0]], [["a", 1.0]], [[True, 1.0]]):
+        with pytest.raises(ScenarioError, match=r"f.toml: key 'faults.px4_restarts\[0\]'"):
+            parse_scenario({"mission": {"kind": "hover"}, "faults": {"px4_restarts": bad}}, "f.toml")
+    # the stand-in autopilot lives inside the simulator: nothing to cut the power of
+    with pytest.raises(ScenarioError, match=r"px4_restarts' needs autopilot"):
+        parse_scenario({"autopilot": "standin", "mission": {"kind": "hover"},
+                        "faults": {"px4_restarts": [[1.0, 1.0]]}}, "f.toml")
