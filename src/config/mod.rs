@@ -173,8 +173,11 @@ pub fn parse(source: &str) -> Result<Config, Vec<Problem>> {
         accepted: defaults.clone(),
         problems: Vec::new(),
         reported: Vec::new(),
+        leaves: Vec::new(),
     };
     walk.table(&defaults, &user, &mut Vec::new());
+    let leaves = std::mem::take(&mut walk.leaves);
+    walk.accept(&leaves);
     let Walk {
         accepted,
         mut problems,
@@ -215,6 +218,14 @@ struct Walk<'a> {
     problems: Vec<Problem>,
     /// Paths already reported (their default stays in `accepted`), not validated again.
     reported: Vec<String>,
+    /// The user's values for known keys, in document order, still to be tried.
+    leaves: Vec<Leaf>,
+}
+
+struct Leaf {
+    path: Vec<String>,
+    dotted: String,
+    value: toml::Value,
 }
 
 impl Walk<'_> {
@@ -238,7 +249,11 @@ impl Walk<'_> {
                 (Some(toml::Value::Table(sub_schema)), toml::Value::Table(sub_user)) => {
                     self.table(sub_schema, sub_user, path);
                 }
-                (Some(_), value) => self.leaf(path, &dotted, value),
+                (Some(_), value) => self.leaves.push(Leaf {
+                    path: path.clone(),
+                    dotted,
+                    value: value.clone(),
+                }),
             }
             path.pop();
         }
@@ -262,14 +277,29 @@ impl Walk<'_> {
         }
     }
 
-    /// Tries the user's value in place of the default; keeps it if `Config` still deserializes.
-    fn leaf(&mut self, path: &[String], dotted: &str, value: &toml::Value) {
-        // The error names the type or variant wanted and the value given.
+    /// Tries the user's values in place of the defaults, in document order, keeping each one with
+    /// which `Config` still deserializes and reporting each one it does not (the error names the
+    /// type or variant wanted and the value given). The outcome is that of trying them one at a
+    /// time, but a run of good values is tried at once and a failing run is halved: a whole
+    /// config costs one deserialization instead of one per key (187), which a fuzzer feels.
+    fn accept(&mut self, leaves: &[Leaf]) {
+        if leaves.is_empty() {
+            return;
+        }
         let mut candidate = self.accepted.clone();
-        set_path(&mut candidate, path, value.clone());
+        for leaf in leaves {
+            set_path(&mut candidate, &leaf.path, leaf.value.clone());
+        }
         match toml::Value::Table(candidate.clone()).try_into::<Config>() {
             Ok(_) => self.accepted = candidate,
-            Err(e) => self.problem(dotted, e.message().to_string()),
+            Err(e) => match leaves {
+                [leaf] => self.problem(&leaf.dotted, e.message().to_string()),
+                _ => {
+                    let (first, rest) = leaves.split_at(leaves.len() / 2);
+                    self.accept(first);
+                    self.accept(rest);
+                }
+            },
         }
     }
 
