@@ -1,9 +1,10 @@
 //! Joint angles ↔ LX-15D position units, and the wrist angle for a target's θ.
 //!
 //! An LX-15D turns over 240° in 0..=1000 units (0.24°/unit, 500 = centre; devices.md §1). Each
-//! joint is mounted with its own zero and sense, so `q_rad = zero_rad + direction * (units - 500)
-//! * 0.24°` (the calibration `aerograsp servo offset` refines). A command outside 0..=1000 is an
-//! error here, never a clamp: the servo would silently stop short.
+//! joint is mounted with its own zero and sense, so
+//! `q_rad = zero_rad + direction * (units - 500) * 0.24°` (the calibration `aerograsp servo
+//! offset` refines). A command outside 0..=1000 is an error here, never a clamp: the servo would
+//! silently stop short.
 //!
 //! The wrist: the gripper's two fingers close across the jaw, so a target at θ and at θ + π is the
 //! same grasp. Of the two, the one nearer the wrist's current angle that lies within its limits

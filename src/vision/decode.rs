@@ -309,7 +309,8 @@ pub fn sigmoid(x: f64) -> f64 {
 /// A logit below this cannot score `threshold` or more: the inverse sigmoid, lowered by a margin
 /// far above f32 rounding so the exact score test after the top-N cut stays the one that decides.
 fn min_logit_for(threshold: f64) -> f32 {
-    if !(threshold > 0.0) {
+    // NaN included: no threshold means every logit passes
+    if threshold.is_nan() || threshold <= 0.0 {
         return f32::NEG_INFINITY;
     }
     if threshold >= 1.0 {
