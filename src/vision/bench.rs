@@ -97,8 +97,15 @@ pub struct BenchReport {
     pub build: &'static str,
     pub iterations: usize,
     pub warmup: usize,
-    /// The first configuration's end-to-end median (threads = 1 by default).
-    pub total_median_ms: f64,
+    /// `[vision] threads` of the shipped config: what the daemon runs.
+    pub daemon_threads: usize,
+    /// End-to-end median per tract thread count (keys are the counts), from this run.
+    pub total_median_ms_by_threads: std::collections::BTreeMap<String, f64>,
+    /// tract inference median / onnxruntime's at the same thread count, from this run (the ratio
+    /// is the figure to compare across machines; absolute times swing with the machine).
+    pub tract_over_ort_by_threads: std::collections::BTreeMap<String, f64>,
+    /// The end-to-end median at `daemon_threads`, when that count was timed.
+    pub total_median_ms_at_daemon_threads: Option<f64>,
     pub runs: Vec<ThreadRun>,
 }
 
@@ -254,6 +261,9 @@ fn bench_threads(
 }
 
 pub fn bench(args: &BenchDetectArgs) -> Result<BenchReport, VisionError> {
+    let daemon_threads = crate::config::parse(crate::config::DEFAULT_TOML)
+        .map(|c| c.vision.threads)
+        .unwrap_or(1);
     let mut runs = Vec::new();
     let mut model = PathBuf::new();
     for &threads in &args.threads {
@@ -281,7 +291,19 @@ pub fn bench(args: &BenchDetectArgs) -> Result<BenchReport, VisionError> {
         },
         iterations: args.iterations,
         warmup: args.warmup,
-        total_median_ms: runs.first().map_or(f64::NAN, |r| r.total_median_ms),
+        daemon_threads,
+        total_median_ms_by_threads: runs
+            .iter()
+            .map(|r| (r.threads.to_string(), r.total_median_ms))
+            .collect(),
+        tract_over_ort_by_threads: runs
+            .iter()
+            .filter_map(|r| Some((r.threads.to_string(), r.tract_over_ort?)))
+            .collect(),
+        total_median_ms_at_daemon_threads: runs
+            .iter()
+            .find(|r| r.threads == daemon_threads)
+            .map(|r| r.total_median_ms),
         runs,
     })
 }
@@ -320,6 +342,10 @@ pub fn run(args: BenchDetectArgs) -> ExitCode {
             "note: debug build; our code is unoptimized (tract itself is built at opt-level 3)"
         );
     }
+    println!(
+        "the daemon runs tract at {} thread(s) ([vision] threads)",
+        report.daemon_threads
+    );
     for r in &report.runs {
         println!("tract, {} thread(s), {} boxes:", r.threads, r.detections);
         for (name, s) in [

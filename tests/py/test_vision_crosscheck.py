@@ -258,7 +258,11 @@ def test_bench_reports_stages_and_the_onnxruntime_peer(binary):
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout)
     assert [run["threads"] for run in rep["runs"]] == [1, 2]
-    assert rep["total_median_ms"] > 0
+    # keyed by thread count, the ratio from the same run, and which count the daemon runs
+    assert set(rep["total_median_ms_by_threads"]) == {"1", "2"} and min(rep["total_median_ms_by_threads"].values()) > 0
+    assert set(rep["tract_over_ort_by_threads"]) == {"1", "2"}
+    assert rep["daemon_threads"] >= 1
+    assert rep["total_median_ms_at_daemon_threads"] == rep["total_median_ms_by_threads"][str(rep["daemon_threads"])]
     for run in rep["runs"]:
         assert run["peer"] is not None, run["peer_error"]
         assert run["peer"]["engine"] == "onnxruntime" and run["tract_over_ort"] > 0
