@@ -74,13 +74,6 @@ impl MassModel {
         ]
     }
 
-    /// Σ mᵢ·cᵢ of the two links and the payload (kg m, body FRD): its second time derivative is
-    /// the force the moving arm exerts on the body (with the sign turned).
-    pub fn arm_moment_kgm(&self, q: PlanarJoints, payload_kg: f64) -> Vector3<f64> {
-        let [c1, c2, c3] = self.cogs_body_m(q);
-        c1.coords * self.link1.mass_kg + c2.coords * self.link2.mass_kg + c3.coords * payload_kg
-    }
-
     /// The arm's x-moment (kg m) about the body origin, with `payload_kg` in the gripper.
     pub fn x_moment_kgm(&self, q: PlanarJoints, payload_kg: f64) -> f64 {
         let [c1, c2, c3] = self.cogs_body_m(q);

@@ -274,7 +274,6 @@ pub fn model(c: &ArmConfig) -> Result<ArmModel, Vec<(String, String)>> {
         p.fail("slider_limits_m", "must include 0, the balanced position");
     }
     p.positive("max_joint_speed_rad_s", c.max_joint_speed_rad_s);
-    p.positive("max_arm_force_n", c.max_arm_force_n);
     p.positive("reach_tolerance_deg", c.reach_tolerance_deg);
     p.positive("settle_timeout_s", c.settle_timeout_s);
     p.non_negative("joint_max_correction_deg", c.joint_max_correction_deg);
@@ -450,7 +449,6 @@ pub fn model(c: &ArmConfig) -> Result<ArmModel, Vec<(String, String)>> {
             joint_rad_s: c.max_joint_speed_rad_s,
             slider_mps: c.slider_max_speed_mps,
             slider_share: c.slider_share,
-            arm_force_n: c.max_arm_force_n,
             min_duration_s: 1.0 / c.control_hz,
         },
         period_s: 1.0 / c.control_hz,

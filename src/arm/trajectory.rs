@@ -4,11 +4,9 @@
 //!
 //! A move is a straight line in joint space with a smoothstep time law (`3s² − 2s³`: zero
 //! speed at both ends, so the servos are never asked for a step in speed). Its duration is the
-//! longest of: each joint at its speed limit, the battery target — which follows the joints
+//! longest of: each joint at its speed limit, and the battery target — which follows the joints
 //! through the CoG model — at a fraction of the slider's top speed, so the slider loop is never
-//! asked for more than it can do, and the force the accelerating links (and payload) exert on the
-//! body under `arm_force_n`: a short fast move (the grasp's 5.6 cm pre-grasp step took 0.28 s)
-//! shoves the hovering body by centimetres, and PX4's recovery overshoots towards the bottle.
+//! asked for more than it can do.
 
 use super::cog::MassModel;
 use super::kinematics::PlanarJoints;
@@ -50,8 +48,6 @@ pub struct SpeedLimits {
     /// The share of the slider's top speed a plan may ask of it (the rest is the loop's margin
     /// for errors and disturbances).
     pub slider_share: f64,
-    /// The peak force (N) the arm's acceleration may exert on the body (∞: no limit).
-    pub arm_force_n: f64,
     pub min_duration_s: f64,
 }
 
@@ -66,7 +62,7 @@ pub struct Trajectory {
     pub start_s: f64,
     pub duration_s: f64,
     pub payload_kg: f64,
-    /// What bounded the duration: "joint speed", "slider speed", "arm force" or "minimum".
+    /// What bounded the duration: "joint speed", "slider speed" or "minimum".
     pub limited_by: &'static str,
 }
 
@@ -77,37 +73,6 @@ pub struct TrajectoryPoint {
     pub battery_m: f64,
     pub battery_mps: f64,
     pub done: bool,
-}
-
-/// Peaks of d/ds and d²/ds² of the smoothstep law over τ ∈ [0, 1], times T and T².
-const SMOOTHSTEP_ACCEL_PEAK: f64 = 6.0;
-const SMOOTHSTEP_PEAK_SQ: f64 = SMOOTHSTEP_PEAK * SMOOTHSTEP_PEAK;
-
-/// The shortest duration whose smoothstep keeps the arm's force on the body ≤ `force_n`. The
-/// force is d²/dt² of M(s) = Σ mᵢcᵢ along the joint-space line: M''(s)·ṡ² + M'(s)·s̈, bounded by
-/// (1.5²·max|M''| + 6·max|M'|) / T², with M' and M'' by finite differences.
-pub fn force_bound_s(
-    from: &ArmJoints,
-    to: &ArmJoints,
-    payload_kg: f64,
-    masses: &MassModel,
-    force_n: f64,
-) -> f64 {
-    if !(force_n.is_finite() && force_n > 0.0) {
-        return 0.0;
-    }
-    let n = SLIDER_SAMPLES;
-    let m: Vec<_> = (0..=n)
-        .map(|i| masses.arm_moment_kgm(from.lerp(to, i as f64 / n as f64).planar(), payload_kg))
-        .collect();
-    let h = 1.0 / n as f64;
-    let d1 = (1..=n)
-        .map(|i| ((m[i] - m[i - 1]) / h).norm())
-        .fold(0.0, f64::max);
-    let d2 = (1..n)
-        .map(|i| ((m[i + 1] - m[i] * 2.0 + m[i - 1]) / (h * h)).norm())
-        .fold(0.0, f64::max);
-    ((SMOOTHSTEP_PEAK_SQ * d2 + SMOOTHSTEP_ACCEL_PEAK * d1) / force_n).sqrt()
 }
 
 impl Trajectory {
@@ -136,21 +101,13 @@ impl Trajectory {
             prev = p;
         }
         let t_slider = SMOOTHSTEP_PEAK * max_dpb_ds / (limits.slider_mps * limits.slider_share);
-        let t_force = force_bound_s(&from, &to, payload_kg, masses, limits.arm_force_n);
-        let (duration_s, limited_by) = [
-            (t_slider, "slider speed"),
-            (t_joint, "joint speed"),
-            (t_force, "arm force"),
-        ]
-        .into_iter()
-        .filter(|(t, _)| t.is_finite() && *t > limits.min_duration_s)
-        .fold((limits.min_duration_s, "minimum"), |best, c| {
-            if c.0 > best.0 {
-                c
-            } else {
-                best
-            }
-        });
+        let (duration_s, limited_by) = if t_slider > t_joint && t_slider > limits.min_duration_s {
+            (t_slider, "slider speed")
+        } else if t_joint > limits.min_duration_s {
+            (t_joint, "joint speed")
+        } else {
+            (limits.min_duration_s, "minimum")
+        };
         Trajectory {
             from,
             to,
@@ -221,7 +178,6 @@ mod tests {
             joint_rad_s: 1.5,
             slider_mps,
             slider_share: 0.7,
-            arm_force_n: f64::INFINITY,
             min_duration_s: 0.2,
         }
     }
@@ -286,62 +242,6 @@ mod tests {
         assert!(
             (t.at(mid, &m).battery_mps - fd).abs() < 1e-3 * fd.abs().max(1e-3),
             "{fd}"
-        );
-    }
-
-    /// The peak of |d²/dt² Σ mᵢcᵢ| along the plan, by sampling it (finite differences in time).
-    fn peak_force_n(t: &Trajectory, m: &MassModel) -> f64 {
-        let n = 4000;
-        let dt = t.duration_s / n as f64;
-        let at = |k: usize| {
-            let p = t.at(t.start_s + dt * k as f64, m);
-            m.arm_moment_kgm(p.joints.planar(), t.payload_kg)
-        };
-        (1..n)
-            .map(|k| ((at(k + 1) - at(k) * 2.0 + at(k - 1)) / (dt * dt)).norm())
-            .fold(0.0, f64::max)
-    }
-
-    /// Before: a short step (the grasp's pre-grasp to grasp point) was planned at the joints' or
-    /// the slider's speed only, 0.3-0.5 s, and shoved the hovering body.
-    #[test]
-    fn a_short_fast_step_is_stretched_to_the_force_limit_and_keeps_under_it() {
-        let m = masses();
-        let g = crate::arm::settings::default_model().geometry;
-        let q = |x: f64, z: f64| {
-            let p = g.inverse(crate::arm::ArmPoint::new(x, z)).unwrap();
-            ArmJoints {
-                shoulder_rad: p.shoulder_rad,
-                elbow_rad: p.elbow_rad,
-                wrist_rad: 0.0,
-            }
-        };
-        let (pre, grasp) = (q(0.284, 0.109), q(0.320, 0.180));
-        let free = Trajectory::plan(pre, grasp, 0.0, 0.0, &m, &limits(0.15));
-        let f_free = peak_force_n(&free, &m);
-        let limited = SpeedLimits {
-            arm_force_n: f_free / 3.0,
-            ..limits(0.15)
-        };
-        let t = Trajectory::plan(pre, grasp, 0.0, 0.0, &m, &limited);
-        assert_eq!(t.limited_by, "arm force");
-        assert!(
-            t.duration_s > free.duration_s * 1.5,
-            "{} vs {}",
-            t.duration_s,
-            free.duration_s
-        );
-        let f = peak_force_n(&t, &m);
-        assert!(
-            f <= limited.arm_force_n * 1.001,
-            "{f} N over {} N",
-            limited.arm_force_n
-        );
-        // and not needlessly slow: the bound is within 2x of the force it allows
-        assert!(
-            f > limited.arm_force_n * 0.5,
-            "{f} N against {} N",
-            limited.arm_force_n
         );
     }
 

@@ -236,7 +236,6 @@ pub struct ArmConfig {
     pub elbow_limits_rad: [f64; 2],
     pub wrist_limits_rad: [f64; 2],
     pub max_joint_speed_rad_s: f64,
-    pub max_arm_force_n: f64,
     pub reach_tolerance_deg: f64,
     pub settle_timeout_s: f64,
     pub joint_kp: f64,

@@ -7,7 +7,7 @@
 use std::time::Duration;
 
 use crate::arm::settings::ArmModel;
-use crate::arm::trajectory::{force_bound_s, ArmJoints, SMOOTHSTEP_PEAK};
+use crate::arm::trajectory::SMOOTHSTEP_PEAK;
 use crate::arm::ArmPoint;
 
 /// The hover holds this long before the sweep starts: the paper's arm moves "after finishing the
@@ -58,20 +58,7 @@ pub fn move_deadline(model: &ArmModel) -> Duration {
     let (lo, hi) = model.slider.limits_m;
     let t_slider =
         SMOOTHSTEP_PEAK * (hi - lo) / (model.limits.slider_mps * model.limits.slider_share);
-    // the force limit on the move from every joint's lower limit to every upper one
-    let corner = |pick: fn(&(f64, f64)) -> f64| ArmJoints {
-        shoulder_rad: pick(&model.shoulder.limits_rad),
-        elbow_rad: pick(&model.elbow.limits_rad),
-        wrist_rad: pick(&model.wrist.limits_rad),
-    };
-    let t_force = force_bound_s(
-        &corner(|l| l.0),
-        &corner(|l| l.1),
-        model.object_kg,
-        &model.masses,
-        model.limits.arm_force_n,
-    );
-    Duration::from_secs_f64(t_joint.max(t_slider).max(t_force) + model.settle_timeout_s + 2.0)
+    Duration::from_secs_f64(t_joint.max(t_slider) + model.settle_timeout_s + 2.0)
 }
 
 /// How long the hover may last at most: every step's move deadline and dwell, plus a margin.
