@@ -224,7 +224,6 @@ struct Walk<'a> {
 
 struct Leaf {
     path: Vec<String>,
-    dotted: String,
     value: toml::Value,
 }
 
@@ -232,7 +231,6 @@ impl Walk<'_> {
     fn table(&mut self, schema: &toml::Table, user: &toml::Table, path: &mut Vec<String>) {
         for (key, value) in user {
             path.push(key.clone());
-            let dotted = path.join(".");
             match (schema.get(key), value) {
                 (None, _) => {
                     let known: Vec<&str> = schema.keys().map(String::as_str).collect();
@@ -242,7 +240,7 @@ impl Walk<'_> {
                         "at the top level".to_string()
                     };
                     self.problem(
-                        &dotted,
+                        path,
                         format!("unknown key '{key}' {place} (known: {})", known.join(", ")),
                     );
                 }
@@ -251,7 +249,6 @@ impl Walk<'_> {
                 }
                 (Some(_), value) => self.leaves.push(Leaf {
                     path: path.clone(),
-                    dotted,
                     value: value.clone(),
                 }),
             }
@@ -272,7 +269,7 @@ impl Walk<'_> {
                 toml::Value::Table(_) => format!("missing table [{dotted}]"),
                 other => format!("missing key (every key must be set; the default is {other})"),
             };
-            self.problem(&dotted, message);
+            self.problem(path, message);
             path.pop();
         }
     }
@@ -293,7 +290,7 @@ impl Walk<'_> {
         match toml::Value::Table(candidate.clone()).try_into::<Config>() {
             Ok(_) => self.accepted = candidate,
             Err(e) => match leaves {
-                [leaf] => self.problem(&leaf.dotted, e.message().to_string()),
+                [leaf] => self.problem(&leaf.path, e.message().to_string()),
                 _ => {
                     let (first, rest) = leaves.split_at(leaves.len() / 2);
                     self.accept(first);
@@ -303,14 +300,29 @@ impl Walk<'_> {
         }
     }
 
-    fn problem(&mut self, dotted: &str, message: String) {
+    fn problem(&mut self, path: &[String], message: String) {
+        let dotted = path.join(".");
         self.problems.push(Problem {
-            line: self.lines.line_of(dotted),
-            field: Some(dotted.to_string()),
+            line: self.lines.line_of(&dotted),
+            field: Some(display_path(path)),
             message,
         });
-        self.reported.push(dotted.to_string());
+        self.reported.push(dotted);
     }
+}
+
+/// A key path as TOML would write it: bare segments as they are, any other (an empty key, one
+/// with a dot or a space) quoted, so the field a problem names is never empty or ambiguous.
+fn display_path(path: &[String]) -> String {
+    let bare = |k: &str| {
+        !k.is_empty()
+            && k.chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+    };
+    path.iter()
+        .map(|k| if bare(k) { k.clone() } else { format!("{k:?}") })
+        .collect::<Vec<_>>()
+        .join(".")
 }
 
 fn set_path(table: &mut toml::Table, path: &[String], value: toml::Value) {
@@ -493,6 +505,23 @@ mod tests {
         let signing = field("link.signing.enabled").expect("inline table field");
         assert_eq!(signing.line, Some(line_of("signing = {")));
         assert!(field("mission_old").is_some(), "{problems:#?}");
+    }
+
+    /// Found by the config_parse fuzz target (`''= 1`): an empty key was reported with an empty
+    /// field name, which names nothing a user could find.
+    #[test]
+    fn an_unknown_key_that_is_not_bare_is_named_quoted() {
+        let src = format!("''= 1\n\"a.b\" = 2\n{DEFAULT_TOML}");
+        let problems = parse(&src).unwrap_err();
+        let fields: Vec<_> = problems.iter().filter_map(|p| p.field.clone()).collect();
+        assert!(fields.contains(&"\"\"".to_string()), "{problems:#?}");
+        assert!(fields.contains(&"\"a.b\"".to_string()), "{problems:#?}");
+        assert!(problems.iter().all(|p| p.field.as_deref() != Some("")));
+        let empty = problems
+            .iter()
+            .find(|p| p.field.as_deref() == Some("\"\""))
+            .unwrap();
+        assert_eq!(empty.line, Some(1), "{empty:?}");
     }
 
     #[test]
