@@ -177,19 +177,24 @@ async fn rig_with(cfg: LinkConfig, extra: &[&str]) -> Option<Rig> {
     .await
 }
 
+/// The link under test on `cfg`, with the daemon's companion position law.
+async fn start_link(cfg: &LinkConfig, shutdown: watch::Receiver<bool>) -> Link {
+    Link::start(
+        cfg,
+        aerograsp::guidance::offboard_setup(&offboard_cfg()),
+        shutdown,
+    )
+    .await
+    .expect("link starts")
+}
+
 /// Starts the link, then the peer `start_peer` makes for it, and waits for the heartbeat.
 async fn rig_started<F: std::future::Future<Output = Option<Peer>>>(
     cfg: LinkConfig,
     start_peer: impl FnOnce(&Link) -> F,
 ) -> Option<Rig> {
     let (shutdown, rx) = watch::channel(false);
-    let link = Link::start(
-        &cfg,
-        aerograsp::guidance::offboard_setup(&offboard_cfg()),
-        rx,
-    )
-    .await
-    .expect("link starts");
+    let link = start_link(&cfg, rx).await;
     let peer = start_peer(&link).await?;
     link.wait_connected(Duration::from_secs(10))
         .await
@@ -547,13 +552,7 @@ async fn setpoint_stream_rate_and_mask() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn aiding_forwarded_rotated_to_ned() {
     let (shutdown, rx) = watch::channel(false);
-    let link = Link::start(
-        &link_cfg(),
-        aerograsp::guidance::offboard_setup(&offboard_cfg()),
-        rx.clone(),
-    )
-    .await
-    .expect("link");
+    let link = start_link(&link_cfg(), rx.clone()).await;
     let vio_cfg = vio_cfg(VioOutput::Odometry);
     let vio = link::vision::spawn(&vio_cfg, link.clone(), rx)
         .await
@@ -791,13 +790,7 @@ async fn next_link_event(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn slow_vio_rate_measured_and_stale_detected() {
     let (shutdown, rx) = watch::channel(false);
-    let link = Link::start(
-        &link_cfg(),
-        aerograsp::guidance::offboard_setup(&offboard_cfg()),
-        rx.clone(),
-    )
-    .await
-    .expect("link");
+    let link = start_link(&link_cfg(), rx.clone()).await;
     let vio_cfg = vio_cfg(VioOutput::VisionPositionEstimate);
     let vio = link::vision::spawn(&vio_cfg, link.clone(), rx)
         .await
