@@ -209,6 +209,9 @@ class Px4Sim:
             if self.hil.actuator_messages != last_answers:
                 last_answers = self.hil.actuator_messages
                 last_answer_wall = now
+            if self.restart is not None:
+                # PX4 is off or booting on purpose: the stall clock starts at its new connection
+                last_answer_wall = now
             if not self.px4.alive() and self.restart is None:
                 self.end_reason = (f"PX4 exited (status {self.px4.returncode()}) at t={self.world.time_s:.2f} s; "
                                    f"last lines of {self.px4.log_path}:\n{self.px4.log_tail()}")

@@ -204,10 +204,12 @@ def test_px4_dying_ends_the_run_with_the_reason(px4_sim):
 
 def test_a_px4_power_cut_in_the_scenario_reboots_it_and_lockstep_resumes(px4_bin, tmp_path):
     """[faults] px4_restarts: PX4 is killed at 4 s of simulation, the world runs on without it and
-    PX4 boots again 2 s later; its heartbeat comes back on the same link and the simulator records
-    the cut, the restart and the new connection (before: PX4 dying always ended the run)."""
+    PX4 boots again 11 s later (longer than the simulator's 10 s lockstep stall limit, which
+    must not count the time PX4 is off); its heartbeat comes back on the same link and the
+    simulator records the cut, the restart and the new connection (before: PX4 dying always
+    ended the run)."""
     scen = tmp_path / "restart.toml"
-    scen.write_text((SITL / "scenarios" / "hover.toml").read_text() + "\n[faults]\npx4_restarts = [[4.0, 2.0]]\n")
+    scen.write_text((SITL / "scenarios" / "hover.toml").read_text() + "\n[faults]\npx4_restarts = [[4.0, 11.0]]\n")
     with harness.SimProcess(tmp_path, str(scen), vio_port=harness.free_udp_port()) as sim:
         first_pid = sim.ready["px4_pid"]
         peer = peer_for(sim)
@@ -215,7 +217,7 @@ def test_a_px4_power_cut_in_the_scenario_reboots_it_and_lockstep_resumes(px4_bin
             deadline = time.monotonic() + 60.0
             while time.monotonic() < deadline and sim.alive():
                 truth = sim.truth()
-                if truth and truth[-1]["t"] >= 10.0:
+                if truth and truth[-1]["t"] >= 19.0:
                     break
                 time.sleep(0.2)
             assert sim.alive(), "the simulator ended at PX4's power cut"
@@ -230,8 +232,8 @@ def test_a_px4_power_cut_in_the_scenario_reboots_it_and_lockstep_resumes(px4_bin
     stats = sim.stats or {}
     assert not stats.get("end_reason"), stats
     (r,) = stats["px4_restarts"]
-    assert 4.0 <= r["at_s"] < 4.1 and r["down_s"] == 2.0 and not r["armed_at_cut"], r
-    assert 6.0 <= r["started_s"] < 6.1 and r["connected_s"] >= r["started_s"], r
+    assert 4.0 <= r["at_s"] < 4.1 and r["down_s"] == 11.0 and not r["armed_at_cut"], r
+    assert 15.0 <= r["started_s"] < 15.1 and r["connected_s"] >= r["started_s"], r
     # lockstep again: the rebooted PX4 answers (nearly) every HIL_SENSOR at 250 Hz (the first
     # version read nothing after PX4's first answer and stalled)
     run_s = stats["sim_time_s"] - r["connected_s"]
