@@ -118,8 +118,11 @@ async fn wait_for_signal() {
 pub fn init_tracing(cfg: &LogConfig) {
     use tracing_subscriber::prelude::*;
     use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env()
-        .or_else(|_| EnvFilter::builder().parse(&cfg.level))
+    // RUST_LOG first, then [log] level, then info; each through the one non-panicking parser
+    let filter = std::env::var("RUST_LOG")
+        .map_err(|e| e.to_string())
+        .and_then(|v| config::log_filter(&v))
+        .or_else(|_| config::log_filter(&cfg.level))
         .unwrap_or_else(|_| EnvFilter::new("info"));
     let want_journald = match cfg.target.as_str() {
         "journald" => true,

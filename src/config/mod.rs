@@ -9,6 +9,7 @@
 mod address;
 pub mod check;
 mod lines;
+mod log_filter;
 mod types;
 mod validate;
 
@@ -17,6 +18,7 @@ use std::path::{Path, PathBuf};
 
 pub use address::{parse_address, Address};
 pub use lines::KeyLines;
+pub use log_filter::log_filter;
 pub use types::*;
 pub use validate::{validate, Violation};
 

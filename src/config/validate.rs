@@ -331,11 +331,8 @@ pub fn validate(cfg: &Config) -> Vec<Violation> {
     }
 
     let log = &cfg.log;
-    if let Err(e) = tracing_subscriber::EnvFilter::builder().parse(&log.level) {
-        r.fail(
-            "log.level",
-            format!("'{}' is not a tracing filter: {e}", log.level),
-        );
+    if let Err(e) = super::log_filter(&log.level) {
+        r.fail("log.level", e);
     }
     if !matches!(log.target.as_str(), "auto" | "stderr" | "journald") {
         r.fail(
