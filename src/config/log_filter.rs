@@ -5,6 +5,11 @@
 //! panics inside it instead of returning an error. Directives are targets (module paths) and
 //! levels, ASCII in this crate, so anything else is refused here, naming the byte, before the
 //! parser sees it.
+//!
+//! Span field values (`[span{field=value}]`) are matched literally, not as regular expressions:
+//! a 200-byte `[log] level` with a field value full of `|` and `.` made tracing-subscriber build a
+//! regex automaton past 2 GB (found by the same target after 2.1 M executions), and the
+//! crate's own docs ask for regexes off on untrusted input.
 
 use tracing_subscriber::EnvFilter;
 
@@ -16,6 +21,7 @@ pub fn log_filter(directives: &str) -> Result<EnvFilter, String> {
         ));
     }
     EnvFilter::builder()
+        .with_regex(false)
         .parse(directives)
         .map_err(|e| format!("'{directives}' is not a tracing filter: {e}"))
 }
@@ -37,6 +43,48 @@ mod tests {
         let e = log_filter("if,,,-,-,,\u{a0}\u{a0}\u{4a0}=,").unwrap_err();
         assert!(e.contains("byte 10") && e.contains("ASCII"), "{e}");
         assert!(log_filter("\u{a0}").is_err());
+    }
+
+    /// How many `info!` events inside a span `s` with field `f` = `value` the filter lets through.
+    fn events_passed(directives: &str, value: &str) -> usize {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        use std::sync::Arc;
+        use tracing_subscriber::layer::SubscriberExt;
+
+        struct Count(Arc<AtomicUsize>);
+        impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for Count {
+            fn on_event(
+                &self,
+                _: &tracing::Event<'_>,
+                _: tracing_subscriber::layer::Context<'_, S>,
+            ) {
+                self.0.fetch_add(1, Ordering::SeqCst);
+            }
+        }
+        let n = Arc::new(AtomicUsize::new(0));
+        let subscriber = tracing_subscriber::registry()
+            .with(log_filter(directives).unwrap())
+            .with(Count(n.clone()));
+        tracing::subscriber::with_default(subscriber, || {
+            let span = tracing::info_span!("s", f = %value);
+            let _in = span.enter();
+            tracing::info!("inside");
+        });
+        n.load(Ordering::SeqCst)
+    }
+
+    /// Before: the value was compiled as a regex (`a|b` matched `b`), and the fuzz input
+    /// `fuzz/corpus/config_parse/regress-log-level-regex` needed over 2 GB to parse.
+    #[test]
+    fn span_field_values_match_literally_not_as_regexes() {
+        assert_eq!(events_passed("off,[s{f=a|b}]=info", "b"), 0);
+        assert_eq!(events_passed("off,[s{f=a|b}]=info", "a|b"), 1);
+        let fuzzed = concat!(
+            "din[[[=n{[||||||||=Sheartbeht_Wtim%o",
+            "...........................................................................",
+            "...........................................................ut}}|=eS>7"
+        );
+        let _ = log_filter(fuzzed);
     }
 
     #[test]
