@@ -9,6 +9,9 @@
 //! parabola through it and its neighbours. The lag is how much later the VIO shows a motion than
 //! the autopilot does, i.e. what EKF2_EV_DELAY must cover when both are stamped on arrival.
 //!
+//! Only flights count: the daemon keeps samples from arming to disarming
+//! ([`DelayEstimator::set_recording`]), so EKF2's start-up swing never enters the window.
+//!
 //! Time is passed in (seconds on any one monotonic clock); nothing here reads a clock.
 //!
 //! The lag is found on our clock but EKF2 reads EKF2_EV_DELAY on the autopilot's, so it is
@@ -103,6 +106,8 @@ pub struct DelayEstimator {
     reference: VecDeque<(f64, Vector3<f64>)>,
     /// (our time, the autopilot's time) of each reference sample, s.
     clock: VecDeque<(f64, f64)>,
+    /// Whether samples are kept (see [`DelayEstimator::set_recording`]).
+    recording: bool,
 }
 
 fn trim(q: &mut VecDeque<(f64, Vector3<f64>)>, keep_from: f64) {
@@ -147,7 +152,24 @@ impl DelayEstimator {
             vio_vel: VecDeque::new(),
             reference: VecDeque::new(),
             clock: VecDeque::new(),
+            recording: true,
         }
+    }
+
+    /// Keep samples only while `on` (the daemon: while the vehicle is armed); switching on
+    /// forgets what came before. EKF2's estimate at its start swings by up to 1.6 m/s with
+    /// nothing moving (measured in PX4 SITL's ULog, the first 2 s after boot), and a swing at
+    /// the edge of the window biases every lag that shifts it out: with PX4's boot in the 40 s
+    /// window, hover flights estimated 12-83 ms for a 140 ms lag.
+    pub fn set_recording(&mut self, on: bool) {
+        if on && !self.recording {
+            self.clear();
+        }
+        self.recording = on;
+    }
+
+    pub fn is_recording(&self) -> bool {
+        self.recording
     }
 
     pub fn config(&self) -> &DelayEstimatorConfig {
@@ -156,6 +178,9 @@ impl DelayEstimator {
 
     /// A VIO position (NED, m) at its arrival time. Out-of-order or non-finite samples are dropped.
     pub fn push_vio_position(&mut self, t_s: f64, p_ned: Vector3<f64>) {
+        if !self.recording {
+            return;
+        }
         if push(&mut self.vio, t_s, p_ned) {
             // Keep the lag margin too, so the whole window can be shifted by max_lag.
             trim(
@@ -168,6 +193,9 @@ impl DelayEstimator {
     /// The VIO's own velocity (NED, m/s) at the arrival time of its sample; once the VIO sends
     /// velocities they are used instead of differentiated positions.
     pub fn push_vio_velocity(&mut self, t_s: f64, v_ned: Vector3<f64>) {
+        if !self.recording {
+            return;
+        }
         if push(&mut self.vio_vel, t_s, v_ned) {
             trim(
                 &mut self.vio_vel,
@@ -178,6 +206,9 @@ impl DelayEstimator {
 
     /// The autopilot's velocity (NED, m/s) at its arrival time.
     pub fn push_reference_velocity(&mut self, t_s: f64, v_ned: Vector3<f64>) {
+        if !self.recording {
+            return;
+        }
         if push(&mut self.reference, t_s, v_ned) {
             trim(
                 &mut self.reference,
@@ -189,6 +220,9 @@ impl DelayEstimator {
     /// The autopilot's own stamp (s, its clock) of a reference sample that reached us at `our_s`.
     /// A stamp that goes backwards (the autopilot rebooted) starts the pairs afresh.
     pub fn push_autopilot_clock(&mut self, our_s: f64, autopilot_s: f64) {
+        if !self.recording {
+            return;
+        }
         if !our_s.is_finite() || !autopilot_s.is_finite() {
             return;
         }
@@ -533,7 +567,22 @@ mod tests {
     }
 
     fn run_hover_profile(lag_s: f64, with_velocity: bool) -> Result<DelayEstimate, DelayError> {
+        run_flight(lag_s, with_velocity, false, false)
+    }
+
+    /// The hover profile; `boot_transient`: the history starts at the autopilot's boot, where
+    /// EKF2's vertical velocity swings (to -1.6 m/s, decaying in 0.3 s, as PX4 SITL's ULog shows)
+    /// with nothing moving; `gate`: recording starts at arming, 2.5 s (the daemon's use).
+    fn run_flight(
+        lag_s: f64,
+        with_velocity: bool,
+        boot_transient: bool,
+        gate: bool,
+    ) -> Result<DelayEstimate, DelayError> {
         let mut est = DelayEstimator::new(DelayEstimatorConfig::default());
+        if gate {
+            est.set_recording(false);
+        }
         let mut seed = 99u64;
         let mut noise = move || {
             seed = seed
@@ -550,8 +599,17 @@ mod tests {
             let t = k as f64 * dt;
             z += hover_profile_vz(t) * dt;
             z_hist.push(z);
+            if gate && t >= 2.5 && !est.is_recording() {
+                est.set_recording(true);
+            }
             if k % 10 == 0 {
-                est.push_reference_velocity(t, Vector3::new(0.0, 0.0, hover_profile_vz(t)));
+                let swing = if boot_transient && t < 2.0 {
+                    -1.6 * (-t / 0.3).exp()
+                } else {
+                    0.0
+                };
+                let v = Vector3::new(0.0, 0.0, hover_profile_vz(t) + swing);
+                est.push_reference_velocity(t, v);
             }
             if k % 30 == 0 && k >= lag_steps {
                 // captured lag_s ago, arriving now
@@ -582,6 +640,50 @@ mod tests {
                 d.map(|d| d.lag_ms)
             );
         }
+    }
+
+    /// Before: the daemon kept samples from the autopilot's boot on, and EKF2's start-up swing
+    /// at the window's edge pulled the lag to the low edge of the search.
+    #[test]
+    fn the_autopilots_boot_is_not_in_the_estimate_once_it_records_from_arming() {
+        let ungated = run_flight(0.14, true, true, false);
+        eprintln!("recording from the boot on: {ungated:?}");
+        assert!(
+            ungated
+                .as_ref()
+                .map_or(true, |e| (e.lag_ms - 140.0).abs() > 20.0),
+            "the swing should bias an ungated estimate: {ungated:?}"
+        );
+        for lag_ms in [80.0, 140.0, 200.0] {
+            let e = run_flight(lag_ms / 1000.0, true, true, true).unwrap();
+            assert!((e.lag_ms - lag_ms).abs() < 10.0, "lag {lag_ms}: got {e:?}");
+        }
+    }
+
+    #[test]
+    fn nothing_is_kept_while_not_recording() {
+        let mut est = DelayEstimator::new(DelayEstimatorConfig::default());
+        est.set_recording(false);
+        for k in 0..600 {
+            let t = k as f64 / 30.0;
+            est.push_reference_velocity(t, velocity(t));
+            est.push_vio_position(t, position(t - 0.14));
+            est.push_vio_velocity(t, velocity(t - 0.14));
+            est.push_autopilot_clock(t, t);
+        }
+        assert!(matches!(
+            est.estimate(),
+            Err(DelayError::NotEnoughData { .. })
+        ));
+        // on again: a fresh history
+        est.set_recording(true);
+        for k in 600..1200 {
+            let t = k as f64 / 30.0;
+            est.push_reference_velocity(t, velocity(t));
+            est.push_vio_velocity(t, velocity(t - 0.14));
+        }
+        let e = est.estimate().unwrap();
+        assert!((e.lag_ms - 140.0).abs() < 5.0, "{e:?}");
     }
 
     #[test]

@@ -529,7 +529,11 @@ pub async fn spawn(
         last_arrival: None,
         forwarded: 0,
         rejected: 0,
-        delay: DelayEstimator::new(DelayEstimatorConfig::default()),
+        delay: {
+            let mut d = DelayEstimator::new(DelayEstimatorConfig::default());
+            d.set_recording(false);
+            d
+        },
     }));
     let (status_tx, status_rx) = watch::channel(VioStatus::default());
     tokio::spawn(run_reader(conn.clone(), sink.clone(), shutdown.clone()));
@@ -651,10 +655,12 @@ async fn monitor(
             _ = ticker.tick() => {}
             c = telemetry.changed() => {
                 if c.is_err() { return; }
-                let (at, boot_ms, v) = {
+                let (at, boot_ms, v, armed) = {
                     let t = telemetry.borrow_and_update();
-                    (t.position_received_at, t.position_time_boot_ms, t.v_ned_mps)
+                    (t.position_received_at, t.position_time_boot_ms, t.v_ned_mps, t.armed)
                 };
+                // Flights only: a new arming starts a fresh history (see set_recording).
+                lock(&shared).delay.set_recording(armed);
                 if let (Some(at), Some(v)) = (at, v) {
                     if last_ref != Some(at) {
                         last_ref = Some(at);
