@@ -650,6 +650,8 @@ async fn monitor(
     let mut warned_rate = false;
     let mut was_stale = false;
     let mut last_resets = 0u32;
+    // the estimator's recording flag, mirrored so the shared lock is taken only on a change
+    let mut recording = false;
     loop {
         tokio::select! {
             _ = ticker.tick() => {}
@@ -660,7 +662,10 @@ async fn monitor(
                     (t.position_received_at, t.position_time_boot_ms, t.v_ned_mps, t.armed)
                 };
                 // Flights only: a new arming starts a fresh history (see set_recording).
-                lock(&shared).delay.set_recording(armed);
+                if armed != recording {
+                    recording = armed;
+                    lock(&shared).delay.set_recording(armed);
+                }
                 if let (Some(at), Some(v)) = (at, v) {
                     if last_ref != Some(at) {
                         last_ref = Some(at);
